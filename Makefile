@@ -1,0 +1,34 @@
+# quatd — set-up, test and demo.  Everything runs inside .venv (created on first use).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test lint bench bench-quick clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/quatd demo
+
+test: $(STAMP)
+	$(PY) -m pytest
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	$(PY) benchmarks/kernel.py
+	$(PY) benchmarks/pipeline.py
+
+bench-quick: $(STAMP)
+	$(PY) benchmarks/kernel.py --quick
+	$(PY) benchmarks/pipeline.py --quick
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results
+	find . -name __pycache__ -prune -exec rm -rf {} +
