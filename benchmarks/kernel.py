@@ -103,7 +103,7 @@ def latency(n: int, k: int, calls: int) -> dict:
 
     def block() -> None:
         kernel.correct_block(ang, v, mount, e, gx, gy, gz, False, False, 0.0, out, status, n,
-                             scratch)
+                             scratch, np.inf, np.inf)
 
     res = {}
     for name, fn in (("api", api), ("block_kernel", block)):

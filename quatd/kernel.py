@@ -211,9 +211,46 @@ def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool)
 # --- the block kernel --------------------------------------------------------------------
 
 
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _rotate_sample(q1, q2, q3, q4, accel, s, mount, inverse, use_mount, gravity, limit, out):
+    """Rotate every sensor of sample ``s`` by the unit quaternion ``q``; True if any was bad.
+
+    A sensor with a reading beyond ``±limit`` or an output that is not finite gets NaN on
+    all three axes; the other sensors are untouched.
+    """
+    nan = np.nan
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(q1, q2, q3, q4, inverse)
+    sample_bad = False
+    for m in range(accel.shape[1]):
+        if use_mount:
+            r1, r2, r3, r4 = qmul(q1, q2, q3, q4, mount[m, 0], mount[m, 1], mount[m, 2],
+                                  mount[m, 3])
+            m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(
+                r1, r2, r3, r4, inverse
+            )
+        v1 = np.float64(accel[s, m, 0])
+        v2 = np.float64(accel[s, m, 1])
+        v3 = np.float64(accel[s, m, 2])
+        o1 = m00 * v1 + m01 * v2 + m02 * v3
+        o2 = m10 * v1 + m11 * v2 + m12 * v3
+        o3 = m20 * v1 + m21 * v2 + m22 * v3 - gravity
+        in_range = abs(v1) <= limit and abs(v2) <= limit and abs(v3) <= limit
+        if in_range and np.isfinite(o1 + o2 + o3):
+            out[s, m, 0] = o1
+            out[s, m, 1] = o2
+            out[s, m, 2] = o3
+        else:
+            out[s, m, 0] = nan
+            out[s, m, 1] = nan
+            out[s, m, 2] = nan
+            sample_bad = True
+    return sample_bad
+
+
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
 def correct_block(
-    angles, accel, mount, e, gx, gy, gz, inverse, use_mount, gravity, out, status, n, scratch
+    angles, accel, mount, e, gx, gy, gz, inverse, use_mount, gravity, out, status, n, scratch,
+    accel_limit, angle_limit,
 ):  # pragma: no cover - compiled
     """Rotate ``accel[:n]`` (N, K, 3) with the attitude ``angles[:n]`` (N, 3) into ``out``.
 
@@ -228,15 +265,14 @@ def correct_block(
     ``SCRATCH_PER_SAMPLE · C`` elements, C >= 1: the block is processed in chunks of C
     samples, so nothing is allocated here.
 
-    A sensor whose output is not finite (NaN / Inf in its reading or in the sample's angles)
-    gets NaN on all three axes and ``INVALID_BIT`` is ORed into ``status[s]``; no other sample
-    or sensor is affected.  Returns the number of invalid samples.
+    Input validation: a sensor whose reading is NaN, Inf or beyond ``±accel_limit``, or whose
+    sample has an angle that is not finite or beyond ``±angle_limit`` (radians), gets NaN on
+    all three axes and ``INVALID_BIT`` is ORed into ``status[s]``; no other sample or sensor
+    is affected.  (Pass ``np.inf`` for no limit.)  Returns the number of invalid samples.
     """
-    nsens = accel.shape[1]
     cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
     sins = scratch[: 3 * cap]
     coss = scratch[3 * cap : 6 * cap]
-    nan = np.nan
     bad = 0
     start = 0
     while start < n:
@@ -247,35 +283,59 @@ def correct_block(
             q1, q2, q3, q4 = compose(sins[3 * t], coss[3 * t], sins[3 * t + 1],
                                      coss[3 * t + 1], sins[3 * t + 2], coss[3 * t + 2],
                                      e, gx, gy, gz)
-            m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(
-                q1, q2, q3, q4, inverse
-            )
-            sample_bad = False
-            for m in range(nsens):
-                if use_mount:
-                    r1, r2, r3, r4 = qmul(
-                        q1, q2, q3, q4, mount[m, 0], mount[m, 1], mount[m, 2], mount[m, 3]
-                    )
-                    m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(
-                        r1, r2, r3, r4, inverse
-                    )
-                v1 = np.float64(accel[s, m, 0])
-                v2 = np.float64(accel[s, m, 1])
-                v3 = np.float64(accel[s, m, 2])
-                o1 = m00 * v1 + m01 * v2 + m02 * v3
-                o2 = m10 * v1 + m11 * v2 + m12 * v3
-                o3 = m20 * v1 + m21 * v2 + m22 * v3 - gravity
-                if np.isfinite(o1 + o2 + o3):
-                    out[s, m, 0] = o1
-                    out[s, m, 1] = o2
-                    out[s, m, 2] = o3
-                else:
-                    out[s, m, 0] = nan
-                    out[s, m, 1] = nan
-                    out[s, m, 2] = nan
-                    sample_bad = True
-            if sample_bad:
+            if (abs(angles[s, 0]) > angle_limit or abs(angles[s, 1]) > angle_limit
+                    or abs(angles[s, 2]) > angle_limit):
+                q1 = np.nan  # propagates to every sensor's output, which is then flagged
+            if _rotate_sample(q1, q2, q3, q4, accel, s, mount, inverse, use_mount, gravity,
+                              accel_limit, out):
                 status[s] |= INVALID_BIT
                 bad += 1
         start += count
     return bad
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def correct_block_quat(
+    quat, accel, mount, inverse, use_mount, gravity, out, status, n, accel_limit
+):  # pragma: no cover - compiled
+    """``correct_block`` for attitude given as unit quaternions ``quat`` (N, 4), scalar-first.
+
+    Used where the attitude was slerp-interpolated (time join; angle limits were applied
+    when the attitude readings arrived).  Same outputs, validation and return value as
+    ``correct_block``.
+    """
+    bad = 0
+    for s in range(n):
+        if _rotate_sample(quat[s, 0], quat[s, 1], quat[s, 2], quat[s, 3], accel, s, mount,
+                          inverse, use_mount, gravity, accel_limit, out):
+            status[s] |= INVALID_BIT
+            bad += 1
+    return bad
+
+
+@nb.njit(cache=True, nogil=True)
+def passthrough_rows(status, bit, accel, out, n):  # pragma: no cover - compiled
+    """Copy ``accel`` to ``out`` for the rows of ``status[:n]`` that have ``bit`` set.
+
+    NaN or Inf in a copied row is replaced by NaN and ``INVALID_BIT`` is set, as in the
+    rotation kernels.  Returns the number of rows copied.
+    """
+    copied = 0
+    for s in range(n):
+        if status[s] & bit:
+            copied += 1
+            for m in range(accel.shape[1]):
+                v1 = np.float64(accel[s, m, 0])
+                v2 = np.float64(accel[s, m, 1])
+                v3 = np.float64(accel[s, m, 2])
+                if np.isfinite(v1 + v2 + v3):
+                    out[s, m, 0] = v1
+                    out[s, m, 1] = v2
+                    out[s, m, 2] = v3
+                else:
+                    out[s, m, 0] = np.nan
+                    out[s, m, 1] = np.nan
+                    out[s, m, 2] = np.nan
+                    status[s] |= INVALID_BIT
+    return copied
+

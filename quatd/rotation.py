@@ -195,7 +195,7 @@ def correct(
     kernel.correct_block(
         np.ascontiguousarray(a), np.ascontiguousarray(v3), m, e, gx, gy, gz,
         bool(inverse), use_mount, 0.0, target.reshape(n, nsens, 3), st, n,
-        scratch,
+        scratch, np.inf, np.inf,
     )
     if target is not res:
         np.copyto(res, target)
@@ -218,4 +218,4 @@ def warmup() -> None:
             v = np.zeros((1, 1, 3), dtype=vdt)
             kernel.correct_block(a, v, m, *ORDERS["body"], False, False, 0.0,
                                  np.empty_like(v), st, 1,
-                                 np.empty(kernel.SCRATCH_PER_SAMPLE))
+                                 np.empty(kernel.SCRATCH_PER_SAMPLE), np.inf, np.inf)

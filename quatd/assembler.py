@@ -1,0 +1,671 @@
+"""Assemblers: join accelerometer and attitude readings into samples and write them into blocks.
+
+Two joins (``[assembler] join``):
+
+``seq``  Frames carry a sample sequence number.  A sample is written as soon as all K
+         sensors and its attitude have arrived, in sequence order.  Readings may arrive
+         late or reordered by up to ``reorder_window`` samples; after that an incomplete
+         sample is resolved: no accelerometer reading at all is a *gap* (counted, the next
+         sample gets ``GAP_BEFORE``); missing sensors become NaN (``MISSING_SENSOR``); a
+         missing attitude is replaced by the last one (``HELD``) while it is younger than
+         ``stale_timeout_s``, else ``STALE`` and ``stale_policy`` applies.
+
+``time`` Frames carry timestamps (same clock for both streams).  Each accelerometer sample's
+         attitude is slerp-interpolated between the attitude readings around it
+         (``INTERPOLATED``, the article's slerp), extrapolated from the last two for at most
+         ``extrapolate_limit_s`` (``EXTRAPOLATED``), held within ``stale_timeout_s``
+         (``HELD``), and past that ``STALE`` with ``stale_policy``.  A sample may wait up to
+         ``max_wait_s`` for a later attitude reading so it can be interpolated.
+
+Stale policies: ``hold`` keeps using the last attitude (flagged ``STALE``); ``passthrough``
+publishes the uncorrected body-frame values (``STALE|PASSTHROUGH``); ``drop`` publishes
+nothing for the sample (counted in ``dropped``; the next published sample has
+``GAP_BEFORE``).  With no attitude ever received, ``hold`` falls back to ``passthrough``.
+
+Range checks (``accel_limit``, ``angle_limit_deg``) happen in the kernel, with the NaN / Inf
+checks: such a sample is flagged ``INVALID_INPUT`` and its outputs are NaN.  (The time join
+turns attitude into quaternions on arrival, so there an angle beyond the limit becomes a NaN
+quaternion, with the same result.)
+
+Nothing here allocates per sample: rings and blocks are preallocated.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+
+from quatd import kernel
+from quatd.block import Block
+from quatd.config import AssemblerConfig, TableConfig
+from quatd.metrics import Counters
+from quatd.rotation import parse_order
+from quatd.status import Status
+
+_NAN = float("nan")
+_STALE = int(Status.STALE)
+_HELD = int(Status.HELD)
+_GAP = int(Status.GAP_BEFORE)
+_PASS = int(Status.PASSTHROUGH)
+_MISSING = int(Status.MISSING_SENSOR)
+_INTERP = int(Status.INTERPOLATED)
+_EXTRAP = int(Status.EXTRAPOLATED)
+
+
+def slerp(q0: tuple, q1: tuple, u: float) -> tuple[float, float, float, float]:
+    """Spherical linear interpolation of unit quaternions (article: slerp(q1, q2, t)).
+
+    ``sin((1-u)θ)/sin θ · q0 + sin(uθ)/sin θ · q1`` with ``cos θ = q0·q1`` along the shorter
+    arc (``q1`` is negated when ``q0·q1 < 0``, the same rotation).  ``u`` outside [0, 1]
+    extrapolates along the same geodesic.  θ is computed as ``2·atan2(|q0-q1|, |q0+q1|)``,
+    accurate for nearly equal quaternions, where the formula tends to linear interpolation.
+    """
+    a0, b0, c0, d0 = q0
+    a1, b1, c1, d1 = q1
+    if a0 * a1 + b0 * b1 + c0 * c1 + d0 * d1 < 0.0:
+        a1, b1, c1, d1 = -a1, -b1, -c1, -d1
+    diff = math.sqrt((a0 - a1) ** 2 + (b0 - b1) ** 2 + (c0 - c1) ** 2 + (d0 - d1) ** 2)
+    summ = math.sqrt((a0 + a1) ** 2 + (b0 + b1) ** 2 + (c0 + c1) ** 2 + (d0 + d1) ** 2)
+    theta = 2.0 * math.atan2(diff, summ)  # angle between the 4-vectors
+    s = math.sin(theta)
+    if s < 1e-12:
+        w0, w1 = 1.0 - u, u
+    else:
+        w0, w1 = math.sin((1.0 - u) * theta) / s, math.sin(u * theta) / s
+    a, b, c, d = w0 * a0 + w1 * a1, w0 * b0 + w1 * b1, w0 * c0 + w1 * c1, w0 * d0 + w1 * d1
+    n = math.sqrt(a * a + b * b + c * c + d * d)
+    return a / n, b / n, c / n, d / n
+
+
+class SeqUnwrapper:
+    """Turns a wrapping ``bits``-wide counter into a monotonically increasing int.
+
+    A step backwards of less than half the range is taken as reordering (a smaller
+    unwrapped value); anything else as forward progress across the wrap.
+    """
+
+    def __init__(self, bits: int) -> None:
+        self.mod = 1 << bits
+        self.last: int | None = None
+        self.base = 0
+
+    def __call__(self, raw: int) -> int:
+        raw %= self.mod
+        if self.last is None:
+            self.last = raw
+            return raw
+        delta = (raw - self.last) % self.mod
+        if delta >= self.mod // 2:  # behind the newest: reordered or late
+            return self.base + self.last - (self.mod - delta)
+        if raw < self.last:
+            self.base += self.mod
+        self.last = raw
+        return self.base + raw
+
+
+class _Base:
+    """Shared state: the target block, unit conversion, limits and counters."""
+
+    def __init__(self, table: TableConfig, cfg: AssemblerConfig, block: Block,
+                 on_full: Callable[[], None], counters: Counters) -> None:
+        self.table = table
+        self.cfg = cfg
+        self.block = block
+        self.on_full = on_full
+        self.c = counters
+        self.k = table.sensors
+        self.full_mask = (1 << self.k) - 1
+        self.scale = table.angle_scale
+        self.angle_limit = math.radians(cfg.angle_limit_deg)
+        self.signs = parse_order(table.order)
+
+    def _angles_rad(self, r: float, p: float, y: float) -> tuple[float, float, float]:
+        s = self.scale
+        return r * s, p * s, y * s
+
+    def _commit(self) -> None:
+        b = self.block
+        b.n += 1
+        self.c.samples_out += 1
+        if b.n >= b.size:
+            self.on_full()
+
+    def samples(self, seq: np.ndarray, t: np.ndarray, accel: np.ndarray, angles: np.ndarray,
+                recv_ns: int = 0) -> None:
+        """Complete samples (all sensors and attitude) in bulk; see ``Readings.samples``."""
+        rn = recv_ns or time.monotonic_ns()
+        for r in range(len(t)):
+            s = None if seq is None else int(seq[r])
+            self.accel_all(s, float(t[r]), accel[r], rn)
+            a = angles[r]
+            self.attitude(s, float(t[r]), float(a[0]), float(a[1]), float(a[2]), rn)
+
+    def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
+               yaw: float, recv_ns: int = 0) -> None:
+        """One complete sample (all K sensors and the attitude) from one frame."""
+        rn = recv_ns or time.monotonic_ns()
+        self.accel_all(seq, t, values, rn)
+        self.attitude(seq, t, roll, pitch, yaw, rn)
+
+    def accel_all(self, seq: int | None, t: float, values: np.ndarray, recv_ns: int = 0) -> None:
+        rn = recv_ns or time.monotonic_ns()
+        for m in range(self.k):
+            v = values[m]
+            self.accel(seq, t, m, float(v[0]), float(v[1]), float(v[2]), rn)
+
+
+class SeqAssembler(_Base):
+    """Join by sequence counter (see the module docstring)."""
+
+    def __init__(self, table: TableConfig, cfg: AssemblerConfig, block: Block,
+                 on_full: Callable[[], None], counters: Counters) -> None:
+        super().__init__(table, cfg, block, on_full, counters)
+        self.window = cfg.reorder_window
+        size = 16
+        while size < 2 * self.window + 2:
+            size *= 2
+        self.ring = size
+        self.rmask = size - 1
+        # per-slot scalars are Python lists: an element access costs a third of a NumPy one
+        self.tag = [-1] * size
+        self.mask = [0] * size
+        self.done = [False] * size
+        self.has_att = [False] * size
+        self.t = [0.0] * size
+        self.recv = [0] * size
+        self.acc = np.full((size, self.k, 3), np.nan)
+        self.att = np.zeros((size, 3))
+        self.next_seq: int | None = None
+        self.max_seq = -1
+        self.pending_gap = False
+        self.held: tuple[float, float, float] | None = None  # radians
+        self.held_t = 0.0
+
+    # -- intake ---------------------------------------------------------------------------
+
+    def _slot(self, seq: int | None) -> int:
+        """Ring index for ``seq``, claiming the slot; -1 if the reading is to be ignored."""
+        if seq is None:
+            self.c.late += 1  # a seq join cannot place a frame without a counter
+            return -1
+        if self.next_seq is None:
+            self.next_seq = seq
+            self.max_seq = seq - 1
+        elif seq < self.next_seq:
+            if self.next_seq - seq > self.ring:  # counter restarted: resynchronise
+                self.flush()
+                self.c.resyncs += 1
+                self.next_seq = seq
+                self.max_seq = seq - 1
+                self.pending_gap = True
+            else:
+                idx = seq & self.rmask
+                if self.tag[idx] == seq and self.done[idx]:
+                    self.c.duplicates += 1
+                else:
+                    self.c.late += 1
+                return -1
+        if seq >= self.next_seq + self.ring:  # far ahead: resolve what is pending, then jump
+            self._drain(force_until=self.max_seq)
+            if seq >= self.next_seq + self.ring:
+                missing = seq - self.next_seq
+                self.c.gaps += missing
+                self.c.gap_events += 1
+                self.pending_gap = True
+                self.next_seq = seq
+                self.max_seq = max(self.max_seq, seq - 1)
+        idx = seq & self.rmask
+        if self.tag[idx] != seq:
+            self.tag[idx] = seq
+            self.mask[idx] = 0
+            self.has_att[idx] = False
+            self.done[idx] = False
+            self.acc[idx] = np.nan
+        if seq < self.max_seq:
+            self.c.reordered += 1
+        elif seq > self.max_seq:
+            self.max_seq = seq
+        return idx
+
+    def accel(self, seq: int | None, t: float, sensor: int, x: float, y: float, z: float,
+              recv_ns: int = 0) -> None:
+        idx = self._slot(seq)
+        if idx < 0:
+            return
+        bit = 1 << sensor
+        if self.mask[idx] & bit:
+            self.c.duplicates += 1
+            return
+        if self.mask[idx] == 0:
+            self.c.samples_in += 1
+        a = self.acc[idx, sensor]
+        a[0] = x
+        a[1] = y
+        a[2] = z
+        self.mask[idx] |= bit
+        self.t[idx] = t
+        self.recv[idx] = recv_ns or time.monotonic_ns()
+        self._drain()
+
+    def accel_all(self, seq: int | None, t: float, values: np.ndarray, recv_ns: int = 0) -> None:
+        """All K sensors of one sample in one reading (a duplicate frame counts once)."""
+        idx = self._slot(seq)
+        if idx < 0:
+            return
+        if self.mask[idx]:
+            if self.mask[idx] == self.full_mask:
+                self.c.duplicates += 1
+                return
+            for m in range(self.k):  # some sensors came separately: take the others
+                if not self.mask[idx] & (1 << m):
+                    v = values[m]
+                    self.accel(seq, t, m, float(v[0]), float(v[1]), float(v[2]), recv_ns)
+            return
+        self.c.samples_in += 1
+        self.acc[idx] = values
+        self.mask[idx] = self.full_mask
+        self.t[idx] = t
+        self.recv[idx] = recv_ns or time.monotonic_ns()
+        self._drain()
+
+    def attitude(self, seq: int | None, t: float, roll: float, pitch: float, yaw: float,
+                 recv_ns: int = 0) -> None:
+        idx = self._slot(seq)
+        if idx < 0:
+            return
+        if self.has_att[idx]:
+            self.c.duplicates += 1
+            return
+        r, p, y = self._angles_rad(roll, pitch, yaw)
+        at = self.att[idx]
+        at[0] = r
+        at[1] = p
+        at[2] = y
+        self.has_att[idx] = True
+        if self.mask[idx] == 0:
+            self.t[idx] = t
+        rn = recv_ns or time.monotonic_ns()
+        if rn > self.recv[idx]:
+            self.recv[idx] = rn
+        self._drain()
+
+    def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
+               yaw: float, recv_ns: int = 0) -> None:
+        """One complete sample from one frame; the next in sequence goes straight to the block."""
+        if seq is None or seq != self.next_seq or self.max_seq != seq - 1:
+            super().sample(seq, t, values, roll, pitch, yaw, recv_ns)
+            return
+        b = self.block
+        r = b.n
+        b.seq[r] = seq
+        b.t[r] = t
+        b.recv_ns[r] = recv_ns or time.monotonic_ns()
+        b.accel[r] = values
+        sc = self.scale
+        held = (roll * sc, pitch * sc, yaw * sc)
+        b.angles[r] = held
+        if self.pending_gap:
+            b.status[r] = _GAP
+            self.pending_gap = False
+        self.held = held
+        self.held_t = t
+        self.next_seq = seq + 1
+        self.max_seq = seq
+        self.c.samples_in += 1
+        self._commit()
+
+    def samples(self, seq: np.ndarray, t: np.ndarray, accel: np.ndarray, angles: np.ndarray,
+                recv_ns: int = 0) -> None:
+        """Bulk intake.  Contiguous, in-order, complete samples with nothing pending are
+        copied straight into blocks (vectorised); anything else goes sample by sample."""
+        n = len(t)
+        if n == 0:
+            return
+        s0 = int(seq[0])
+        contiguous = (self.next_seq is None or (s0 == self.next_seq
+                                                and self.max_seq == s0 - 1))
+        if not contiguous or int(seq[-1]) - s0 != n - 1 or not bool(
+                np.all(np.diff(seq) == 1)):
+            super().samples(seq, t, accel, angles, recv_ns)
+            return
+        rn = recv_ns or time.monotonic_ns()
+        b = self.block
+        done = 0
+        while done < n:
+            r = b.n
+            take = min(n - done, b.size - r)
+            sl = slice(done, done + take)
+            b.seq[r:r + take] = seq[sl]
+            b.t[r:r + take] = t[sl]
+            b.recv_ns[r:r + take] = rn
+            b.accel[r:r + take] = accel[sl]
+            np.multiply(angles[sl], self.scale, out=b.angles[r:r + take])
+            if self.pending_gap:
+                b.status[r] |= _GAP
+                self.pending_gap = False
+            b.n = r + take
+            done += take
+            self.c.samples_in += take
+            self.c.samples_out += take
+            if b.n >= b.size:
+                self.on_full()
+        last = angles[n - 1]
+        self.held = (float(last[0]) * self.scale, float(last[1]) * self.scale,
+                     float(last[2]) * self.scale)
+        self.held_t = float(t[n - 1])
+        self.next_seq = s0 + n
+        self.max_seq = s0 + n - 1
+
+    # -- output ---------------------------------------------------------------------------
+
+    def _drain(self, force_until: int | None = None) -> None:
+        """Write every sample that is complete, or whose wait is over, in sequence order."""
+        full = self.full_mask
+        while self.next_seq is not None and self.next_seq <= self.max_seq:
+            s = self.next_seq
+            idx = s & self.rmask
+            present = self.tag[idx] == s
+            if present and self.mask[idx] == full and self.has_att[idx]:
+                self._emit(idx, s, 0)
+            elif (force_until is not None and s <= force_until) or (
+                    self.max_seq - s >= self.window):
+                self._resolve(idx, s, present)
+            else:
+                break
+            self.next_seq = s + 1
+
+    def flush(self) -> None:
+        """Resolve every pending sample now (idle timeout, end of stream, shutdown)."""
+        if self.next_seq is not None:
+            self._drain(force_until=self.max_seq)
+
+    def _resolve(self, idx: int, s: int, present: bool) -> None:
+        if not present or self.mask[idx] == 0:  # nothing from the accelerometers: a gap
+            if present and self.has_att[idx]:
+                self._hold_from(idx)
+            if not self.pending_gap:
+                self.c.gap_events += 1
+            self.c.gaps += 1
+            self.pending_gap = True
+            if present:
+                self.done[idx] = True
+            return
+        status = 0
+        if self.mask[idx] != self.full_mask:
+            status |= _MISSING
+            self.c.missing_sensor += 1
+        if self.has_att[idx]:
+            self._emit(idx, s, status)
+            return
+        if self.held is not None and self.t[idx] - self.held_t <= self.cfg.stale_timeout_s:
+            self.c.held += 1
+            self._emit(idx, s, status | _HELD, self.held)
+            return
+        self.c.stale += 1
+        policy = self.cfg.stale_policy
+        if policy == "drop":
+            self.c.dropped += 1
+            self.pending_gap = True
+            self.done[idx] = True
+            return
+        if policy == "hold" and self.held is not None:
+            self._emit(idx, s, status | _STALE, self.held)
+            return
+        self.c.passthrough += 1
+        self._emit(idx, s, status | _STALE | _PASS, (0.0, 0.0, 0.0))
+
+    def _hold_from(self, idx: int) -> None:
+        a = self.att[idx]
+        self.held = (float(a[0]), float(a[1]), float(a[2]))
+        self.held_t = float(self.t[idx])
+
+    def _emit(self, idx: int, s: int, status: int,
+              att: tuple[float, float, float] | None = None) -> None:
+        b = self.block
+        r = b.n
+        b.seq[r] = s
+        b.t[r] = self.t[idx]
+        b.recv_ns[r] = self.recv[idx]
+        b.accel[r] = self.acc[idx]
+        if att is None:
+            b.angles[r] = self.att[idx]
+            self._hold_from(idx)
+        else:
+            ang = b.angles[r]
+            ang[0] = att[0]
+            ang[1] = att[1]
+            ang[2] = att[2]
+        if self.pending_gap:
+            status |= _GAP
+            self.pending_gap = False
+        b.status[r] = status
+        self.done[idx] = True
+        self._commit()
+
+
+class TimeAssembler(_Base):
+    """Join by timestamp with slerp of the attitude (see the module docstring)."""
+
+    ATT_KEEP = 64
+
+    def __init__(self, table: TableConfig, cfg: AssemblerConfig, block: Block,
+                 on_full: Callable[[], None], counters: Counters) -> None:
+        super().__init__(table, cfg, block, on_full, counters)
+        if not block.use_quat:
+            raise ValueError("time join needs a block with use_quat=True")
+        self.period = 1.0 / table.sample_rate_hz
+        # attitude readings (t, q) in time order; prev = the last one dropped from the left
+        self.att: deque[tuple[float, tuple[float, float, float, float]]] = deque()
+        self.prev: tuple[float, tuple[float, float, float, float]] | None = None
+        cap = 16
+        while cap < 4 + 2 * int(cfg.max_wait_s * table.sample_rate_hz):
+            cap *= 2
+        self.cap = cap
+        self.p_t = np.zeros(cap)
+        self.p_seq = np.full(cap, -1, dtype=np.int64)
+        self.p_recv = np.zeros(cap, dtype=np.int64)
+        self.p_acc = np.full((cap, self.k, 3), np.nan)
+        self.p_mask = np.zeros(cap, dtype=np.int64)
+        self.p_status = np.zeros(cap, dtype=np.int64)
+        self.head = 0  # oldest pending
+        self.tail = 0  # next free; the open (filling) sample is tail - 1 when ``open``
+        self.open = False
+        self.last_t: float | None = None
+        self.last_seq: int | None = None
+        self.pending_gap = False  # a gap was seen in the input before the next sample
+        self.dropped_gap = False  # a sample was dropped (stale policy) before the next output
+
+    # -- intake ---------------------------------------------------------------------------
+
+    def accel(self, seq: int | None, t: float, sensor: int, x: float, y: float, z: float,
+              recv_ns: int = 0) -> None:
+        if self.open:
+            cur = (self.tail - 1) & (self.cap - 1)
+            same = (seq == self.p_seq[cur]) if seq is not None else (t == self.p_t[cur])
+            if not same:
+                self._close()
+        if not self.open and not self._start(seq, t, recv_ns):
+            return
+        cur = (self.tail - 1) & (self.cap - 1)
+        bit = 1 << sensor
+        if self.p_mask[cur] & bit:
+            self.c.duplicates += 1
+            return
+        a = self.p_acc[cur, sensor]
+        a[0] = x
+        a[1] = y
+        a[2] = z
+        self.p_mask[cur] |= bit
+        if self.p_mask[cur] == self.full_mask:
+            self._close()
+
+    def _start(self, seq: int | None, t: float, recv_ns: int) -> bool:
+        """Open a new pending sample at time ``t``; False if it must be dropped."""
+        if self.last_t is not None:
+            if t < self.last_t or (seq is not None and self.last_seq is not None
+                                   and seq <= self.last_seq):
+                if seq is not None and self.last_seq is not None and seq <= self.last_seq:
+                    self.c.late += 1
+                else:
+                    self.c.time_backwards += 1
+                return False
+            if t == self.last_t:
+                self.c.duplicates += 1
+                return False
+            if seq is not None and self.last_seq is not None:
+                missing = seq - self.last_seq - 1
+            else:
+                missing = round((t - self.last_t) / self.period) - 1
+            if missing > 0:
+                self.c.gaps += missing
+                self.c.gap_events += 1
+                self.pending_gap = True
+        if ((self.tail - self.head) & (self.cap - 1)) == self.cap - 1:  # ring full
+            self._drain(force=1)
+        cur = self.tail
+        self.p_t[cur] = t
+        self.p_seq[cur] = -1 if seq is None else seq
+        self.p_recv[cur] = recv_ns or time.monotonic_ns()
+        self.p_acc[cur] = np.nan
+        self.p_mask[cur] = 0
+        self.p_status[cur] = _GAP if self.pending_gap else 0
+        self.pending_gap = False
+        self.tail = (cur + 1) & (self.cap - 1)
+        self.open = True
+        self.last_t = t
+        self.last_seq = seq
+        self.c.samples_in += 1
+        return True
+
+    def _close(self) -> None:
+        cur = (self.tail - 1) & (self.cap - 1)
+        if self.p_mask[cur] != self.full_mask:
+            self.p_status[cur] |= _MISSING
+            self.c.missing_sensor += 1
+        self.open = False
+        self._drain()
+
+    def attitude(self, seq: int | None, t: float, roll: float, pitch: float, yaw: float,
+                 recv_ns: int = 0) -> None:
+        if self.att and t <= self.att[-1][0]:
+            if t == self.att[-1][0]:
+                self.c.duplicates += 1
+            else:
+                self.c.late += 1
+            return
+        r, p, y = self._angles_rad(roll, pitch, yaw)
+        lim = self.angle_limit
+        if abs(r) > lim or abs(p) > lim or abs(y) > lim:
+            r = _NAN  # the kernel flags every sample that uses this attitude
+        q = kernel.euler_quat(r, p, y, *self.signs)
+        self.att.append((t, q))
+        if len(self.att) > self.ATT_KEEP:
+            self.prev = self.att.popleft()
+        self._drain()
+
+    # -- output ---------------------------------------------------------------------------
+
+    def _newest_t(self) -> float:
+        return self.last_t if self.last_t is not None else -math.inf
+
+    def _drain(self, force: int = 0) -> None:
+        """Emit pending samples whose attitude can be resolved (``force``: at least that many)."""
+        mask = self.cap - 1
+        while self.head != self.tail:
+            if self.open and ((self.head + 1) & mask) == self.tail:
+                if force <= 0:
+                    break  # the open sample is still filling
+                self.open = False
+                self.p_status[self.head] |= _MISSING
+                self.c.missing_sensor += 1
+            h = self.head
+            t = self.p_t[h]
+            # drop attitude readings no longer needed: keep att[0].t <= t < att[1].t
+            while len(self.att) >= 2 and self.att[1][0] <= t:
+                self.prev = self.att.popleft()
+            waited = self._newest_t() - t >= self.cfg.max_wait_s
+            have_after = bool(self.att) and self.att[-1][0] >= t
+            if not (have_after or waited or force > 0):
+                break
+            self._resolve(h, t)
+            self.head = (h + 1) & mask
+            force -= 1
+
+    def flush(self) -> None:
+        """Resolve every pending sample now (idle timeout, end of stream, shutdown)."""
+        pending = (self.tail - self.head) & (self.cap - 1)
+        if pending:
+            self._drain(force=pending)
+
+    def _resolve(self, h: int, t: float) -> None:
+        status = int(self.p_status[h])
+        att = self.att
+        q: tuple[float, float, float, float] | None = None
+        if att and att[0][0] <= t:
+            t0, q0 = att[0]
+            if t0 == t:
+                q = q0
+            elif len(att) >= 2:  # att[0].t < t < att[1].t
+                t1, q1 = att[1]
+                q = slerp(q0, q1, (t - t0) / (t1 - t0))
+                status |= _INTERP
+                self.c.interpolated += 1
+            else:  # t beyond the newest attitude
+                age = t - t0
+                if age <= self.cfg.extrapolate_limit_s and self.prev is not None:
+                    tp, qp = self.prev
+                    q = slerp(qp, q0, (t - tp) / (t0 - tp))
+                    status |= _EXTRAP
+                    self.c.extrapolated += 1
+                elif age <= self.cfg.stale_timeout_s:
+                    q = q0
+                    status |= _HELD
+                    self.c.held += 1
+        elif att and att[0][0] - t <= self.cfg.extrapolate_limit_s:
+            q = att[0][1]  # sample slightly before the first attitude reading
+            status |= _EXTRAP
+            self.c.extrapolated += 1
+        if q is None:
+            self.c.stale += 1
+            policy = self.cfg.stale_policy
+            newest = att[-1][1] if att else None
+            if policy == "drop":
+                self.c.dropped += 1
+                self.dropped_gap = True
+                return
+            if policy == "hold" and newest is not None:
+                q = newest
+                status |= _STALE
+            else:
+                self.c.passthrough += 1
+                q = (1.0, 0.0, 0.0, 0.0)
+                status |= _STALE | _PASS
+        self._emit(h, q, status)
+
+    def _emit(self, h: int, q: tuple[float, float, float, float], status: int) -> None:
+        b = self.block
+        r = b.n
+        b.seq[r] = self.p_seq[h]
+        b.t[r] = self.p_t[h]
+        b.recv_ns[r] = self.p_recv[h]
+        b.accel[r] = self.p_acc[h]
+        bq = b.quat[r]
+        bq[0] = q[0]
+        bq[1] = q[1]
+        bq[2] = q[2]
+        bq[3] = q[3]
+        if self.dropped_gap:  # a sample dropped by the stale policy just before this one
+            status |= _GAP
+            self.dropped_gap = False
+        b.status[r] = status
+        self._commit()
+
+
+def make_assembler(table: TableConfig, cfg: AssemblerConfig, block: Block,
+                   on_full: Callable[[], None], counters: Counters) -> SeqAssembler | TimeAssembler:
+    cls = SeqAssembler if cfg.join == "seq" else TimeAssembler
+    return cls(table, cfg, block, on_full, counters)

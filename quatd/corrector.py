@@ -1,0 +1,60 @@
+"""The corrector: runs the Numba kernel over a Block, mounting rotation folded in.
+
+Per sample: ``world = R(q · mount_k) · accel`` (article Eq. 13 / 15), then ``gravity`` is
+subtracted from world z.  Gravity convention: a DC-coupled accelerometer at rest measures the
+specific force, +1 g *up* along world +z; with ``gravity = 1.0`` (in the acceleration units)
+the published world z is the table's motion alone.  Rows flagged ``PASSTHROUGH`` get the raw
+body-frame input instead (no rotation, no gravity removal).  Readings beyond ``accel_limit``
+(table units) and angles beyond ``angle_limit`` (radians) are invalid input, like NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from quatd import kernel
+from quatd.block import Block
+from quatd.rotation import normalize_mount, parse_order
+from quatd.status import Status
+
+_PASS = np.uint16(Status.PASSTHROUGH)
+
+
+class Corrector:
+    """Correct blocks in place: fills ``block.world`` and ORs status bits."""
+
+    def __init__(self, order: str, sensors: int, block_size: int,
+                 mount: np.ndarray | None = None, gravity: float = 0.0,
+                 accel_limit: float = np.inf, angle_limit: float = np.inf) -> None:
+        self.signs = parse_order(order)
+        self.accel_limit = float(accel_limit)
+        self.angle_limit = float(angle_limit)
+        self.use_mount = mount is not None
+        self.mount = (normalize_mount(mount, sensors) if mount is not None
+                      else np.array([[1.0, 0.0, 0.0, 0.0]]))
+        self.gravity = float(gravity)
+        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * block_size)
+
+    def __call__(self, block: Block) -> int:
+        """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
+        e, gx, gy, gz = self.signs
+        if block.use_quat:
+            bad = kernel.correct_block_quat(block.quat, block.accel, self.mount, False,
+                                            self.use_mount, self.gravity, block.world,
+                                            block.status, block.n, self.accel_limit)
+        else:
+            bad = kernel.correct_block(block.angles, block.accel, self.mount, e, gx, gy, gz,
+                                       False, self.use_mount, self.gravity, block.world,
+                                       block.status, block.n, self.scratch,
+                                       self.accel_limit, self.angle_limit)
+        kernel.passthrough_rows(block.status, _PASS, block.accel, block.world, block.n)
+        return bad
+
+    def warm(self, block: Block) -> None:
+        """Compile the exact signatures this block will use (call before reporting ready)."""
+        n, block.n = block.n, 1
+        try:
+            self(block)
+        finally:
+            block.n = n
+            block.status[:] = 0

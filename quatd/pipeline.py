@@ -1,0 +1,165 @@
+"""The in-process data path: sources → assembler → block → corrector → sinks.
+
+One thread, one preallocated block.  Sources push readings into the assembler, which
+writes samples into the block; a full block is corrected in place and handed to every sink,
+then reused.  Sinks must not block (they drop and count); an exception from a sink is
+counted and logged, never fatal.  Waiting is done in ``select`` or in the sources' own
+blocking reads with a timeout: the loop never spins.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import threading
+import time
+from collections.abc import Callable
+
+from pydantic import BaseModel
+
+from quatd.assembler import make_assembler
+from quatd.block import Block
+from quatd.config import Config
+from quatd.corrector import Corrector
+from quatd.metrics import Counters, Histogram
+from quatd.plugins import Sink, Source, find_driver
+from quatd.rotation import warmup
+
+log = logging.getLogger("quatd.pipeline")
+
+
+class Pipeline:
+    """Wire a validated configuration's sources, assembler, corrector and sinks together."""
+
+    def __init__(self, cfg: Config, sources: list[Source], sinks: list[Sink]) -> None:
+        t = cfg.table
+        self.cfg = cfg
+        self.sources = sources
+        self.sinks = sinks
+        self.counters = Counters()
+        self.block = Block(t.block_size, t.sensors, t.dtype,
+                           use_quat=cfg.assembler.join == "time")
+        a = cfg.assembler
+        self.corrector = Corrector(t.order, t.sensors, t.block_size, t.mount_quaternions(),
+                                   t.gravity, a.accel_limit, math.radians(a.angle_limit_deg))
+        self.assembler = make_assembler(t, cfg.assembler, self.block, self.process,
+                                        self.counters)
+        #: per-block processing time: correction plus every sink's send (ns)
+        self.block_hist = Histogram()
+        self.on_block: Callable[[Block], None] | None = None
+        self._sink_error_logged: dict[int, int] = {}
+        self._last_input = time.monotonic()
+
+    @classmethod
+    def from_config(cls, cfg: Config, options: dict[tuple[str, int], BaseModel]) -> Pipeline:
+        """Instantiate every configured driver (``options`` from ``quatd.config.validate``)."""
+        sources = [find_driver("source", s.driver)(options[("source", i)], cfg.table)
+                   for i, s in enumerate(cfg.source)]
+        sinks = [find_driver("sink", s.driver)(options[("sink", i)], cfg.table)
+                 for i, s in enumerate(cfg.sink)]
+        return cls(cfg, sources, sinks)
+
+    # -- life cycle -----------------------------------------------------------------------
+
+    def open(self) -> None:
+        """Open sinks then sources, and compile every kernel the run will use."""
+        warmup()
+        self.corrector.warm(self.block)
+        for s in self.sinks:
+            s.open()
+        for s in self.sources:
+            s.open()
+
+    def close(self) -> None:
+        """Deliver what is pending (a possibly short last block), then close everything."""
+        self.flush()
+        for s in self.sources:
+            _quietly(s.close)
+        for s in self.sinks:
+            _quietly(s.close)
+
+    def flush(self) -> None:
+        """Resolve every pending sample and deliver the partial block, if any."""
+        self.assembler.flush()
+        self.process()
+
+    # -- the block path -------------------------------------------------------------------
+
+    def process(self) -> None:
+        """Correct the current block and hand it to the sinks (called when it is full)."""
+        b = self.block
+        if b.n == 0:
+            return
+        t0 = time.perf_counter_ns()
+        self.counters.invalid += self.corrector(b)
+        for i, sink in enumerate(self.sinks):
+            try:
+                sink.send(b)
+            except Exception as exc:  # a sink never takes the pipeline down
+                self.counters.sink_errors += 1
+                n = self._sink_error_logged.get(i, 0)
+                if n == 0 or (n & (n - 1)) == 0:  # 1st, 2nd, 4th, 8th ... occurrence
+                    log.warning("sink %d (%s) failed on block %d: %s (%d so far)", i,
+                                type(sink).__name__, b.index, exc, n + 1)
+                self._sink_error_logged[i] = n + 1
+        if self.on_block is not None:
+            self.on_block(b)
+        self.counters.blocks += 1
+        self.block_hist.add(time.perf_counter_ns() - t0)
+        b.reset()
+
+    # -- the loop -------------------------------------------------------------------------
+
+    def step(self, timeout: float) -> int:
+        """Read from every source once, waiting at most ``timeout`` s in total; frames read."""
+        frames = 0
+        selectable = [s for s in self.sources if s.fileno() is not None]
+        others = [s for s in self.sources if s.fileno() is None and not s.finished]
+        if selectable:
+            with selectors.DefaultSelector() as sel:
+                for s in selectable:
+                    sel.register(s.fileno(), selectors.EVENT_READ, s)
+                wait = 0.0 if others else timeout
+                for key, _ in sel.select(wait):
+                    frames += key.data.read(self.assembler, 0.0)
+        for s in others:
+            frames += s.read(self.assembler, timeout / len(others))
+        now = time.monotonic()
+        if frames:
+            self._last_input = now
+        elif now - self._last_input >= self.cfg.daemon.idle_flush_s:
+            self.flush()
+            self._last_input = now
+        return frames
+
+    @property
+    def finished(self) -> bool:
+        """True when every source is finite and done."""
+        return all(s.finished for s in self.sources)
+
+    def run(self, stop: threading.Event | None = None, max_seconds: float | None = None,
+            poll_s: float = 0.05) -> None:
+        """Run until ``stop`` is set, every source is finished, or ``max_seconds`` pass."""
+        end = None if max_seconds is None else time.monotonic() + max_seconds
+        while not (stop is not None and stop.is_set()) and not self.finished:
+            if end is not None and time.monotonic() >= end:
+                break
+            self.step(poll_s)
+        self.flush()
+
+    def snapshot(self) -> dict:
+        """Counters of the pipeline, every source and sink, and block-time percentiles."""
+        return {
+            "counters": self.counters.as_dict(),
+            "sources": [dict(s.counters, driver=type(s).__name__) for s in self.sources],
+            "sinks": [dict(s.counters, driver=type(s).__name__) for s in self.sinks],
+            "block_time_us": self.block_hist.summary_us(),
+        }
+
+
+def _quietly(fn: Callable[[], None]) -> None:
+    try:
+        fn()
+    except Exception as exc:  # closing must go on for the others
+        log.warning("close failed: %s", exc)

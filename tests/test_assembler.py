@@ -1,0 +1,294 @@
+"""Every assembler path: sequence join, time join with slerp, gaps, duplicates, reordering,
+stale attitude under each policy, NaN and out-of-range input."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation, Slerp
+
+from quatd.assembler import SeqAssembler, SeqUnwrapper, TimeAssembler, slerp
+from quatd.block import Block
+from quatd.config import AssemblerConfig, TableConfig
+from quatd.metrics import Counters
+from quatd.status import Status
+from tests.conftest import scipy_apply
+from tests.helpers import run_sim
+
+S = Status
+SINE = {"profile": "sine", "rotation_deg": 15.0}
+
+
+# --- sequence join through the simulator ------------------------------------------------
+
+
+def test_reordered_frames_are_put_back_in_order():
+    p, out, truth = run_sim(sim={**SINE, "reorder_prob": 0.2, "frames": "split", "seed": 3})
+    assert len(p.sources[0].injected["reorder"]) > 50
+    np.testing.assert_array_equal(out["seq"], np.arange(1024))
+    assert np.all(out["status"] == 0)
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+    assert p.counters.reordered > 0
+
+
+def test_duplicates_are_counted_and_dropped():
+    p, out, truth = run_sim(sim={**SINE, "dup_prob": 0.1, "frames": "split"})
+    dups = p.sources[0].injected["dup"]
+    assert len(dups) > 30
+    np.testing.assert_array_equal(out["seq"], np.arange(1024))
+    assert p.counters.duplicates + p.counters.late == len(dups)
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+
+
+def test_gaps_are_counted_and_flagged():
+    p, out, truth = run_sim(sim={**SINE, "drop_prob": 0.05, "frames": "split", "seed": 5})
+    dropped = sorted(p.sources[0].injected["drop"])
+    assert len(dropped) > 20
+    expected = np.setdiff1d(np.arange(1024), dropped)
+    np.testing.assert_array_equal(out["seq"], expected)
+    assert p.counters.gaps == len(dropped)
+    runs = np.split(np.asarray(dropped), np.flatnonzero(np.diff(dropped) != 1) + 1)
+    assert p.counters.gap_events == len(runs)
+    after = {int(r[-1]) + 1 for r in runs} - {1024}
+    flagged = set(out["seq"][(out["status"] & S.GAP_BEFORE) != 0].tolist())
+    assert flagged == after
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+
+
+def test_delayed_attitude_within_window_is_joined_exactly():
+    _p, out, truth = run_sim(sim={**SINE, "attitude_delay_samples": 3, "frames": "split"},
+                            assembler={"reorder_window": 4})
+    np.testing.assert_array_equal(out["seq"], np.arange(1024))
+    assert np.all(out["status"] == 0)
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+
+
+def test_missing_attitude_is_held_from_previous_sample():
+    p, out, truth = run_sim(sim={**SINE, "attitude_drop_prob": 0.05, "frames": "split"})
+    lost = set(p.sources[0].injected["attitude_drop"])
+    held = set(out["seq"][(out["status"] & S.HELD) != 0].tolist())
+    assert held == lost and len(lost) > 20
+    ok = (out["status"] & S.HELD) == 0
+    assert np.max(np.abs(out["world"][ok] - truth["world"][ok])) <= 1e-9
+    # a held attitude is one sample old: close, not exact
+    err = np.max(np.abs(out["world"][~ok] - truth["world"][~ok]))
+    assert 0 < err < 0.01
+
+
+@pytest.mark.parametrize("policy", ["hold", "passthrough", "drop"])
+def test_stale_attitude_policies(policy):
+    p, out, truth = run_sim(sim={**SINE, "attitude_stop_s": 0.5, "frames": "split"},
+                            assembler={"stale_policy": policy, "stale_timeout_s": 0.05})
+    t = out["seq"] / 1024.0
+    fresh = t < 0.5
+    assert np.all(out["status"][fresh] == 0)
+    assert np.max(np.abs(out["world"][fresh] - truth["world"][fresh])) <= 1e-9
+    held = (t >= 0.5) & (t - (511 / 1024) <= 0.05)
+    assert np.all(out["status"][held] == S.HELD)
+    late = t - (511 / 1024) > 0.05
+    stale_n = int(np.sum(np.arange(1024) / 1024.0 - 511 / 1024 > 0.05))
+    assert p.counters.stale == stale_n
+    if policy == "drop":
+        assert not np.any(late) and p.counters.dropped == stale_n
+        return
+    assert np.sum(late) == stale_n
+    if policy == "hold":
+        assert np.all(out["status"][late] == S.STALE)
+        ref = scipy_apply("body", np.tile(truth["angles"][511], (stale_n, 1)),
+                          out["accel"][late])
+        np.testing.assert_allclose(out["world"][late], ref, atol=1e-9)
+    else:
+        assert np.all(out["status"][late] == S.STALE | S.PASSTHROUGH)
+        np.testing.assert_array_equal(out["world"][late], out["accel"][late])
+        assert p.counters.passthrough == stale_n
+
+
+def test_nan_bursts_flag_only_their_samples():
+    p, out, truth = run_sim(sim={**SINE, "nan_prob": 0.01, "nan_burst": 3, "seed": 9})
+    bad = sorted(set(p.sources[0].injected["nan"]))
+    assert len(bad) > 5
+    flagged = out["seq"][(out["status"] & S.INVALID_INPUT) != 0]
+    np.testing.assert_array_equal(flagged, bad)
+    assert p.counters.invalid == len(bad)
+    good = (out["status"] & S.INVALID_INPUT) == 0
+    assert np.max(np.abs(out["world"][good] - truth["world"][good])) <= 1e-9
+    assert np.all(np.isnan(out["world"][~good]).any(axis=(1, 2)))
+
+
+# --- the assembler API directly ---------------------------------------------------------
+
+
+def _seq_asm(k=2, window=2, **cfg):
+    table = TableConfig(sensors=k, block_size=8)
+    block = Block(8, k)
+    emitted = []
+
+    def on_full():
+        emitted.append((block.seq[:block.n].copy(), block.status[:block.n].copy(),
+                        block.accel[:block.n].copy(), block.angles[:block.n].copy()))
+        block.reset()
+
+    c = Counters()
+    return SeqAssembler(table, AssemblerConfig(reorder_window=window, **cfg), block,
+                        on_full, c), block, c, emitted
+
+
+def test_missing_sensor_is_nan_and_flagged():
+    a, b, c, _ = _seq_asm()
+    a.accel(0, 0.0, 0, 1, 2, 3)
+    a.attitude(0, 0.0, 0, 0, 0)
+    for s in range(1, 4):
+        a.accel_all(s, s / 1e3, np.ones((2, 3)))
+        a.attitude(s, s / 1e3, 0, 0, 0)
+    assert b.n == 4  # sample 0 resolved once the window passed; 1..3 were complete
+    assert b.status[0] == S.MISSING_SENSOR and np.all(np.isnan(b.accel[0, 1]))
+    assert c.missing_sensor == 1
+
+
+def test_out_of_range_values_become_invalid():
+    """Limits are applied with the NaN checks in the kernel, on every intake path."""
+    from tests.helpers import sim_pipeline
+
+    p = sim_pipeline(table={"sensors": 2},
+                     assembler={"accel_limit": 10.0, "angle_limit_deg": 90.0})
+    a = p.assembler
+    a.accel_all(0, 0.0, np.array([[0, 0, 11.0], [0, 0, 1.0]]))  # sensor 0 beyond 10
+    a.attitude(0, 0.0, 0, 0, 0)
+    a.sample(1, 0.001, np.ones((2, 3)), 0, 2.0, 0)  # 2 rad > 90°
+    a.sample(2, 0.002, np.ones((2, 3)), 0, 0.1, 0)  # fine
+    bulk = np.zeros((3, 2, 3))
+    bulk[1, 1, 0] = -1e6
+    a.samples(np.arange(3, 6), np.arange(3, 6) / 1e3, bulk, np.zeros((3, 3)))
+    p.flush()
+    out = p.sinks[0].arrays()
+    np.testing.assert_array_equal(out["seq"], np.arange(6))
+    bad = (out["status"] & S.INVALID_INPUT) != 0
+    np.testing.assert_array_equal(np.flatnonzero(bad), [0, 1, 4])
+    assert p.counters.invalid == 3
+    assert np.all(np.isnan(out["world"][0, 0])) and np.all(np.isfinite(out["world"][0, 1]))
+    assert np.all(np.isnan(out["world"][1]))
+    assert np.all(np.isnan(out["world"][4, 1])) and np.all(np.isfinite(out["world"][4, 0]))
+
+
+def test_counter_restart_resynchronises():
+    a, b, c, emitted = _seq_asm(window=1)
+    for s in [*range(40), *range(10)]:
+        a.accel_all(s, s / 1e3, np.ones((2, 3)))
+        a.attitude(s, s / 1e3, 0, 0, 0)
+    a.flush()
+    seqs = np.concatenate([e[0] for e in emitted] + [b.seq[:b.n]])
+    np.testing.assert_array_equal(seqs, [*range(40), *range(10)])
+    assert c.resyncs == 1
+
+
+def test_far_jump_ahead_is_one_gap():
+    a, b, c, _emitted = _seq_asm(window=1)
+    for s in [0, 1, 1_000_000, 1_000_001]:
+        a.accel_all(s, s / 1e3, np.ones((2, 3)))
+        a.attitude(s, s / 1e3, 0, 0, 0)
+    a.flush()
+    assert c.gaps == 1_000_000 - 2 and c.gap_events == 1
+    assert b.n == 4 and b.status[2] == S.GAP_BEFORE
+
+
+def test_frames_without_counter_in_seq_join_are_counted():
+    a, b, c, _ = _seq_asm()
+    a.accel(None, 0.0, 0, 1, 2, 3)
+    assert c.late == 1 and b.n == 0
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(0, 3), min_size=1, max_size=300), st.sampled_from([4, 8, 16]))
+def test_seq_unwrapper(steps, bits):
+    u = SeqUnwrapper(bits)
+    true = 0
+    out = [u(true)]
+    for d in steps:
+        true += d
+        out.append(u(true % (1 << bits)))
+    assert out[-1] == true
+    assert all(b >= a for a, b in itertools.pairwise(out))
+
+
+# --- time join ------------------------------------------------------------------------
+
+
+def _time_asm(rate=1000.0, **cfg):
+    table = TableConfig(sensors=1, block_size=64, sample_rate_hz=rate)
+    block = Block(64, 1, use_quat=True)
+    c = Counters()
+    return TimeAssembler(table, AssemblerConfig(join="time", **cfg), block, lambda: None,
+                         c), block, c
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31))
+def test_slerp_matches_scipy(seed):
+    r = Rotation.random(2, random_state=seed)
+    q = r.as_quat(scalar_first=True)
+    if seed % 3 == 0:  # nearly identical rotations
+        q[1] = (r[0] * Rotation.from_rotvec([1e-9, 2e-9, 0])).as_quat(scalar_first=True)
+    if seed % 2:
+        q[1] = -q[1]  # same rotation, opposite hemisphere
+    u = np.linspace(0, 1, 7)
+    ref = Slerp([0, 1], Rotation.from_quat(q, scalar_first=True))(u).as_quat(scalar_first=True)
+    got = np.array([slerp(tuple(q[0]), tuple(q[1]), x) for x in u])
+    sign = np.sign(np.sum(got * ref, axis=1))[:, None]
+    np.testing.assert_allclose(got, sign * ref, atol=1e-12)
+
+
+def test_time_join_interpolates_like_scipy_slerp():
+    a, b, c = _time_asm(max_wait_s=0.01)
+    rng = np.random.default_rng(2)
+    att_t = np.arange(0, 0.07, 0.004)  # 250 Hz attitude
+    att = rng.uniform(-0.4, 0.4, (len(att_t), 3))
+    acc_t = np.arange(0, 0.064, 0.001)  # 1 kHz accelerometers
+    ai = 0
+    for ts in acc_t:
+        while ai < len(att_t) and att_t[ai] <= ts + 0.004:
+            a.attitude(None, att_t[ai], *att[ai])
+            ai += 1
+        a.accel_all(None, ts, np.array([[0.0, 0.0, 1.0]]))
+    a.flush()
+    assert b.n == 64
+    keys = Rotation.from_euler("XYZ", att)
+    ref = Slerp(att_t, keys)(acc_t).as_quat(scalar_first=True)
+    sign = np.sign(np.sum(b.quat[:64] * ref, axis=1))[:, None]
+    np.testing.assert_allclose(b.quat[:64], sign * ref, atol=1e-12)
+    on_key = np.isin(np.round(acc_t, 9), np.round(att_t, 9))
+    assert np.all(b.status[:64][on_key] == 0)
+    assert np.all(b.status[:64][~on_key] == S.INTERPOLATED)
+    assert c.interpolated == np.sum(~on_key)
+
+
+def test_time_join_extrapolates_then_holds_then_goes_stale():
+    a, b, _c = _time_asm(extrapolate_limit_s=0.002, stale_timeout_s=0.005,
+                        stale_policy="passthrough")
+    a.attitude(None, 0.000, 0.0, 0.0, 0.0)
+    a.attitude(None, 0.001, 0.001, 0.0, 0.0)
+    for i in range(10):
+        a.accel_all(None, i * 0.001, np.array([[0.0, 0.0, 1.0]]))
+    a.flush()
+    st_ = b.status[:10]
+    assert st_[0] == 0 and st_[1] == 0
+    assert np.all(st_[2:4] == S.EXTRAPOLATED)
+    assert np.all(st_[4:7] == S.HELD)
+    assert np.all(st_[7:10] == S.STALE | S.PASSTHROUGH)
+    # extrapolated along the same geodesic: roll keeps growing 0.001 rad per ms
+    roll = 2 * np.arctan2(b.quat[3, 1], b.quat[3, 0])
+    assert abs(roll - 0.003) < 1e-12
+
+
+def test_time_backwards_and_gaps():
+    a, b, c = _time_asm()
+    a.attitude(None, 0.0, 0, 0, 0)
+    for ts in [0.0, 0.001, 0.0005, 0.004, 0.005]:
+        a.accel_all(None, ts, np.array([[0.0, 0.0, 1.0]]))
+    a.flush()
+    assert c.time_backwards == 1
+    assert c.gaps == 2 and c.gap_events == 1
+    assert b.n == 4 and b.status[2] & S.GAP_BEFORE

@@ -1,0 +1,96 @@
+"""End to end in one process: simulator → assembler → kernel → memory sink, against truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from quatd.metrics import Histogram
+from quatd.plugins import Sink
+from quatd.status import Status
+from tests.helpers import run_sim, sim_pipeline
+
+PROFILES = ["sine", "sweep", "random", "seismic"]
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("order", ["body", "world"])
+def test_reproduces_truth_and_uncorrected_is_distorted(profile, order):
+    p, out, truth = run_sim(table={"order": order},
+                            sim={"profile": profile, "rotation_deg": 15.0, "period_s": 1.0})
+    assert len(out["seq"]) == 1024
+    np.testing.assert_array_equal(out["seq"], np.arange(1024))
+    assert np.all(out["status"] == 0)
+    err = np.max(np.abs(out["world"] - truth["world"]))
+    assert err <= 1e-9
+    distortion = np.max(np.abs(out["accel"] - truth["world"]))
+    assert distortion > 1e-2  # uncorrected readings are far from the truth
+    c = p.snapshot()["counters"]
+    assert c["samples_in"] == c["samples_out"] == 1024 and c["blocks"] == 32
+
+
+def test_world_order_config_differs_from_body():
+    """The order is really applied: body-order data corrected as world order is wrong."""
+    _, out, truth = run_sim(table={"order": "world"},
+                            sim={"profile": "sine", "rotation_deg": 15.0})
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+    from quatd import correct
+    wrong = correct(out["accel"], truth["angles"], order="body")
+    assert np.max(np.abs(wrong - truth["world"])) > 1e-3
+
+
+def test_mounted_sensors_and_gravity_removal():
+    mounts = [{"euler_deg": [180.0, 0.0, 0.0]}, {"euler_deg": [0.0, 0.0, 90.0]},
+              {"quaternion": [0.7071067811865476, 0.0, 0.7071067811865476, 0.0]}]
+    _, out, truth = run_sim(table={"sensors": 3, "mount": mounts, "gravity": 1.0},
+                            sim={"gravity": 1.0, "rotation_deg": 20.0, "profile": "sine"})
+    assert np.max(np.abs(out["world"] - truth["motion"])) <= 1e-9
+    # the upside-down sensor really reads -z for the 1 g of gravity
+    assert np.mean(out["accel"][:, 0, 2]) < -0.8
+
+
+def test_float32_blocks():
+    _, out, truth = run_sim(table={"dtype": "float32"})
+    assert out["world"].dtype == np.float32
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-5
+
+
+def test_per_sensor_frames_and_degrees():
+    _, out, truth = run_sim(table={"angle_units": "deg"}, sim={"frames": "sensor"})
+    assert len(out["seq"]) == 1024
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+
+
+def test_sink_exception_is_counted_not_fatal():
+    class Broken(Sink):
+        def send(self, block):
+            raise OSError("destination vanished")
+
+    p = sim_pipeline()
+    p.sinks.append(Broken(None, p.cfg.table))
+    p.run(max_seconds=60)
+    p.close()
+    assert p.counters.sink_errors == p.counters.blocks == 32
+    assert len(p.sinks[0].arrays()["seq"]) == 1024
+
+
+def test_partial_block_delivered_on_close():
+    _, out, _ = run_sim(sim={"duration_s": 100 / 1024})
+    assert len(out["seq"]) == 100  # 3 full blocks of 32 and one of 4
+
+
+def test_histogram_percentiles_track_numpy():
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(mean=9, sigma=1.0, size=20000)
+    h = Histogram()
+    for v in x:
+        h.add(v)
+    for p in (50, 99, 99.9):
+        ref = np.percentile(x, p)
+        assert ref <= h.percentile(p) <= ref * 2 ** (1 / 8) * 1.001
+    assert h.summary_us()["count"] == 20000
+
+
+def test_status_bits_are_distinct():
+    vals = [int(b) for b in Status]
+    assert len(set(vals)) == len(vals) and all(v & (v - 1) == 0 for v in vals)
