@@ -209,6 +209,11 @@ def validate(data: dict[str, Any], source: str = "configuration") -> tuple[Confi
                 options[(kind, idx)] = cls.Config.model_validate(body)
             except ValidationError as err:
                 problems.extend(_format(err, f"{kind}.{idx}."))
+                continue
+            check = getattr(cls, "check", None)
+            if check is not None and cfg is not None:  # driver checks that need the table
+                problems.extend(f"{kind}.{idx}: {p}" for p in check(options[(kind, idx)],
+                                                                    cfg.table))
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options

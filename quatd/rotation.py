@@ -84,6 +84,13 @@ def parse_order(order: str) -> tuple[float, float, float, float]:
         ) from None
 
 
+def canonical_order(order: str) -> str:
+    """The permutation an order name stands for: ``"body"`` → ``"xyz"``, ``"world"`` → ``"zyx"``."""
+    parse_order(order)
+    o = order.lower()
+    return {"body": "xyz", "world": "zyx"}.get(o, o)
+
+
 def _float_array(name: str, a: object) -> np.ndarray:
     arr = np.asarray(a)
     if arr.dtype.char not in "fd":

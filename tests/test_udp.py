@@ -1,0 +1,210 @@
+"""UDP / Unix datagram publisher, the client library and the UDP source, on loopback."""
+
+from __future__ import annotations
+
+import os
+import socket
+import tempfile
+import time
+
+import msgpack
+import numpy as np
+import pytest
+
+from quatd import wire
+from quatd.block import Block
+from quatd.client import Subscriber
+from quatd.config import ConfigError, validate
+from quatd.pipeline import Pipeline
+from tests.helpers import sim_pipeline
+
+SINE = {"profile": "sine", "rotation_deg": 15.0}
+
+
+def _with_udp_sink(address: str, **sink) -> Pipeline:
+    p = sim_pipeline(sim=SINE)
+    cfg, opts = validate({"table": p.cfg.table.model_dump(), "source": [{"driver": "sim"}],
+                          "sink": [{"driver": "udp", "address": address, **sink}]})
+    from drivers.udp import UdpSink
+
+    s = UdpSink(opts[("sink", 0)], cfg.table)
+    s.open()
+    p.sinks.append(s)
+    return p
+
+
+def _drain(sub: Subscriber) -> list[wire.BlockMessage]:
+    out = []
+    while (m := sub.recv(timeout=0.2)) is not None:
+        out.append(m)
+    return out
+
+
+@pytest.mark.parametrize("family", ["ipv4", "ipv6", "unix"])
+def test_round_trip_bit_for_bit(family, tmp_path):
+    addr = {"ipv4": "127.0.0.1:0", "ipv6": "[::1]:0",
+            "unix": f"unix:{tmp_path / 'q.sock'}"}[family]
+    msgs = []
+    with Subscriber(addr) as sub:
+        p = _with_udp_sink(sub.address)
+        for _ in range(1000):  # a consumer that keeps up: read between pipeline steps
+            if p.finished:
+                break
+            p.step(0.0)
+            while (m := sub.recv(timeout=0)) is not None:
+                msgs.append(m)
+        p.close()
+        msgs += _drain(sub)
+    mem = p.sinks[0].blocks
+    assert len(msgs) == len(mem) == 32
+    for m, b in zip(msgs, mem, strict=True):
+        assert m.block == b["index"] and m.missed_before == 0
+        assert m.data.tobytes() == b["world"].tobytes()  # bit for bit
+        np.testing.assert_array_equal(m.status, b["status"])
+        np.testing.assert_array_equal(m.seq, b["seq"])
+        assert m.header["frame"] == "world" and m.header["order"] == "xyz"
+        assert m.header["units"] == "g" and m.header["k"] == 4
+    assert p.sinks[1].counters["sent"] == 32
+    assert sub.missed == 0
+
+
+def test_datagram_is_plain_msgpack_with_data_last():
+    """An independent reader (msgpack itself) sees the documented schema."""
+    b = Block(16, 2, "float32")
+    b.n = 16
+    b.world[:] = np.random.default_rng(0).normal(size=b.world.shape)
+    d = wire.encode(b, "t1", 1000.0, "zyx", "m/s^2")
+    ref = msgpack.unpackb(d)
+    assert list(ref)[-1] == "data" and ref["v"] == 1 and ref["dtype"] == "<f4"
+    assert d.endswith(ref["data"])
+    np.testing.assert_array_equal(np.frombuffer(ref["data"], "<f4").reshape(16, 2, 3),
+                                  b.world)
+    m = wire.decode(d)
+    assert not m.data.flags.writeable and m.data.base is not None  # a view, not a copy
+
+
+@pytest.mark.parametrize("garbage", [b"", b"\x00" * 10, msgpack.packb({"v": 2}),
+                                     msgpack.packb({"v": 1, "n": 3, "k": 1, "dtype": "<f8"}),
+                                     msgpack.packb([1, 2, 3])])
+def test_malformed_datagrams_are_rejected_with_a_reason(garbage):
+    with pytest.raises(wire.WireError):
+        wire.decode(garbage)
+
+
+def test_truncated_datagram_is_rejected():
+    b = Block(8, 1)
+    b.n = 8
+    d = wire.encode(b, "t", 1.0, "xyz", "g")
+    for cut in (1, 7, len(d) // 2):
+        with pytest.raises(wire.WireError):
+            wire.decode(d[:-cut])
+
+
+def test_gap_detection_and_restart():
+    with Subscriber("127.0.0.1:0") as sub:
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        b = Block(4, 1)
+        b.n = 4
+        for idx in [0, 1, 4, 5, 0]:
+            b.index = idx
+            tx.sendto(wire.encode(b, "t", 1.0, "xyz", "g"), ("127.0.0.1",
+                                                              int(sub.address.split(":")[1])))
+        tx.sendto(b"junk", ("127.0.0.1", int(sub.address.split(":")[1])))
+        msgs = _drain(sub)
+        tx.close()
+    assert [m.missed_before for m in msgs] == [0, 0, 2, 0, 0]
+    assert sub.missed == 2 and sub.restarts == 1 and sub.malformed == 1
+
+
+def test_block_too_large_for_a_datagram_is_refused_at_config_time():
+    with pytest.raises(ConfigError) as ei:
+        validate({"table": {"block_size": 4096, "sensors": 4},
+                  "source": [{"driver": "sim"}],
+                  "sink": [{"driver": "udp", "address": "127.0.0.1:9"}]})
+    assert any(p.startswith("sink.0: a block of 4096 samples") for p in ei.value.problems)
+    with pytest.raises(ConfigError, match="sink.0.address"):
+        validate({"source": [{"driver": "sim"}],
+                  "sink": [{"driver": "udp", "address": "localhost"}]})
+
+
+def _throughput(address: str) -> tuple[float, dict]:
+    p = _with_udp_sink(address)
+    t0 = time.perf_counter()
+    p.run(max_seconds=60)
+    dt = time.perf_counter() - t0
+    p.close()
+    return dt, p.sinks[1].counters
+
+
+def test_absent_or_stuck_listener_never_slows_the_pipeline(tmp_path):
+    """No listener (UDP and Unix) and a listener that stops reading: all blocks are handled,
+    failures are counted, and run time stays within a generous factor of a live one."""
+    with Subscriber("127.0.0.1:0", rcvbuf=4096) as stuck:  # never read: its buffer fills
+        t_stuck, c_stuck = _throughput(stuck.address)
+    port = socket.socket()
+    port.bind(("127.0.0.1", 0))
+    free = port.getsockname()[1]
+    port.close()
+    t_none, c_none = _throughput(f"127.0.0.1:{free}")
+    t_unix, c_unix = _throughput(f"unix:{tmp_path / 'nobody.sock'}")
+    assert c_stuck.get("sent", 0) + c_stuck.get("dropped_full", 0) == 32
+    assert c_none.get("sent", 0) + c_none.get("refused", 0) == 32
+    assert c_unix.get("dropped", 0) == 32 and c_unix["no_listener"] >= 1
+    for dt in (t_stuck, t_none, t_unix):
+        assert dt < 30  # bounded: nothing ever waited on the network
+
+
+def test_unix_stuck_listener_counts_full_buffer():
+    path = os.path.join(tempfile.mkdtemp(), "stuck.sock")
+    with Subscriber(f"unix:{path}", rcvbuf=4096):
+        _, c = _throughput(f"unix:{path}")
+    assert c.get("dropped_full", 0) > 0 and c.get("sent", 0) + c["dropped_full"] == 32
+
+
+def test_udp_source_closes_the_loop():
+    """quatd A publishes raw body readings + attitude; quatd B reads them over UDP, corrects,
+    and B's output equals the simulator's truth."""
+    cfg_b, opts_b = validate({"table": {"sensors": 4, "block_size": 32,
+                                        "sample_rate_hz": 1024.0},
+                              "source": [{"driver": "udp", "address": "127.0.0.1:0"}],
+                              "sink": [{"driver": "memory"}]})
+    b = Pipeline.from_config(cfg_b, opts_b)
+    b.open()
+    a = _with_udp_sink(b.sources[0].bound, publish="body", include_angles=True)
+    a.run(max_seconds=60)
+    a.close()
+    deadline = time.monotonic() + 10
+    while b.counters.samples_out < 1024 and time.monotonic() < deadline:
+        b.step(0.05)
+    b.close()
+    out = b.sinks[0].arrays()
+    truth = a.sources[0].truth(out["seq"])
+    np.testing.assert_array_equal(out["seq"], np.arange(1024))
+    assert np.max(np.abs(out["world"] - truth["world"])) <= 1e-9
+    assert b.sources[0].counters["datagrams"] == 32
+
+
+def test_udp_source_counts_bad_datagrams():
+    cfg, opts = validate({"table": {"sensors": 4},
+                          "source": [{"driver": "udp", "address": "127.0.0.1:0"}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    host, port = p.sources[0].bound.rsplit(":", 1)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    blk = Block(8, 4)
+    blk.n = 8
+    tx.sendto(b"\xc1garbage", (host, int(port)))
+    tx.sendto(wire.encode(blk, "t", 1.0, "xyz", "g"), (host, int(port)))  # world, no angles
+    blk2 = Block(8, 2)
+    blk2.n = 8
+    tx.sendto(wire.encode(blk2, "t", 1.0, "xyz", "g", frame="body", with_angles=True),
+              (host, int(port)))
+    tx.close()
+    deadline = time.monotonic() + 5
+    while p.sources[0].counters.get("datagrams", 0) < 3 and time.monotonic() < deadline:
+        p.step(0.05)
+    c = p.sources[0].counters
+    p.close()
+    assert c["malformed"] == 1 and c["wrong_frame"] == 1 and c["wrong_shape"] == 1
+    assert p.counters.samples_in == 0
