@@ -1,30 +1,111 @@
-"""Command line: ``quatd demo`` (more commands are added by the daemon)."""
+"""Command line.
+
+    quatd run --config FILE        run the service for one table
+    quatd check-config FILE        exit 0 if valid, else 2 and every problem as key.path: msg
+    quatd status [--socket PATH | --config FILE] [--json]
+    quatd demo                     the embedded demonstration (what `make demo` runs)
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
-import numpy as np
+from quatd import logs
 
 
-def _demo(_args: argparse.Namespace) -> int:
-    import quatd
+def _run(args: argparse.Namespace) -> int:
+    from quatd.daemon import Daemon
 
-    quatd.warmup()
-    angles = np.radians([[10.0, 10.0, 0.0]])
-    body = np.array([[0.0, 0.0, 1.0]])
-    for order in ("body", "world"):
-        w = quatd.correct(body, angles, order=order)[0]
-        print(f"1 g on body +z at roll = pitch = 10°, order={order!r}: world = "
-              f"({w[0]:.4f}, {w[1]:.4f}, {w[2]:.4f}) g")
+    logs.setup(args.log_level)
+    return Daemon(args.config).run()
+
+
+def _check_config(args: argparse.Namespace) -> int:
+    from quatd.config import ConfigError, load_config
+
+    try:
+        load_config(args.file)
+    except ConfigError as exc:
+        for p in exc.problems:
+            print(p)
+        print(f"{args.file}: {len(exc.problems)} problem(s)", file=sys.stderr)
+        return 2
+    print(f"{args.file}: OK")
     return 0
+
+
+def _status(args: argparse.Namespace) -> int:
+    from quatd.control import default_socket_path, query
+
+    path = args.socket
+    if path is None:
+        if args.config is None:
+            print("status: give --socket PATH or --config FILE", file=sys.stderr)
+            return 2
+        from quatd.config import ConfigError, load_config
+
+        try:
+            cfg, _ = load_config(args.config)
+        except ConfigError as exc:
+            print(exc, file=sys.stderr)
+            return 2
+        path = cfg.daemon.control_socket or default_socket_path(cfg.table.id)
+    try:
+        snap = query(path)
+    except OSError as exc:
+        print(f"status: cannot reach quatd at {path}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(snap, indent=2))
+        return 0
+    c = snap["counters"]
+    lat, blk = snap["latency_us"], snap["block_time_us"]
+    print(f"table {snap['table']!r}, up {snap['uptime_s']:.0f} s")
+    print(f"  samples  in {c['samples_in']}  out {c['samples_out']}  blocks {c['blocks']}")
+    print(f"  problems gaps {c['gaps']}  duplicates {c['duplicates']}  late {c['late']}  "
+          f"stale {c['stale']}  invalid {c['invalid']}  dropped {c['dropped']}  "
+          f"sink errors {c['sink_errors']}")
+    print(f"  latency  p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs  "
+          f"(block time p99 {blk['p99']:.1f} µs)")
+    for kind in ("sources", "sinks"):
+        for i, e in enumerate(snap[kind]):
+            items = "  ".join(f"{k} {v}" for k, v in e.items() if k != "driver")
+            print(f"  {kind[:-1]} {i} ({e['driver']}): {items}")
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from quatd.bench import demo
+
+    return demo(seconds=args.seconds)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="quatd", description="quaternion correction daemon")
     sub = ap.add_subparsers(dest="command", required=True)
-    sub.add_parser("demo", help="run the embedded demonstration").set_defaults(fn=_demo)
+
+    p = sub.add_parser("run", help="run the service for one table")
+    p.add_argument("--config", required=True, help="table configuration (TOML)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_run)
+
+    p = sub.add_parser("check-config", help="validate a configuration file")
+    p.add_argument("file")
+    p.set_defaults(fn=_check_config)
+
+    p = sub.add_parser("status", help="show a running daemon's counters")
+    p.add_argument("--socket", help="control socket path")
+    p.add_argument("--config", help="the daemon's configuration (to find its socket)")
+    p.add_argument("--json", action="store_true", help="print the raw JSON document")
+    p.set_defaults(fn=_status)
+
+    p = sub.add_parser("demo", help="simulated controller + daemon over loopback")
+    p.add_argument("--seconds", type=float, default=8.0)
+    p.set_defaults(fn=_demo)
+
     args = ap.parse_args(argv)
     return int(args.fn(args))
 

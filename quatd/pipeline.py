@@ -47,9 +47,14 @@ class Pipeline:
                                         self.counters)
         #: per-block processing time: correction plus every sink's send (ns)
         self.block_hist = Histogram()
+        #: arrival of a block's last input reading → its hand-over to the sinks done (ns)
+        self.latency_hist = Histogram()
         self.on_block: Callable[[Block], None] | None = None
         self._sink_error_logged: dict[int, int] = {}
         self._last_input = time.monotonic()
+        self._selector = selectors.DefaultSelector()
+        self._registered = False
+        self._unselectable: list[Source] = []
 
     @classmethod
     def from_config(cls, cfg: Config, options: dict[tuple[str, int], BaseModel]) -> Pipeline:
@@ -78,6 +83,7 @@ class Pipeline:
             _quietly(s.close)
         for s in self.sinks:
             _quietly(s.close)
+        self._selector.close()
 
     def flush(self) -> None:
         """Resolve every pending sample and deliver the partial block, if any."""
@@ -107,24 +113,40 @@ class Pipeline:
             self.on_block(b)
         self.counters.blocks += 1
         self.block_hist.add(time.perf_counter_ns() - t0)
+        last_in = int(b.recv_ns[b.n - 1])
+        if last_in:
+            self.latency_hist.add(time.monotonic_ns() - last_in)
         b.reset()
 
     # -- the loop -------------------------------------------------------------------------
 
+    def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
+        """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable."""
+        self._selector.register(fd, selectors.EVENT_READ, callback)
+
+    def remove_reader(self, fd: int) -> None:
+        self._selector.unregister(fd)
+
     def step(self, timeout: float) -> int:
-        """Read from every source once, waiting at most ``timeout`` s in total; frames read."""
+        """Wait at most ``timeout`` s for input, handle it; returns the source frames read.
+
+        Selectable sources and extra readers are waited on in one ``select``; sources
+        without a descriptor (the simulator) are given the wait instead, and the selectable
+        ones are then polled without waiting.
+        """
+        if not self._registered:
+            self._register_sources()
         frames = 0
-        selectable = [s for s in self.sources if s.fileno() is not None]
-        others = [s for s in self.sources if s.fileno() is None and not s.finished]
-        if selectable:
-            with selectors.DefaultSelector() as sel:
-                for s in selectable:
-                    sel.register(s.fileno(), selectors.EVENT_READ, s)
-                wait = 0.0 if others else timeout
-                for key, _ in sel.select(wait):
+        wait = 0.0 if self._unselectable else timeout
+        if self._selector.get_map():
+            for key, _ in self._selector.select(wait):
+                if isinstance(key.data, Source):
                     frames += key.data.read(self.assembler, 0.0)
-        for s in others:
-            frames += s.read(self.assembler, timeout / len(others))
+                else:
+                    key.data()
+        live = [s for s in self._unselectable if not s.finished]
+        for s in live:
+            frames += s.read(self.assembler, timeout / len(live))
         now = time.monotonic()
         if frames:
             self._last_input = now
@@ -132,6 +154,16 @@ class Pipeline:
             self.flush()
             self._last_input = now
         return frames
+
+    def _register_sources(self) -> None:
+        self._unselectable = []
+        for s in self.sources:
+            fd = s.fileno()
+            if fd is None:
+                self._unselectable.append(s)
+            else:
+                self._selector.register(fd, selectors.EVENT_READ, s)
+        self._registered = True
 
     @property
     def finished(self) -> bool:
@@ -155,6 +187,7 @@ class Pipeline:
             "sources": [dict(s.counters, driver=type(s).__name__) for s in self.sources],
             "sinks": [dict(s.counters, driver=type(s).__name__) for s in self.sinks],
             "block_time_us": self.block_hist.summary_us(),
+            "latency_us": self.latency_hist.summary_us(),
         }
 
 

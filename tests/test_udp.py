@@ -122,7 +122,7 @@ def test_block_too_large_for_a_datagram_is_refused_at_config_time():
                   "source": [{"driver": "sim"}],
                   "sink": [{"driver": "udp", "address": "127.0.0.1:9"}]})
     assert any(p.startswith("sink.0: a block of 4096 samples") for p in ei.value.problems)
-    with pytest.raises(ConfigError, match="sink.0.address"):
+    with pytest.raises(ConfigError, match=r"sink\.0\.address"):
         validate({"source": [{"driver": "sim"}],
                   "sink": [{"driver": "udp", "address": "localhost"}]})
 
