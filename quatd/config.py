@@ -176,11 +176,23 @@ def _format(err: ValidationError, prefix: str = "") -> list[str]:
     return out
 
 
-def validate(data: dict[str, Any], source: str = "configuration") -> tuple[Config, dict]:
+def _prefixed(prefix: str, problem: str) -> str:
+    """``source.0`` + ``frame.1.seq: msg`` → ``source.0.frame.1.seq: msg``; a problem that
+    names no key (``a block of ...``) → ``source.0: a block of ...``."""
+    head, sep, _ = problem.partition(": ")
+    if sep and head and " " not in head:
+        return f"{prefix}.{problem}"
+    return f"{prefix}: {problem}"
+
+
+def validate(data: dict[str, Any], source: str = "configuration",
+             base_dir: str | Path | None = None) -> tuple[Config, dict]:
     """Validate a parsed configuration; returns it and the per-driver option models.
 
     The second value maps ``("source" | "sink", index)`` to the driver's validated
-    ``Config`` instance.  Raises ``ConfigError`` with every problem found.
+    ``Config`` instance.  Relative paths in driver sections (a DBC file) are resolved
+    against ``base_dir`` (the configuration file's folder).  Raises ``ConfigError`` with
+    every problem found.
     """
     from quatd.plugins import find_driver
 
@@ -206,14 +218,15 @@ def validate(data: dict[str, Any], source: str = "configuration") -> tuple[Confi
                 continue
             body = {k: v for k, v in sec.items() if k != "driver"}
             try:
-                options[(kind, idx)] = cls.Config.model_validate(body)
+                options[(kind, idx)] = cls.Config.model_validate(
+                    body, context={"base_dir": str(base_dir) if base_dir else None})
             except ValidationError as err:
                 problems.extend(_format(err, f"{kind}.{idx}."))
                 continue
             check = getattr(cls, "check", None)
             if check is not None and cfg is not None:  # driver checks that need the table
-                problems.extend(f"{kind}.{idx}: {p}" for p in check(options[(kind, idx)],
-                                                                    cfg.table))
+                problems.extend(_prefixed(f"{kind}.{idx}", p)
+                                for p in check(options[(kind, idx)], cfg.table))
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options
@@ -230,4 +243,4 @@ def load_config(path: str | Path) -> tuple[Config, dict]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"invalid TOML: {exc}"], str(p)) from None
-    return validate(data, str(p))
+    return validate(data, str(p), base_dir=p.parent)

@@ -9,6 +9,7 @@ blocking reads with a timeout: the loop never spins.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import selectors
@@ -53,7 +54,7 @@ class Pipeline:
         self._sink_error_logged: dict[int, int] = {}
         self._last_input = time.monotonic()
         self._selector = selectors.DefaultSelector()
-        self._registered = False
+        self._source_fd: dict[int, tuple[int | None, int]] = {}
         self._unselectable: list[Source] = []
 
     @classmethod
@@ -134,8 +135,7 @@ class Pipeline:
         without a descriptor (the simulator) are given the wait instead, and the selectable
         ones are then polled without waiting.
         """
-        if not self._registered:
-            self._register_sources()
+        self._sync_sources()
         frames = 0
         wait = 0.0 if self._unselectable else timeout
         if self._selector.get_map():
@@ -155,15 +155,24 @@ class Pipeline:
             self._last_input = now
         return frames
 
-    def _register_sources(self) -> None:
-        self._unselectable = []
+    def _sync_sources(self) -> None:
+        """(Re-)register source descriptors: a source may close and reopen its transport
+        (a CAN bus after bus-off), getting a new descriptor or none for a while."""
+        unselectable = []
         for s in self.sources:
             fd = s.fileno()
+            key = (fd, s.generation)
+            old = self._source_fd.get(id(s), (None, 0))
+            if key != old:
+                if old[0] is not None:
+                    with contextlib.suppress(KeyError, ValueError, OSError):
+                        self._selector.unregister(old[0])
+                if fd is not None:
+                    self._selector.register(fd, selectors.EVENT_READ, s)
+                self._source_fd[id(s)] = key
             if fd is None:
-                self._unselectable.append(s)
-            else:
-                self._selector.register(fd, selectors.EVENT_READ, s)
-        self._registered = True
+                unselectable.append(s)
+        self._unselectable = unselectable
 
     @property
     def finished(self) -> bool:

@@ -57,6 +57,9 @@ class Source(abc.ABC):
     """A transport that produces readings.  Subclasses implement ``read``."""
 
     Config: ClassVar[type[BaseModel]]
+    #: incremented by a source each time it reopens its transport, so the pipeline
+    #: re-registers its descriptor even when the number is reused
+    generation: int = 0
 
     def __init__(self, options: BaseModel, table: TableConfig) -> None:
         self.options = options

@@ -1,0 +1,527 @@
+"""CAN and CAN FD transport: frame layouts from a DBC file, buses from python-can.
+
+Configuration (a ``[[source]]`` or ``[[sink]]`` with ``driver = "can"``)::
+
+    dbc = "table_fd.dbc"          # relative to the configuration file
+    seq_bits = 16                 # width of the sample counter signal (it wraps)
+    bus = { interface = "socketcan", channel = "can0", fd = true }   # passed to can.Bus
+    [[source.frame]]              # one per DBC message quatd reads (or writes, for a sink)
+    message = "ACC_FD"
+    seq = "SEQ"                   # the sample counter signal
+    samples = 1                   # samples packed per frame: signals then end in _0.._{M-1}
+    signals = { S0_X = "accel.0.x", ROLL = "attitude.roll" }   # sink: "world.0.x"
+    # sink only: status = "STATUS"  (the sample's quatd.Status bits)
+
+Bus settings go to ``can.Bus`` unchanged, so socketcan, pcan, kvaser, vector, virtual and
+udp_multicast all work from configuration alone.  Decoding and encoding never call cantools
+on the hot path: each layout is compiled once (``drivers.can_codec``).
+
+Robustness: unknown IDs are ignored and counted (``unknown``; IDs of the DBC that are not
+inputs, such as our own output echoed back by udp_multicast, go to ``other_dbc``); a frame
+shorter than its message is counted (``wrong_length``) and its samples become a gap; error
+frames are counted; a bus error or bus-off closes the bus, which is reopened with capped
+exponential backoff (``bus_errors``, ``reopens``), while the pipeline keeps running and flags
+stale data.  Sample time: the frame's counter divided by the sample rate (``time_source =
+"counter"``), a timestamp signal (``"signal"``), or the interface's receive timestamp —
+hardware or kernel where the interface provides one (``"receive"``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import can
+import cantools
+import numpy as np
+from pydantic import Field, ValidationInfo, field_validator
+
+from drivers import can_codec as cc
+from quatd.assembler import SeqUnwrapper
+from quatd.block import Block
+from quatd.config import Strict, TableConfig
+from quatd.plugins import Readings, Sink, Source
+
+log = logging.getLogger("quatd.can")
+
+AXES = "xyz"
+ANGLES = ("roll", "pitch", "yaw")
+
+
+class FrameConfig(Strict):
+    message: str
+    seq: str | None = None
+    timestamp: str | None = None
+    status: str | None = None
+    samples: int = Field(1, ge=1, le=64)
+    signals: dict[str, str] = Field(default_factory=dict)
+
+
+class CanConfig(Strict):
+    dbc: Path
+    bus: dict[str, Any] = Field(default_factory=lambda: {"interface": "virtual"})
+    seq_bits: int = Field(16, ge=1, le=64)
+    time_source: Literal["counter", "signal", "receive"] = "counter"
+    #: receive buffer for socket-based interfaces (udp_multicast, socketcan), bytes
+    rcvbuf: int = Field(8 << 20, ge=4096)
+    #: frames handled per read at most
+    burst: int = Field(256, ge=1)
+    #: capped exponential backoff between bus reopen attempts, seconds
+    reopen_min_s: float = Field(0.1, gt=0)
+    reopen_max_s: float = Field(5.0, gt=0)
+    frame: list[FrameConfig] = Field(min_length=1)
+
+    @field_validator("dbc")
+    @classmethod
+    def _resolve(cls, v: Path, info: ValidationInfo) -> Path:
+        base = (info.context or {}).get("base_dir")
+        p = v if v.is_absolute() or base is None else Path(base) / v
+        if not p.is_file():
+            raise ValueError(f"DBC file {str(p)!r} not found")
+        return p
+
+
+# --- layouts ---------------------------------------------------------------------------
+
+
+@dataclass
+class Layout:
+    """One DBC message compiled for one direction.
+
+    Value matrix columns: accel k·3 + axis, then roll, pitch, yaw, then seq, timestamp,
+    status (``cols``).  Rows are the samples packed in the frame.
+    """
+
+    name: str
+    frame_id: int
+    extended: bool
+    fd: bool
+    length: int
+    samples: int
+    sigs: np.ndarray
+    values: np.ndarray
+    sensors: list[int] = field(default_factory=list)  # sensors fully present in each slot
+    attitude: bool = False
+    has_seq: bool = False
+    has_ts: bool = False
+
+
+def columns(k: int) -> dict[str, int]:
+    cols = {f"accel.{m}.{a}": 3 * m + i for m in range(k) for i, a in enumerate(AXES)}
+    cols |= {f"world.{m}.{a}": 3 * m + i for m in range(k) for i, a in enumerate(AXES)}
+    cols |= {f"attitude.{n}": 3 * k + i for i, n in enumerate(ANGLES)}
+    cols |= {"seq": 3 * k + 3, "timestamp": 3 * k + 4, "status": 3 * k + 5}
+    return cols
+
+
+def compile_layouts(opts: CanConfig, k: int, direction: str) -> tuple[list[Layout], Any]:
+    """Compile every configured frame; ``ValueError`` listing each problem found."""
+    try:
+        db = cantools.database.load_file(str(opts.dbc), strict=True)
+    except Exception as exc:
+        raise ValueError(f"dbc: cannot load {opts.dbc}: {exc}") from None
+    cols = columns(k)
+    prefix = "accel" if direction == "in" else "world"
+    problems: list[str] = []
+    layouts: list[Layout] = []
+    covered: set[str] = set()
+    for n, fc in enumerate(opts.frame):
+        where = f"frame.{n}"
+        try:
+            msg = db.get_message_by_name(fc.message)
+        except KeyError:
+            problems.append(f"{where}.message: no message {fc.message!r} in {opts.dbc.name}")
+            continue
+        refs: list[cc.SignalRef] = []
+        names = {s.name for s in msg.signals}
+        targets: set[str] = set()
+        specials = [("seq", fc.seq), ("timestamp", fc.timestamp), ("status", fc.status)]
+        if direction == "in" and fc.status:
+            problems.append(f"{where}.status: only output frames carry a status signal")
+        for j in range(fc.samples):
+            suffix = f"_{j}" if fc.samples > 1 else ""
+            for sig, target in [*fc.signals.items(), *((s, t) for t, s in specials if s)]:
+                if target not in cols or (target.split(".")[0] not in
+                                          (prefix, "attitude", "seq", "timestamp", "status")):
+                    problems.append(f"{where}.signals.{sig}: unknown target {target!r} "
+                                    f"(expected {prefix}.K.x|y|z with K < {k}"
+                                    f"{', attitude.roll|pitch|yaw' if direction == 'in' else ''})")
+                    continue
+                if direction == "out" and target.startswith("attitude"):
+                    problems.append(f"{where}.signals.{sig}: output frames carry world "
+                                    "vectors, seq and status only")
+                    continue
+                full = sig + suffix
+                if full not in names:
+                    problems.append(f"{where}: message {fc.message} has no signal {full!r}")
+                    continue
+                refs.append(cc.SignalRef(full, j, cols[target]))
+                targets.add(target)
+        try:
+            sigs = cc.compile_signals(msg, refs)
+        except ValueError as exc:
+            problems.append(f"{where}: {exc}")
+            continue
+        covered |= targets
+        present = [m for m in range(k)
+                   if all(f"{prefix}.{m}.{a}" in targets for a in AXES)]
+        layouts.append(Layout(
+            name=msg.name, frame_id=msg.frame_id, extended=msg.is_extended_frame,
+            fd=bool(msg.is_fd or msg.length > 8), length=msg.length, samples=fc.samples,
+            sigs=sigs, values=np.zeros((fc.samples, 3 * k + 6)), sensors=present,
+            attitude=all(f"attitude.{a}" in targets for a in ANGLES),
+            has_seq="seq" in targets, has_ts="timestamp" in targets))
+    if direction == "in":
+        missing = [t for t in cols if t.startswith(("accel.", "attitude.")) and t not in covered]
+        if missing:
+            problems.append(f"frame: no frame carries {', '.join(missing)}")
+        if opts.time_source == "signal" and not all(lay.has_ts for lay in layouts):
+            problems.append("time_source: 'signal' needs a timestamp signal in every frame")
+    if problems:
+        raise ValueError("; ".join(problems))
+    return layouts, db
+
+
+# --- the bus ---------------------------------------------------------------------------
+
+
+class BusHandle:
+    """A python-can bus that reopens itself with capped exponential backoff after errors."""
+
+    def __init__(self, settings: dict[str, Any], rcvbuf: int, backoff: tuple[float, float],
+                 counters: dict[str, int], name: str) -> None:
+        self.settings = settings
+        self.rcvbuf = rcvbuf
+        self.backoff_min, self.backoff_max = backoff
+        self.delay = self.backoff_min
+        self.counters = counters
+        self.name = name
+        self.bus: can.BusABC | None = None
+        self.next_try = 0.0
+        self.generation = 0
+
+    def open(self) -> None:
+        """Open now; raise if the very first open fails (a configuration problem)."""
+        self.bus = can.Bus(**self.settings)
+        self._raise_rcvbuf()
+
+    def _raise_rcvbuf(self) -> None:
+        sock = getattr(self.bus, "socket", None)
+        mc = getattr(self.bus, "_multicast", None)
+        sock = sock or getattr(mc, "_socket", None)
+        if sock is None:
+            return
+        try:
+            from quatd.netaddr import set_rcvbuf
+
+            self.counters["rcvbuf"] = set_rcvbuf(sock, self.rcvbuf)
+        except OSError as exc:
+            log.warning("%s: could not raise the receive buffer: %s", self.name, exc)
+
+    def get(self) -> can.BusABC | None:
+        """The bus, reopening it when its backoff has passed; None while it is down."""
+        if self.bus is None and time.monotonic() >= self.next_try:
+            try:
+                self.bus = can.Bus(**self.settings)
+                self._raise_rcvbuf()
+            except Exception as exc:
+                self._schedule(exc)
+                return None
+            self.counters["reopens"] = self.counters.get("reopens", 0) + 1
+            self.generation += 1
+            log.info("%s: bus reopened", self.name)
+            self.delay = self.backoff_min
+        return self.bus
+
+    def failed(self, exc: Exception) -> None:
+        """A bus error: count, log, close, and schedule a reopen."""
+        self.counters["bus_errors"] = self.counters.get("bus_errors", 0) + 1
+        log.warning("%s: bus error (%s); closing, reopen in %.1f s", self.name, exc,
+                    self.delay)
+        self.close()
+        self._schedule(exc)
+
+    def _schedule(self, exc: Exception) -> None:
+        self.next_try = time.monotonic() + self.delay
+        self.delay = min(self.delay * 2, self.backoff_max)
+
+    def wait_s(self) -> float:
+        return max(0.0, self.next_try - time.monotonic())
+
+    def close(self) -> None:
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:
+                log.debug("%s: shutdown: %s", self.name, exc)
+            self.bus = None
+
+
+# --- source ----------------------------------------------------------------------------
+
+
+class CanSource(Source):
+    """Decode accelerometer and attitude frames from a CAN / CAN FD bus."""
+
+    class Config(CanConfig):
+        pass
+
+    @classmethod
+    def check(cls, options: CanConfig, table: TableConfig) -> list[str]:
+        try:
+            compile_layouts(options, table.sensors, "in")
+        except ValueError as exc:
+            return str(exc).split("; ")
+        return []
+
+    def __init__(self, options: CanConfig, table: TableConfig) -> None:
+        super().__init__(options, table)
+        self.layouts, db = compile_layouts(options, table.sensors, "in")
+        self.by_id = {(lay.frame_id, lay.extended): lay for lay in self.layouts}
+        self.dbc_ids = {(m.frame_id, m.is_extended_frame) for m in db.messages}
+        self.k = table.sensors
+        self.col_seq = 3 * self.k + 3
+        self.col_ts = 3 * self.k + 4
+        self.unwrap = SeqUnwrapper(options.seq_bits)
+        self.period = 1.0 / table.sample_rate_hz
+        self.bits = np.zeros(1, dtype=np.uint64)
+        self.handle = BusHandle(options.bus, options.rcvbuf,
+                                (options.reopen_min_s, options.reopen_max_s), self.counters,
+                                f"can source {options.bus.get('channel', '')}")
+
+    def open(self) -> None:
+        cc.warm()
+        self.handle.open()
+
+    @property
+    def generation(self) -> int:  # type: ignore[override]
+        return self.handle.generation
+
+    def fileno(self) -> int | None:
+        bus = self.handle.bus
+        if bus is None:
+            return None
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, AttributeError):
+            return None
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def read(self, into: Readings, timeout: float) -> int:
+        bus = self.handle.get()
+        if bus is None:
+            time.sleep(min(timeout, self.handle.wait_s()))
+            return 0
+        frames = 0
+        wait = timeout
+        try:
+            while frames < self.options.burst:
+                msg = bus.recv(wait)
+                if msg is None:
+                    break
+                wait = 0.0
+                frames += 1
+                self._frame(msg, into)
+        except can.CanError as exc:
+            self.handle.failed(exc)
+        return frames
+
+    def _frame(self, msg: can.Message, into: Readings) -> None:
+        if msg.is_error_frame:
+            self.count("error_frames")
+            return
+        key = (msg.arbitration_id, msg.is_extended_id)
+        lay = self.by_id.get(key)
+        if lay is None:
+            self.count("other_dbc" if key in self.dbc_ids else "unknown")
+            return
+        data = msg.data
+        if len(data) < lay.length:
+            self.count("wrong_length")
+            n = self.counters["wrong_length"]
+            if n & (n - 1) == 0:
+                log.warning("can: %s frame 0x%X with %d bytes, expected %d (%d so far)",
+                            lay.name, msg.arbitration_id, len(data), lay.length, n)
+            return
+        self.count("frames")
+        vals = lay.values
+        cc.decode(np.frombuffer(data, dtype=np.uint8), lay.length, lay.sigs, self.bits, vals)
+        k3 = 3 * self.k
+        rn = time.monotonic_ns()
+        ts_mode = self.options.time_source
+        for j in range(lay.samples):
+            row = vals[j]
+            seq = self.unwrap(int(row[self.col_seq])) if lay.has_seq else None
+            if ts_mode == "signal":
+                t = float(row[self.col_ts])
+            elif ts_mode == "receive" or seq is None:
+                t = float(msg.timestamp)
+            else:
+                t = seq * self.period
+            if lay.attitude and len(lay.sensors) == self.k:
+                into.sample(seq, t, row[:k3].reshape(self.k, 3), row[k3], row[k3 + 1],
+                            row[k3 + 2], rn)
+                continue
+            if len(lay.sensors) == self.k:
+                into.accel_all(seq, t, row[:k3].reshape(self.k, 3), rn)
+            else:
+                for m in lay.sensors:
+                    into.accel(seq, t, m, row[3 * m], row[3 * m + 1], row[3 * m + 2], rn)
+            if lay.attitude:
+                into.attitude(seq, t, row[k3], row[k3 + 1], row[k3 + 2], rn)
+
+    def close(self) -> None:
+        self.handle.close()
+
+
+# --- sink ------------------------------------------------------------------------------
+
+
+class FrameEncoder:
+    """Encodes rows of values into the frames of a set of output layouts."""
+
+    def __init__(self, layouts: list[Layout], seq_bits: int) -> None:
+        self.layouts = layouts
+        self.mod = 1 << seq_bits
+        self.bits = np.zeros(1, dtype=np.uint64)
+        self.buf = {lay.name: np.zeros(lay.length, dtype=np.uint8) for lay in layouts}
+        self.clipped = 0
+
+    def frames(self, lay: Layout) -> bytes:
+        buf = self.buf[lay.name]
+        self.clipped += cc.encode(lay.values, lay.sigs, lay.length, self.bits, buf)
+        return buf.tobytes()
+
+
+class CanSink(Sink):
+    """Encode corrected blocks into DBC-defined frames and send them (never blocking).
+
+    A frame the bus refuses (full transmit queue) is dropped and counted; after
+    ``FAILS_BEFORE_REOPEN`` refusals in a row the bus is treated as failed and reopened.
+    """
+
+    FAILS_BEFORE_REOPEN = 32
+
+    class Config(CanConfig):
+        pass
+
+    @classmethod
+    def check(cls, options: CanConfig, table: TableConfig) -> list[str]:
+        try:
+            compile_layouts(options, table.sensors, "out")
+        except ValueError as exc:
+            return str(exc).split("; ")
+        return []
+
+    def __init__(self, options: CanConfig, table: TableConfig) -> None:
+        super().__init__(options, table)
+        self.layouts, _ = compile_layouts(options, table.sensors, "out")
+        self.k = table.sensors
+        self.encoder = FrameEncoder(self.layouts, options.seq_bits)
+        self.send_errors = 0
+        self.handle = BusHandle(options.bus, options.rcvbuf,
+                                (options.reopen_min_s, options.reopen_max_s), self.counters,
+                                f"can sink {options.bus.get('channel', '')}")
+
+    def open(self) -> None:
+        cc.warm()
+        self.handle.open()
+
+    def send(self, block: Block) -> None:
+        bus = self.handle.get()
+        n = block.n
+        if bus is None:
+            self.count("dropped_blocks")
+            return
+        k3 = 3 * self.k
+        world = block.world.reshape(block.size, k3)
+        mod = self.encoder.mod
+        before = self.encoder.clipped
+        for lay in self.layouts:
+            vals = lay.values
+            m = lay.samples
+            for first in range(0, n, m):
+                take = min(m, n - first)
+                vals[:take, :k3] = world[first:first + take]
+                vals[:take, k3 + 3] = block.seq[first:first + take] % mod
+                vals[:take, k3 + 5] = block.status[first:first + take]
+                if take < m:  # a short last block: repeat the last sample, flagged
+                    vals[take:] = vals[take - 1]
+                data = self.encoder.frames(lay)
+                msg = can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.extended,
+                                  is_fd=lay.fd, bitrate_switch=lay.fd, data=data)
+                try:
+                    bus.send(msg, timeout=0.0)
+                except can.CanError as exc:  # a full transmit queue, or the bus is gone
+                    self.count("dropped")
+                    self.send_errors += 1
+                    if self.send_errors >= self.FAILS_BEFORE_REOPEN:
+                        self.send_errors = 0
+                        self.handle.failed(exc)
+                        return
+                else:
+                    self.send_errors = 0
+                    self.count("frames")
+        if self.encoder.clipped != before:
+            self.count("saturated", self.encoder.clipped - before)
+
+    def close(self) -> None:
+        self.handle.close()
+
+
+# --- the simulated controller's side ---------------------------------------------------
+
+
+class CanReadingsSender:
+    """A ``Readings`` target that encodes complete samples into the *input* layouts and sends
+    them: what a controller does.  Used by the simulator (``quatd.bench``) and the tests."""
+
+    def __init__(self, options: CanConfig, table: TableConfig,
+                 bus: can.BusABC | None = None) -> None:
+        self.layouts, _ = compile_layouts(options, table.sensors, "in")
+        self.k = table.sensors
+        self.encoder = FrameEncoder(self.layouts, options.seq_bits)
+        self.bus = bus or can.Bus(**options.bus)
+        self.pending = {lay.name: 0 for lay in self.layouts}
+        self.sent = 0
+        self.period = 1.0 / table.sample_rate_hz
+        self.last_send_ns = 0
+
+    def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
+               yaw: float, recv_ns: int = 0) -> None:
+        k3 = 3 * self.k
+        for lay in self.layouts:
+            j = self.pending[lay.name]
+            row = lay.values[j]
+            row[:k3] = values.reshape(k3)
+            row[k3:k3 + 3] = (roll, pitch, yaw)
+            row[k3 + 3] = (seq or 0) % self.encoder.mod
+            row[k3 + 4] = t
+            j += 1
+            if j == lay.samples:
+                data = self.encoder.frames(lay)
+                self.last_send_ns = time.monotonic_ns()
+                self.bus.send(can.Message(arbitration_id=lay.frame_id,
+                                          is_extended_id=lay.extended, is_fd=lay.fd,
+                                          bitrate_switch=lay.fd, data=data))
+                self.sent += 1
+                j = 0
+            self.pending[lay.name] = j
+
+    def samples(self, seq: np.ndarray, t: np.ndarray, accel: np.ndarray, angles: np.ndarray,
+                recv_ns: int = 0) -> None:
+        for r in range(len(t)):
+            a = angles[r]
+            self.sample(int(seq[r]), float(t[r]), accel[r], float(a[0]), float(a[1]),
+                        float(a[2]))
+
+    def accel(self, *args: object, **kw: object) -> None:
+        raise NotImplementedError("CanReadingsSender sends complete samples only")
+
+    accel_all = attitude = accel
+
+    def close(self) -> None:
+        self.bus.shutdown()

@@ -1,0 +1,205 @@
+"""DBC frame layouts compiled once into Numba decoders and encoders (cantools is the oracle).
+
+cantools decodes a frame in microseconds per signal through Python objects; on the hot path
+every frame is instead handled by one Numba call over a table of signal descriptors,
+compiled from the cantools database at start-up:
+
+* ``kind``: 0 unsigned int, 1 signed int, 2 IEEE float32, 3 IEEE float64;
+* ``order``: 0 Intel (little-endian), 1 Motorola (big-endian);
+* ``pos``: the signal's least significant bit, numbered in the frame read as one integer —
+  little-endian for Intel, big-endian for Motorola (so both are contiguous bit ranges);
+* ``length`` in bits, ``scale`` and ``offset`` (physical = raw · scale + offset);
+* ``row`` and ``col``: where the physical value goes in the caller's value matrix.
+
+Semantics follow cantools exactly: scaling applies to float signals too, encoding rounds
+half to even (Python's ``round``), and values beyond an integer signal's raw range saturate
+(cantools would raise; a corrector must not), counted by the encoder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+KIND_UINT, KIND_INT, KIND_F32, KIND_F64 = 0, 1, 2, 3
+INTEL, MOTOROLA = 0, 1
+
+SIG_DTYPE = np.dtype([("kind", np.int64), ("order", np.int64), ("pos", np.int64),
+                      ("length", np.int64), ("scale", np.float64), ("offset", np.float64),
+                      ("row", np.int64), ("col", np.int64), ("lo", np.float64),
+                      ("hi", np.float64)])
+
+
+def raw_range(kind: int, length: int) -> tuple[float, float]:
+    """Smallest and largest raw integer as floats that convert back exactly (64-bit safe)."""
+    if kind == KIND_INT:
+        lo, hi = -(2 ** (length - 1)), 2 ** (length - 1) - 1
+    elif kind == KIND_UINT:
+        lo, hi = 0, 2 ** length - 1
+    else:
+        return -np.inf, np.inf
+    fhi = float(hi)
+    while int(fhi) > hi:  # 2**63 - 1 and 2**64 - 1 round up as floats
+        fhi = float(np.nextafter(fhi, 0.0))
+    return float(lo), fhi
+
+
+@dataclass(frozen=True)
+class SignalRef:
+    """One DBC signal and where its value belongs (row, col)."""
+
+    name: str
+    row: int
+    col: int
+
+
+def compile_signals(message, refs: list[SignalRef]) -> np.ndarray:
+    """Descriptor table (structured array) for ``refs`` of a cantools ``Message``."""
+    table = np.zeros(len(refs), dtype=SIG_DTYPE)
+    length_bytes = message.length
+    for n, ref in enumerate(refs):
+        sig = message.get_signal_by_name(ref.name)
+        if sig.is_float:
+            if sig.length not in (32, 64):
+                raise ValueError(f"{message.name}.{sig.name}: float signals must be 32 or 64 "
+                                 f"bits, not {sig.length}")
+            kind = KIND_F32 if sig.length == 32 else KIND_F64
+        else:
+            kind = KIND_INT if sig.is_signed else KIND_UINT
+        if sig.length < 1 or sig.length > 64:
+            raise ValueError(f"{message.name}.{sig.name}: length {sig.length} not in 1..64")
+        if sig.byte_order == "little_endian":
+            order, pos = INTEL, sig.start
+        else:  # DBC start bit = MSB, sawtooth numbering (byte * 8 + bit, bit 0 = LSB)
+            msb = (length_bytes - 1 - sig.start // 8) * 8 + sig.start % 8
+            order, pos = MOTOROLA, msb - sig.length + 1
+        if pos < 0 or pos + sig.length > 8 * length_bytes:
+            raise ValueError(f"{message.name}.{sig.name}: does not fit in "
+                             f"{length_bytes} bytes")
+        table[n] = (kind, order, pos, sig.length, float(sig.scale), float(sig.offset),
+                    ref.row, ref.col, *raw_range(kind, sig.length))
+    return table
+
+
+@nb.njit(cache=True, inline="always")
+def _byte_base(i, nbytes, order):
+    """Bit number (in the frame-as-integer numbering) of byte ``i``'s least significant bit."""
+    return 8 * i if order == INTEL else 8 * (nbytes - 1 - i)
+
+
+@nb.njit(cache=True)
+def _extract(payload, nbytes, order, pos, length):  # pragma: no cover - compiled
+    """The raw bits of one signal as uint64."""
+    raw = np.uint64(0)
+    top = pos + length - 1
+    if order == INTEL:
+        first, last = pos // 8, top // 8
+    else:
+        first, last = nbytes - 1 - top // 8, nbytes - 1 - pos // 8
+    for i in range(first, last + 1):
+        base = _byte_base(i, nbytes, order)
+        lo = max(pos, base)
+        hi = min(top, base + 7)
+        width = hi - lo + 1
+        chunk = (np.uint64(payload[i]) >> np.uint64(lo - base)) & (
+            (np.uint64(1) << np.uint64(width)) - np.uint64(1))
+        raw |= chunk << np.uint64(lo - pos)
+    return raw
+
+
+@nb.njit(cache=True)
+def _insert(payload, nbytes, order, pos, length, raw):  # pragma: no cover - compiled
+    top = pos + length - 1
+    if order == INTEL:
+        first, last = pos // 8, top // 8
+    else:
+        first, last = nbytes - 1 - top // 8, nbytes - 1 - pos // 8
+    for i in range(first, last + 1):
+        base = _byte_base(i, nbytes, order)
+        lo = max(pos, base)
+        hi = min(top, base + 7)
+        width = hi - lo + 1
+        m = (np.uint64(1) << np.uint64(width)) - np.uint64(1)
+        chunk = (raw >> np.uint64(lo - pos)) & m
+        keep = np.uint64(payload[i]) & ~(m << np.uint64(lo - base)) & np.uint64(0xFF)
+        payload[i] = np.uint8(keep | (chunk << np.uint64(lo - base)))
+
+
+@nb.njit(cache=True, nogil=True)
+def decode(payload, nbytes, sigs, bits, out):  # pragma: no cover - compiled
+    """Decode every signal of ``sigs`` from ``payload`` (uint8) into ``out[row, col]``.
+
+    ``bits`` is a uint64 scratch array of 1 element (its views reinterpret float bits).
+    """
+    f64 = bits.view(np.float64)
+    f32 = bits.view(np.uint32).view(np.float32)
+    for n in range(sigs.shape[0]):
+        s = sigs[n]
+        raw = _extract(payload, nbytes, s.order, s.pos, s.length)
+        if s.kind == KIND_UINT:
+            v = np.float64(raw)
+        elif s.kind == KIND_INT:
+            if s.length < 64 and (raw >> np.uint64(s.length - 1)) & np.uint64(1):
+                v = np.float64(np.int64(raw) - (np.int64(1) << np.int64(s.length)))
+            else:
+                v = np.float64(np.int64(raw))
+        elif s.kind == KIND_F32:
+            bits[0] = raw  # little-endian host: the low 32 bits come first
+            v = np.float64(f32[0])
+        else:
+            bits[0] = raw
+            v = f64[0]
+        out[s.row, s.col] = v * s.scale + s.offset
+
+
+@nb.njit(cache=True, nogil=True)
+def encode(values, sigs, nbytes, bits, payload):  # pragma: no cover - compiled
+    """Encode ``values[row, col]`` for every signal of ``sigs`` into ``payload`` (uint8).
+
+    Integer signals round half to even and saturate at their raw range (NaN encodes as 0);
+    returns the number of values that saturated or were NaN.
+    """
+    f64 = bits.view(np.float64)
+    f32 = bits.view(np.uint32).view(np.float32)
+    clipped = 0
+    for n in range(sigs.shape[0]):
+        s = sigs[n]
+        x = (values[s.row, s.col] - s.offset) / s.scale
+        if s.kind == KIND_F32:
+            bits[0] = np.uint64(0)
+            f32[0] = np.float32(x)
+            raw = bits[0]
+        elif s.kind == KIND_F64:
+            f64[0] = x
+            raw = bits[0]
+        else:
+            if not np.isfinite(x):
+                r = 0.0
+                clipped += 1
+            else:
+                r = np.rint(x)
+                if r < s.lo:
+                    r = s.lo
+                    clipped += 1
+                elif r > s.hi:
+                    r = s.hi
+                    clipped += 1
+            # signed: two's complement of the int64, masked to the signal's length below
+            raw = np.uint64(r) if s.kind == KIND_UINT else np.uint64(np.int64(r))
+            if s.length < 64:
+                raw &= (np.uint64(1) << np.uint64(s.length)) - np.uint64(1)
+        _insert(payload, nbytes, s.order, s.pos, s.length, raw)
+    return clipped
+
+
+def warm() -> None:
+    """Compile decode / encode for the signatures the CAN driver uses."""
+    sigs = np.zeros(1, dtype=SIG_DTYPE)
+    sigs[0] = (KIND_UINT, INTEL, 0, 8, 1.0, 0.0, 0, 0, 0.0, 255.0)
+    bits = np.zeros(1, dtype=np.uint64)
+    vals = np.zeros((1, 1))
+    buf = np.zeros(8, dtype=np.uint8)
+    decode(buf, 8, sigs, bits, vals)
+    encode(vals, sigs, 8, bits, buf)

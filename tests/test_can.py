@@ -1,0 +1,320 @@
+"""CAN and CAN FD end to end: simulator → CAN frames → quatd → CAN frames, decoded by
+cantools (the oracle) and compared with the simulator's truth."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+import uuid
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from drivers.can import CanReadingsSender
+from drivers.sim import SimSource
+from quatd.config import validate
+from quatd.pipeline import Pipeline
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config"
+
+
+def shipped(name: str, bus: dict, **table) -> dict:
+    data = tomllib.loads((CONFIG / name).read_text())
+    for sec in data["source"] + data["sink"]:
+        sec["bus"] = dict(bus)
+    data["table"].update(table)
+    return data
+
+
+def world_frames(db, msgs: list[can.Message], k: int) -> dict[int, np.ndarray]:
+    """seq → (k, 3) world vectors decoded by cantools from quatd's output frames."""
+    out: dict[int, np.ndarray] = {}
+    for m in msgs:
+        try:
+            dm = db.get_message_by_frame_id(m.arbitration_id)
+        except KeyError:
+            continue
+        if dm.name == "WORLD_FD":
+            v = dm.decode(m.data)
+            out[v["SEQ"]] = np.array([[v[f"W{s}_{a}"] for a in "XYZ"] for s in range(k)])
+        elif dm.name.startswith("WORLD_S"):
+            v = dm.decode(m.data)
+            s = int(dm.name[-1])
+            out.setdefault(v["SEQ"], np.full((k, 3), np.nan))[s] = [v["X"], v["Y"], v["Z"]]
+    return out
+
+
+def run_virtual(config: str, samples: int, dbc: str, tol: float, order_kw=None):
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    bus = {"interface": "virtual", "channel": channel}
+    data = shipped(config, bus, **(order_kw or {}))
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    listener = can.Bus(interface="virtual", channel=channel)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table,
+                               bus=can.Bus(interface="virtual", channel=channel))
+    _, sim_opts = validate({"table": cfg.table.model_dump(), "source": [
+        {"driver": "sim", "realtime": False, "chunk": 8, "duration_s": samples /
+         cfg.table.sample_rate_hz, "profile": "sine", "rotation_deg": 15.0}],
+        "sink": [{"driver": "memory"}]})
+    sim = SimSource(sim_opts[("source", 0)], cfg.table)
+    got: list[can.Message] = []
+    deadline = time.monotonic() + 60
+    while not sim.finished and time.monotonic() < deadline:
+        sim.read(sender, 0.0)
+        for _ in range(20):
+            if p.step(0.0) == 0:
+                break
+        while (m := listener.recv(0)) is not None:
+            got.append(m)
+    while p.counters.samples_out < samples and time.monotonic() < deadline:
+        p.step(0.01)
+    p.flush()
+    while (m := listener.recv(0.05)) is not None:
+        got.append(m)
+    p.close()
+    listener.shutdown()
+    sender.close()
+    db = cantools.database.load_file(str(CONFIG / dbc))
+    w = world_frames(db, got, cfg.table.sensors)
+    seqs = np.array(sorted(w))
+    truth = sim.truth(seqs)
+    return p, seqs, np.stack([w[s] for s in seqs]), truth
+
+
+def test_can_fd_virtual_end_to_end():
+    p, seqs, world, truth = run_virtual("can_fd.toml", 512, "table_fd.dbc", 1e-5)
+    np.testing.assert_array_equal(seqs, np.arange(512))
+    assert np.max(np.abs(world - truth["world"])) <= 1e-5  # float32 on the wire
+    assert np.max(np.abs(truth["body"] - truth["world"])) > 0.05  # uncorrected is wrong
+    c = p.sources[0].counters
+    assert c["frames"] == 512 and c.get("unknown", 0) == 0
+    assert p.sinks[0].counters["frames"] == 512
+
+
+def test_classic_can_several_frames_per_sample_motorola_attitude():
+    p, seqs, world, truth = run_virtual("can_classic.toml", 256, "table_classic.dbc", 2e-4)
+    np.testing.assert_array_equal(seqs, np.arange(256))
+    # int16 of 0.1 mg in and out, angles in 0.1 mrad: quantisation bounds the error
+    assert np.max(np.abs(world - truth["world"])) <= 3e-4
+    c = p.sources[0].counters
+    assert c["frames"] == 256 * 5
+
+
+def test_packed_samples_per_frame(tmp_path):
+    """Two samples per FD frame, int16 Intel signals with scale and offset."""
+    lines = ['VERSION ""', "", "NS_ :", "", "BS_:", "", "BU_: C Q", "",
+             "BO_ 768 PACKED: 48 C"]
+    b = 0
+    for j in range(2):
+        lines.append(f' SG_ SEQ_{j} : {b}|16@1+ (1,0) [0|0] "" Q')
+        b += 16
+        for a in ("X", "Y", "Z", "R", "P", "W"):
+            lines.append(f' SG_ {a}_{j} : {b}|16@1- (0.0001,0.5) [0|0] "" Q')
+            b += 16
+    lines += ["", "BO_ 769 OUT: 8 Q", ' SG_ SEQ : 0|16@1+ (1,0) [0|0] "" C',
+              ' SG_ X : 16|16@1- (0.0001,0) [0|0] "" C', ' SG_ Y : 32|16@1- (0.0001,0) [0|0] "" C',
+              ' SG_ Z : 48|16@1- (0.0001,0) [0|0] "" C', ""]
+    dbc = tmp_path / "packed.dbc"
+    dbc.write_text("\n".join(lines))
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    bus = {"interface": "virtual", "channel": channel}
+    frame_in = {"message": "PACKED", "seq": "SEQ", "samples": 2,
+                "signals": {"X": "accel.0.x", "Y": "accel.0.y", "Z": "accel.0.z",
+                            "R": "attitude.roll", "P": "attitude.pitch", "W": "attitude.yaw"}}
+    frame_out = {"message": "OUT", "seq": "SEQ",
+                 "signals": {"X": "world.0.x", "Y": "world.0.y", "Z": "world.0.z"}}
+    cfg, opts = validate({"table": {"sensors": 1, "block_size": 4, "sample_rate_hz": 1000},
+                          "source": [{"driver": "can", "dbc": str(dbc), "bus": bus,
+                                      "frame": [frame_in]}],
+                          "sink": [{"driver": "can", "dbc": str(dbc), "bus": bus,
+                                    "frame": [frame_out]}, {"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table,
+                               bus=can.Bus(interface="virtual", channel=channel))
+    rng = np.random.default_rng(4)
+    acc = rng.uniform(-1, 1, (64, 1, 3))
+    ang = rng.uniform(-0.3, 0.3, (64, 3))
+    sender.samples(np.arange(64), np.arange(64) / 1000, acc, ang)
+    deadline = time.monotonic() + 20
+    while p.counters.samples_out < 64 and time.monotonic() < deadline:
+        p.step(0.01)
+    p.close()
+    sender.close()
+    out = p.sinks[1].arrays()
+    np.testing.assert_array_equal(out["seq"], np.arange(64))
+    q_acc = np.round((acc - 0.5) / 1e-4) * 1e-4 + 0.5  # what the int16 signals carry
+    q_ang = np.round((ang - 0.5) / 1e-4) * 1e-4 + 0.5
+    from tests.conftest import scipy_apply
+
+    np.testing.assert_allclose(out["world"], scipy_apply("body", q_ang, q_acc), atol=1e-9)
+    assert p.sinks[0].counters["frames"] == 64
+
+
+def test_bad_frames_are_counted_never_fatal():
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
+    data["sink"] = [{"driver": "memory"}]
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    tx = can.Bus(interface="virtual", channel=channel)
+    tx.send(can.Message(arbitration_id=0x7FF, data=b"\x01\x02", is_extended_id=False))
+    tx.send(can.Message(arbitration_id=0x100, data=bytes(12), is_fd=True,
+                        is_extended_id=False))  # ACC_FD too short
+    tx.send(can.Message(arbitration_id=0x200, data=bytes(64), is_fd=True,
+                        is_extended_id=False))  # our own output ID
+    tx.send(can.Message(is_error_frame=True))
+    good = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    good.sample(0, 0.0, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+    deadline = time.monotonic() + 10
+    while p.counters.samples_in < 1 and time.monotonic() < deadline:
+        p.step(0.01)
+    c = dict(p.sources[0].counters)
+    p.close()
+    tx.shutdown()
+    assert c["unknown"] == 1 and c["wrong_length"] == 1 and c["other_dbc"] == 1
+    assert c["error_frames"] == 1 and c["frames"] == 1
+
+
+def test_bus_error_reopens_with_backoff(monkeypatch):
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
+    data["sink"] = [{"driver": "memory"}]
+    data["source"][0]["reopen_min_s"] = 0.05
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    src = p.sources[0]
+
+    def boom(timeout=None):
+        raise can.CanOperationError("bus-off")
+
+    monkeypatch.setattr(src.handle.bus, "recv", boom)
+    p.step(0.01)
+    assert src.counters["bus_errors"] == 1 and src.handle.bus is None
+    t0 = time.monotonic()
+    while src.handle.bus is None and time.monotonic() - t0 < 5:
+        p.step(0.02)
+    assert src.counters["reopens"] == 1
+    tx = can.Bus(interface="virtual", channel=channel)
+    CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx).sample(
+        0, 0.0, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+    deadline = time.monotonic() + 5
+    while p.counters.samples_in < 1 and time.monotonic() < deadline:
+        p.step(0.01)
+    p.close()
+    tx.shutdown()
+    assert p.counters.samples_in == 1
+
+
+def test_config_errors_name_the_signal(tmp_path):
+    data = shipped("can_fd.toml", {"interface": "virtual", "channel": "x"})
+    data["source"][0]["frame"][0]["signals"]["NOPE"] = "accel.0.x"
+    data["source"][0]["frame"][0]["signals"]["S0_Y"] = "accel.9.y"
+    del data["source"][0]["frame"][0]["signals"]["YAW"]
+    data["sink"][0]["frame"][0]["message"] = "MISSING"
+    from quatd.config import ConfigError
+
+    with pytest.raises(ConfigError) as ei:
+        validate(data, base_dir=CONFIG)
+    text = "\n".join(ei.value.problems)
+    assert "has no signal 'NOPE'" in text and "accel.9.y" in text
+    assert "attitude.yaw" in text and "no message 'MISSING'" in text
+
+
+# --- two processes over udp_multicast -----------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def multicast_on_loopback():
+    """Route 239.0.0.0/8 to lo (DESIGN §6) for the test, and remove it if we added it."""
+    route = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
+    have = subprocess.run(["ip", "route", "get", "239.74.163.9"], capture_output=True,
+                          text=True)
+    added = False
+    if " dev lo " not in have.stdout:
+        r = subprocess.run(["ip", "route", "add", *route], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot route multicast to loopback: {r.stderr.strip()}")
+        added = True
+    yield
+    if added:
+        subprocess.run(["ip", "route", "del", *route], capture_output=True)
+
+
+def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loopback):
+    port = 42000 + os.getpid() % 1000
+    group = "239.74.163.9"
+    text = (CONFIG / "can_fd.toml").read_text()
+    text = text.replace('channel = "239.74.163.2", port = 43113',
+                        f'channel = "{group}", port = {port}')
+    text = text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG / "table_fd.dbc"}"')
+    text = text.replace("[assembler]", f'[daemon]\ncontrol_socket = "{tmp_path}/c.sock"\n\n'
+                        "[assembler]")
+    cfg_path = tmp_path / "can.toml"
+    cfg_path.write_text(text)
+    cfg, opts = validate(tomllib.loads(text))
+    bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
+    listener = can.Bus(**bus)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=can.Bus(**bus))
+    proc = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
+                             str(cfg_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        # wait until quatd answers: send sample 0 until a WORLD frame comes back
+        _, sim_opts = validate({"table": cfg.table.model_dump(), "source": [
+            {"driver": "sim", "profile": "sine", "rotation_deg": 15.0}],
+            "sink": [{"driver": "memory"}]})
+        sim = SimSource(sim_opts[("source", 0)], cfg.table)
+        n = 2048
+        tr = sim.truth(np.arange(n))
+        got: dict[int, np.ndarray] = {}
+        db = cantools.database.load_file(str(CONFIG / "table_fd.dbc"))
+        deadline = time.monotonic() + 60
+        while not got and time.monotonic() < deadline:  # quatd is starting (JIT, bus)
+            time.sleep(0.2)
+            for m in _drain_bus(listener):
+                got |= world_frames(db, [m], 4)
+        assert proc.poll() is None
+        got.clear()
+        t0 = time.perf_counter()
+        for s in range(n):  # real time at 4096 Hz, in blocks of 8
+            if s % 8 == 0:
+                while time.perf_counter() - t0 < s / 4096:
+                    time.sleep(0.0005)
+            a = tr["angles"][s]
+            sender.sample(s, s / 4096, tr["body"][s], float(a[0]), float(a[1]), float(a[2]))
+            if s % 64 == 63:
+                got |= world_frames(db, _drain_bus(listener), 4)
+        end = time.monotonic() + 5
+        while len(got) < n and time.monotonic() < end:
+            got |= world_frames(db, _drain_bus(listener, 0.05), 4)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+        listener.shutdown()
+        sender.close()
+    assert proc.returncode == 0, err
+    seqs = np.array(sorted(got))
+    np.testing.assert_array_equal(seqs, np.arange(n))
+    world = np.stack([got[s] for s in seqs])
+    assert np.max(np.abs(world - tr["world"])) <= 1e-5
+
+
+def _drain_bus(bus: can.BusABC, first_timeout: float = 0.0) -> list[can.Message]:
+    out = []
+    m = bus.recv(first_timeout)
+    while m is not None:
+        out.append(m)
+        m = bus.recv(0)
+    return out
