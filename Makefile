@@ -24,10 +24,14 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/kernel.py
 	$(PY) benchmarks/pipeline.py
+	$(PY) benchmarks/can_codec.py
+	$(PY) benchmarks/udp.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
 	$(PY) benchmarks/pipeline.py --quick
+	$(PY) benchmarks/can_codec.py --quick
+	$(PY) benchmarks/udp.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results

@@ -102,8 +102,10 @@ class Layout:
     length: int
     samples: int
     sigs: np.ndarray
-    values: np.ndarray
+    values: np.ndarray  # (capacity · samples, columns)
+    payloads: np.ndarray  # (capacity, length) uint8: frames decoded / encoded in one call
     sensors: list[int] = field(default_factory=list)  # sensors fully present in each slot
+    flat: memoryview | None = None  # byte view of ``payloads`` (fast per-frame copy-in)
     attitude: bool = False
     has_seq: bool = False
     has_ts: bool = False
@@ -117,8 +119,10 @@ def columns(k: int) -> dict[str, int]:
     return cols
 
 
-def compile_layouts(opts: CanConfig, k: int, direction: str) -> tuple[list[Layout], Any]:
-    """Compile every configured frame; ``ValueError`` listing each problem found."""
+def compile_layouts(opts: CanConfig, k: int, direction: str,
+                    capacity: int = 1) -> tuple[list[Layout], Any]:
+    """Compile every configured frame for batches of up to ``capacity`` frames;
+    ``ValueError`` listing each problem found."""
     try:
         db = cantools.database.load_file(str(opts.dbc), strict=True)
     except Exception as exc:
@@ -171,9 +175,12 @@ def compile_layouts(opts: CanConfig, k: int, direction: str) -> tuple[list[Layou
         layouts.append(Layout(
             name=msg.name, frame_id=msg.frame_id, extended=msg.is_extended_frame,
             fd=bool(msg.is_fd or msg.length > 8), length=msg.length, samples=fc.samples,
-            sigs=sigs, values=np.zeros((fc.samples, 3 * k + 6)), sensors=present,
+            sigs=sigs, values=np.zeros((capacity * fc.samples, 3 * k + 6)),
+            payloads=np.zeros((capacity, msg.length), dtype=np.uint8), sensors=present,
             attitude=all(f"attitude.{a}" in targets for a in ANGLES),
             has_seq="seq" in targets, has_ts="timestamp" in targets))
+    for lay in layouts:
+        lay.flat = memoryview(lay.payloads).cast("B")
     if direction == "in":
         missing = [t for t in cols if t.startswith(("accel.", "attitude.")) and t not in covered]
         if missing:
@@ -279,8 +286,9 @@ class CanSource(Source):
 
     def __init__(self, options: CanConfig, table: TableConfig) -> None:
         super().__init__(options, table)
-        self.layouts, db = compile_layouts(options, table.sensors, "in")
+        self.layouts, db = compile_layouts(options, table.sensors, "in", options.burst)
         self.by_id = {(lay.frame_id, lay.extended): lay for lay in self.layouts}
+        self.fill = {lay.name: 0 for lay in self.layouts}
         self.dbc_ids = {(m.frame_id, m.is_extended_frame) for m in db.messages}
         self.k = table.sensors
         self.col_seq = 3 * self.k + 3
@@ -311,10 +319,16 @@ class CanSource(Source):
         return fd if isinstance(fd, int) and fd >= 0 else None
 
     def read(self, into: Readings, timeout: float) -> int:
+        """Drain up to ``burst`` frames, decode them per message in one call each, then
+        push their samples in arrival order."""
         bus = self.handle.get()
         if bus is None:
             time.sleep(min(timeout, self.handle.wait_s()))
             return 0
+        arrived: list[tuple[Layout, int, float]] = []
+        fill = self.fill
+        for name in fill:
+            fill[name] = 0
         frames = 0
         wait = timeout
         try:
@@ -324,49 +338,64 @@ class CanSource(Source):
                     break
                 wait = 0.0
                 frames += 1
-                self._frame(msg, into)
+                lay = self._classify(msg)
+                if lay is not None:
+                    i = fill[lay.name]
+                    L = lay.length
+                    data = msg.data
+                    lay.flat[i * L:(i + 1) * L] = data if len(data) == L else (
+                        memoryview(data)[:L])
+                    fill[lay.name] = i + 1
+                    arrived.append((lay, i, float(msg.timestamp)))
         except can.CanError as exc:
             self.handle.failed(exc)
+        for lay in self.layouts:
+            if fill[lay.name]:
+                cc.decode(lay.payloads, fill[lay.name], lay.length, lay.sigs, self.bits,
+                          lay.values)
+        rn = time.monotonic_ns()
+        for lay, i, stamp in arrived:
+            self._push(lay, i, stamp, rn, into)
         return frames
 
-    def _frame(self, msg: can.Message, into: Readings) -> None:
+    def _classify(self, msg: can.Message) -> Layout | None:
+        """The input layout of ``msg``, or None (counted) for anything quatd cannot use."""
         if msg.is_error_frame:
             self.count("error_frames")
-            return
+            return None
         key = (msg.arbitration_id, msg.is_extended_id)
         lay = self.by_id.get(key)
         if lay is None:
             self.count("other_dbc" if key in self.dbc_ids else "unknown")
-            return
-        data = msg.data
-        if len(data) < lay.length:
+            return None
+        if len(msg.data) < lay.length:
             self.count("wrong_length")
             n = self.counters["wrong_length"]
             if n & (n - 1) == 0:
                 log.warning("can: %s frame 0x%X with %d bytes, expected %d (%d so far)",
-                            lay.name, msg.arbitration_id, len(data), lay.length, n)
-            return
+                            lay.name, msg.arbitration_id, len(msg.data), lay.length, n)
+            return None
         self.count("frames")
-        vals = lay.values
-        cc.decode(np.frombuffer(data, dtype=np.uint8), lay.length, lay.sigs, self.bits, vals)
-        k3 = 3 * self.k
-        rn = time.monotonic_ns()
+        return lay
+
+    def _push(self, lay: Layout, i: int, stamp: float, rn: int, into: Readings) -> None:
+        k, k3 = self.k, 3 * self.k
         ts_mode = self.options.time_source
         for j in range(lay.samples):
-            row = vals[j]
+            row = lay.values[i * lay.samples + j]
             seq = self.unwrap(int(row[self.col_seq])) if lay.has_seq else None
             if ts_mode == "signal":
                 t = float(row[self.col_ts])
             elif ts_mode == "receive" or seq is None:
-                t = float(msg.timestamp)
+                t = stamp
             else:
                 t = seq * self.period
-            if lay.attitude and len(lay.sensors) == self.k:
-                into.sample(seq, t, row[:k3].reshape(self.k, 3), row[k3], row[k3 + 1],
+            if lay.attitude and len(lay.sensors) == k:
+                into.sample(seq, t, row[:k3].reshape(k, 3), row[k3], row[k3 + 1],
                             row[k3 + 2], rn)
                 continue
-            if len(lay.sensors) == self.k:
-                into.accel_all(seq, t, row[:k3].reshape(self.k, 3), rn)
+            if len(lay.sensors) == k:
+                into.accel_all(seq, t, row[:k3].reshape(k, 3), rn)
             else:
                 for m in lay.sensors:
                     into.accel(seq, t, m, row[3 * m], row[3 * m + 1], row[3 * m + 2], rn)
@@ -381,19 +410,19 @@ class CanSource(Source):
 
 
 class FrameEncoder:
-    """Encodes rows of values into the frames of a set of output layouts."""
+    """Encodes rows of values into frames of the output (or, for a controller, input)
+    layouts: all frames of one message in one call."""
 
     def __init__(self, layouts: list[Layout], seq_bits: int) -> None:
         self.layouts = layouts
         self.mod = 1 << seq_bits
         self.bits = np.zeros(1, dtype=np.uint64)
-        self.buf = {lay.name: np.zeros(lay.length, dtype=np.uint8) for lay in layouts}
         self.clipped = 0
 
-    def frames(self, lay: Layout) -> bytes:
-        buf = self.buf[lay.name]
-        self.clipped += cc.encode(lay.values, lay.sigs, lay.length, self.bits, buf)
-        return buf.tobytes()
+    def encode(self, lay: Layout, nframes: int) -> None:
+        """``lay.values`` rows → ``lay.payloads[:nframes]``."""
+        self.clipped += cc.encode(lay.values, nframes, lay.sigs, lay.length, self.bits,
+                                  lay.payloads)
 
 
 class CanSink(Sink):
@@ -418,7 +447,8 @@ class CanSink(Sink):
 
     def __init__(self, options: CanConfig, table: TableConfig) -> None:
         super().__init__(options, table)
-        self.layouts, _ = compile_layouts(options, table.sensors, "out")
+        self.layouts, _ = compile_layouts(options, table.sensors, "out",
+                                          capacity=table.block_size)
         self.k = table.sensors
         self.encoder = FrameEncoder(self.layouts, options.seq_bits)
         self.send_errors = 0
@@ -438,21 +468,21 @@ class CanSink(Sink):
             return
         k3 = 3 * self.k
         world = block.world.reshape(block.size, k3)
-        mod = self.encoder.mod
         before = self.encoder.clipped
         for lay in self.layouts:
-            vals = lay.values
             m = lay.samples
-            for first in range(0, n, m):
-                take = min(m, n - first)
-                vals[:take, :k3] = world[first:first + take]
-                vals[:take, k3 + 3] = block.seq[first:first + take] % mod
-                vals[:take, k3 + 5] = block.status[first:first + take]
-                if take < m:  # a short last block: repeat the last sample, flagged
-                    vals[take:] = vals[take - 1]
-                data = self.encoder.frames(lay)
+            vals = lay.values
+            vals[:n, :k3] = world[:n]
+            vals[:n, k3 + 3] = block.seq[:n] % self.encoder.mod
+            vals[:n, k3 + 5] = block.status[:n]
+            nframes = -(-n // m)
+            if nframes * m > n:  # a short last block: repeat its last sample to fill
+                vals[n:nframes * m] = vals[n - 1]
+            self.encoder.encode(lay, nframes)
+            for f in range(nframes):
                 msg = can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.extended,
-                                  is_fd=lay.fd, bitrate_switch=lay.fd, data=data)
+                                  is_fd=lay.fd, bitrate_switch=lay.fd,
+                                  data=lay.payloads[f].tobytes())
                 try:
                     bus.send(msg, timeout=0.0)
                 except can.CanError as exc:  # a full transmit queue, or the bus is gone
@@ -502,11 +532,12 @@ class CanReadingsSender:
             row[k3 + 4] = t
             j += 1
             if j == lay.samples:
-                data = self.encoder.frames(lay)
+                self.encoder.encode(lay, 1)
                 self.last_send_ns = time.monotonic_ns()
                 self.bus.send(can.Message(arbitration_id=lay.frame_id,
                                           is_extended_id=lay.extended, is_fd=lay.fd,
-                                          bitrate_switch=lay.fd, data=data))
+                                          bitrate_switch=lay.fd,
+                                          data=lay.payloads[0].tobytes()))
                 self.sent += 1
                 j = 0
             self.pending[lay.name] = j

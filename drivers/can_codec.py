@@ -93,6 +93,17 @@ def _byte_base(i, nbytes, order):
 def _extract(payload, nbytes, order, pos, length):  # pragma: no cover - compiled
     """The raw bits of one signal as uint64."""
     raw = np.uint64(0)
+    if (pos | length) & 7 == 0:  # byte-aligned whole bytes: fold them directly
+        nb_ = length >> 3
+        if order == INTEL:
+            first = pos >> 3
+            for i in range(nb_ - 1, -1, -1):
+                raw = (raw << np.uint64(8)) | np.uint64(payload[first + i])
+        else:
+            first = nbytes - 1 - ((pos + length - 1) >> 3)
+            for i in range(nb_):
+                raw = (raw << np.uint64(8)) | np.uint64(payload[first + i])
+        return raw
     top = pos + length - 1
     if order == INTEL:
         first, last = pos // 8, top // 8
@@ -128,69 +139,79 @@ def _insert(payload, nbytes, order, pos, length, raw):  # pragma: no cover - com
 
 
 @nb.njit(cache=True, nogil=True)
-def decode(payload, nbytes, sigs, bits, out):  # pragma: no cover - compiled
-    """Decode every signal of ``sigs`` from ``payload`` (uint8) into ``out[row, col]``.
+def decode(payloads, nframes, nbytes, sigs, bits, out):  # pragma: no cover - compiled
+    """Decode ``nframes`` frames (rows of ``payloads``, uint8) of one message in one call.
 
-    ``bits`` is a uint64 scratch array of 1 element (its views reinterpret float bits).
+    Signal ``s`` of frame ``f`` goes to ``out[f · M + s.row, s.col]`` where M is the number
+    of samples packed per frame (``out.shape[0] // payloads.shape[0]``).  ``bits`` is a
+    uint64 scratch array of 1 element (its views reinterpret float bits).
     """
     f64 = bits.view(np.float64)
     f32 = bits.view(np.uint32).view(np.float32)
-    for n in range(sigs.shape[0]):
-        s = sigs[n]
-        raw = _extract(payload, nbytes, s.order, s.pos, s.length)
-        if s.kind == KIND_UINT:
-            v = np.float64(raw)
-        elif s.kind == KIND_INT:
-            if s.length < 64 and (raw >> np.uint64(s.length - 1)) & np.uint64(1):
-                v = np.float64(np.int64(raw) - (np.int64(1) << np.int64(s.length)))
+    per = out.shape[0] // payloads.shape[0]
+    for f in range(nframes):
+        payload = payloads[f]
+        for n in range(sigs.shape[0]):
+            s = sigs[n]
+            raw = _extract(payload, nbytes, s.order, s.pos, s.length)
+            if s.kind == KIND_UINT:
+                v = np.float64(raw)
+            elif s.kind == KIND_INT:
+                if s.length < 64 and (raw >> np.uint64(s.length - 1)) & np.uint64(1):
+                    v = np.float64(np.int64(raw) - (np.int64(1) << np.int64(s.length)))
+                else:
+                    v = np.float64(np.int64(raw))
+            elif s.kind == KIND_F32:
+                bits[0] = raw  # little-endian host: the low 32 bits come first
+                v = np.float64(f32[0])
             else:
-                v = np.float64(np.int64(raw))
-        elif s.kind == KIND_F32:
-            bits[0] = raw  # little-endian host: the low 32 bits come first
-            v = np.float64(f32[0])
-        else:
-            bits[0] = raw
-            v = f64[0]
-        out[s.row, s.col] = v * s.scale + s.offset
+                bits[0] = raw
+                v = f64[0]
+            out[f * per + s.row, s.col] = v * s.scale + s.offset
 
 
 @nb.njit(cache=True, nogil=True)
-def encode(values, sigs, nbytes, bits, payload):  # pragma: no cover - compiled
-    """Encode ``values[row, col]`` for every signal of ``sigs`` into ``payload`` (uint8).
+def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover - compiled
+    """Encode ``nframes`` frames of one message from ``values`` (rows f · M + row, as in
+    ``decode``) into the rows of ``payloads`` (uint8, zeroed first).
 
     Integer signals round half to even and saturate at their raw range (NaN encodes as 0);
     returns the number of values that saturated or were NaN.
     """
     f64 = bits.view(np.float64)
     f32 = bits.view(np.uint32).view(np.float32)
+    per = values.shape[0] // payloads.shape[0]
     clipped = 0
-    for n in range(sigs.shape[0]):
-        s = sigs[n]
-        x = (values[s.row, s.col] - s.offset) / s.scale
-        if s.kind == KIND_F32:
-            bits[0] = np.uint64(0)
-            f32[0] = np.float32(x)
-            raw = bits[0]
-        elif s.kind == KIND_F64:
-            f64[0] = x
-            raw = bits[0]
-        else:
-            if not np.isfinite(x):
-                r = 0.0
-                clipped += 1
+    for f in range(nframes):
+        payload = payloads[f]
+        payload[:] = 0
+        for n in range(sigs.shape[0]):
+            s = sigs[n]
+            x = (values[f * per + s.row, s.col] - s.offset) / s.scale
+            if s.kind == KIND_F32:
+                bits[0] = np.uint64(0)
+                f32[0] = np.float32(x)
+                raw = bits[0]
+            elif s.kind == KIND_F64:
+                f64[0] = x
+                raw = bits[0]
             else:
-                r = np.rint(x)
-                if r < s.lo:
-                    r = s.lo
+                if not np.isfinite(x):
+                    r = 0.0
                     clipped += 1
-                elif r > s.hi:
-                    r = s.hi
-                    clipped += 1
-            # signed: two's complement of the int64, masked to the signal's length below
-            raw = np.uint64(r) if s.kind == KIND_UINT else np.uint64(np.int64(r))
-            if s.length < 64:
-                raw &= (np.uint64(1) << np.uint64(s.length)) - np.uint64(1)
-        _insert(payload, nbytes, s.order, s.pos, s.length, raw)
+                else:
+                    r = np.rint(x)
+                    if r < s.lo:
+                        r = s.lo
+                        clipped += 1
+                    elif r > s.hi:
+                        r = s.hi
+                        clipped += 1
+                # signed: two's complement of the int64, masked to the signal's length below
+                raw = np.uint64(r) if s.kind == KIND_UINT else np.uint64(np.int64(r))
+                if s.length < 64:
+                    raw &= (np.uint64(1) << np.uint64(s.length)) - np.uint64(1)
+            _insert(payload, nbytes, s.order, s.pos, s.length, raw)
     return clipped
 
 
@@ -200,6 +221,6 @@ def warm() -> None:
     sigs[0] = (KIND_UINT, INTEL, 0, 8, 1.0, 0.0, 0, 0, 0.0, 255.0)
     bits = np.zeros(1, dtype=np.uint64)
     vals = np.zeros((1, 1))
-    buf = np.zeros(8, dtype=np.uint8)
-    decode(buf, 8, sigs, bits, vals)
-    encode(vals, sigs, 8, bits, buf)
+    buf = np.zeros((1, 8), dtype=np.uint8)
+    decode(buf, 1, 8, sigs, bits, vals)
+    encode(vals, 1, sigs, 8, bits, buf)

@@ -73,7 +73,8 @@ def test_decode_equals_cantools(layout, payload):
     data = payload[:nbytes]
     ref = msg.decode(data, decode_choices=False, scaling=True)
     out = np.zeros((1, len(sigs)))
-    cc.decode(np.frombuffer(data, np.uint8), nbytes, table, np.zeros(1, np.uint64), out)
+    cc.decode(np.frombuffer(data, np.uint8).reshape(1, -1), 1, nbytes, table,
+              np.zeros(1, np.uint64), out)
     for n, s in enumerate(sigs):
         want = float(ref[s[0]])
         got = out[0, n]
@@ -81,6 +82,23 @@ def test_decode_equals_cantools(layout, payload):
             assert np.isnan(got)
         else:
             assert got == want or abs(got - want) <= 1e-9 * max(1.0, abs(want)), s
+
+
+@settings(max_examples=40, deadline=None)
+@given(layouts(), st.lists(st.binary(min_size=64, max_size=64), min_size=2, max_size=9))
+def test_batch_decode_equals_frame_by_frame(layout, payloads):
+    """Decoding F frames in one call equals F single-frame decodes (packed rows included)."""
+    nbytes, sigs = layout
+    _, table = compiled(nbytes, sigs)
+    batch = np.frombuffer(b"".join(p[:nbytes] for p in payloads), np.uint8).reshape(
+        len(payloads), nbytes)
+    bits = np.zeros(1, np.uint64)
+    out = np.zeros((len(payloads), len(sigs)))
+    cc.decode(batch, len(payloads), nbytes, table, bits, out)
+    for f in range(len(payloads)):
+        one = np.zeros((1, len(sigs)))
+        cc.decode(batch[f:f + 1], 1, nbytes, table, bits, one)
+        np.testing.assert_array_equal(one[0], out[f])
 
 
 @settings(max_examples=150, deadline=None)
@@ -97,9 +115,9 @@ def test_encode_equals_cantools(layout, data):
             raw = data.draw(st.integers(int(lo), int(hi)))
         values[name] = raw * scale + offset
     ref = msg.encode(values, scaling=True, padding=False, strict=False)
-    buf = np.zeros(nbytes, dtype=np.uint8)
+    buf = np.zeros((1, nbytes), dtype=np.uint8)
     vals = np.array([[values[s[0]] for s in sigs]])
-    clipped = cc.encode(vals, table, nbytes, np.zeros(1, np.uint64), buf)
+    clipped = cc.encode(vals, 1, table, nbytes, np.zeros(1, np.uint64), buf)
     assert buf.tobytes() == ref
     assert clipped == 0
 
@@ -108,8 +126,8 @@ def test_motorola_example_by_hand():
     """12-bit signed Motorola at start bit 7 and 10-bit Intel at 20: -5 and 1000."""
     msg, table = compiled(8, [("A", "int", 12, "big_endian", 7, 1.0, 0.0),
                               ("B", "uint", 10, "little_endian", 20, 1.0, 0.0)])
-    buf = np.zeros(8, dtype=np.uint8)
-    cc.encode(np.array([[-5.0, 1000.0]]), table, 8, np.zeros(1, np.uint64), buf)
+    buf = np.zeros((1, 8), dtype=np.uint8)
+    cc.encode(np.array([[-5.0, 1000.0]]), 1, table, 8, np.zeros(1, np.uint64), buf)
     assert buf.tobytes().hex() == "ffb0803e00000000"
     assert msg.decode(buf.tobytes()) == {"A": -5, "B": 1000}
 
@@ -117,9 +135,9 @@ def test_motorola_example_by_hand():
 def test_saturation_and_nan_are_counted():
     _, table = compiled(8, [("A", "int", 8, "little_endian", 0, 0.1, 0.0),
                             ("B", "uint", 8, "little_endian", 8, 1.0, 0.0)])
-    buf = np.zeros(8, dtype=np.uint8)
-    n = cc.encode(np.array([[100.0, np.nan]]), table, 8, np.zeros(1, np.uint64), buf)
-    assert n == 2 and buf[0] == 127 and buf[1] == 0
+    buf = np.zeros((1, 8), dtype=np.uint8)
+    n = cc.encode(np.array([[100.0, np.nan]]), 1, table, 8, np.zeros(1, np.uint64), buf)
+    assert n == 2 and buf[0, 0] == 127 and buf[0, 1] == 0
 
 
 def test_signal_that_does_not_fit_is_refused():
