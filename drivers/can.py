@@ -17,7 +17,9 @@ udp_multicast all work from configuration alone.  Decoding and encoding never ca
 on the hot path: each layout is compiled once (``drivers.can_codec``).
 
 Robustness: unknown IDs are ignored and counted (``unknown``; IDs of the DBC that are not
-inputs, such as our own output echoed back by udp_multicast, go to ``other_dbc``); a frame
+inputs, such as our own output echoed back by udp_multicast, go to ``other_dbc``) — with
+``kernel_filter`` (the default) on udp_multicast and socketcan they are dropped by the kernel
+before Python sees them (``drivers.can_filter``), so they cost nothing and are not counted; a frame
 shorter than its message is counted (``wrong_length``) and its samples become a gap; error
 frames are counted; a bus error or bus-off closes the bus, which is reopened with capped
 exponential backoff (``bus_errors``, ``reopens``), while the pipeline keeps running and flags
@@ -40,6 +42,7 @@ import numpy as np
 from pydantic import Field, ValidationInfo, field_validator
 
 from drivers import can_codec as cc
+from drivers import can_filter
 from quatd.assembler import SeqUnwrapper
 from quatd.block import Block
 from quatd.config import Strict, TableConfig
@@ -69,6 +72,9 @@ class CanConfig(Strict):
     rcvbuf: int = Field(8 << 20, ge=4096)
     #: frames handled per read at most
     burst: int = Field(256, ge=1)
+    #: drop unwanted ids in the kernel (udp_multicast: a BPF socket filter; socketcan:
+    #: CAN_RAW filters).  Such frames are then not counted as ``unknown`` / ``other_dbc``.
+    kernel_filter: bool = True
     #: capped exponential backoff between bus reopen attempts, seconds
     reopen_min_s: float = Field(0.1, gt=0)
     reopen_max_s: float = Field(5.0, gt=0)
@@ -199,8 +205,17 @@ class BusHandle:
     """A python-can bus that reopens itself with capped exponential backoff after errors."""
 
     def __init__(self, settings: dict[str, Any], rcvbuf: int, backoff: tuple[float, float],
-                 counters: dict[str, int], name: str) -> None:
-        self.settings = settings
+                 counters: dict[str, int], name: str,
+                 accept_ids: list[int] | None = None, kernel_filter: bool = True) -> None:
+        self.settings = dict(settings)
+        #: the only ids this bus is read for (None: the bus is only written to)
+        self.accept_ids = accept_ids
+        self.kernel_filter = kernel_filter
+        if (kernel_filter and accept_ids and settings.get("interface") == "socketcan"
+                and "can_filters" not in settings):
+            self.settings["can_filters"] = [
+                {"can_id": i, "can_mask": 0x1FFFFFFF if i > 0x7FF else 0x7FF}
+                for i in accept_ids]
         self.rcvbuf = rcvbuf
         self.backoff_min, self.backoff_max = backoff
         self.delay = self.backoff_min
@@ -213,7 +228,17 @@ class BusHandle:
     def open(self) -> None:
         """Open now; raise if the very first open fails (a configuration problem)."""
         self.bus = can.Bus(**self.settings)
+        self._configure()
+
+    def _configure(self) -> None:
         self._raise_rcvbuf()
+        sock = can_filter.bus_socket(self.bus)
+        if sock is not None and self.kernel_filter:
+            try:
+                can_filter.attach(sock, self.accept_ids)
+            except OSError as exc:
+                log.warning("%s: kernel frame filter refused (%s): filtering in Python",
+                            self.name, exc)
 
     def _raise_rcvbuf(self) -> None:
         sock = getattr(self.bus, "socket", None)
@@ -233,7 +258,7 @@ class BusHandle:
         if self.bus is None and time.monotonic() >= self.next_try:
             try:
                 self.bus = can.Bus(**self.settings)
-                self._raise_rcvbuf()
+                self._configure()
             except Exception as exc:
                 self._schedule(exc)
                 return None
@@ -298,7 +323,9 @@ class CanSource(Source):
         self.bits = np.zeros(1, dtype=np.uint64)
         self.handle = BusHandle(options.bus, options.rcvbuf,
                                 (options.reopen_min_s, options.reopen_max_s), self.counters,
-                                f"can source {options.bus.get('channel', '')}")
+                                f"can source {options.bus.get('channel', '')}",
+                                accept_ids=[lay.frame_id for lay in self.layouts],
+                                kernel_filter=options.kernel_filter)
 
     def open(self) -> None:
         cc.warm()
@@ -452,9 +479,18 @@ class CanSink(Sink):
         self.k = table.sensors
         self.encoder = FrameEncoder(self.layouts, options.seq_bits)
         self.send_errors = 0
+        # the sink never reads its bus: the kernel drops what udp_multicast delivers to it
         self.handle = BusHandle(options.bus, options.rcvbuf,
                                 (options.reopen_min_s, options.reopen_max_s), self.counters,
-                                f"can sink {options.bus.get('channel', '')}")
+                                f"can sink {options.bus.get('channel', '')}",
+                                accept_ids=None, kernel_filter=options.kernel_filter)
+        # one reusable Message per frame of a block: only .data changes per send
+        self.messages = {
+            lay.name: [can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.extended,
+                                   is_fd=lay.fd, bitrate_switch=lay.fd,
+                                   data=bytes(lay.length))
+                       for _ in range(-(-table.block_size // lay.samples))]
+            for lay in self.layouts}
 
     def open(self) -> None:
         cc.warm()
@@ -479,10 +515,10 @@ class CanSink(Sink):
             if nframes * m > n:  # a short last block: repeat its last sample to fill
                 vals[n:nframes * m] = vals[n - 1]
             self.encoder.encode(lay, nframes)
+            msgs = self.messages[lay.name]
             for f in range(nframes):
-                msg = can.Message(arbitration_id=lay.frame_id, is_extended_id=lay.extended,
-                                  is_fd=lay.fd, bitrate_switch=lay.fd,
-                                  data=lay.payloads[f].tobytes())
+                msg = msgs[f]
+                msg.data = lay.payloads[f].tobytes()
                 try:
                     bus.send(msg, timeout=0.0)
                 except can.CanError as exc:  # a full transmit queue, or the bus is gone
@@ -519,6 +555,10 @@ class CanReadingsSender:
         self.sent = 0
         self.period = 1.0 / table.sample_rate_hz
         self.last_send_ns = 0
+        self.messages = {lay.name: can.Message(arbitration_id=lay.frame_id,
+                                               is_extended_id=lay.extended, is_fd=lay.fd,
+                                               bitrate_switch=lay.fd, data=bytes(lay.length))
+                         for lay in self.layouts}
 
     def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
                yaw: float, recv_ns: int = 0) -> None:
@@ -533,11 +573,10 @@ class CanReadingsSender:
             j += 1
             if j == lay.samples:
                 self.encoder.encode(lay, 1)
+                msg = self.messages[lay.name]
+                msg.data = lay.payloads[0].tobytes()
                 self.last_send_ns = time.monotonic_ns()
-                self.bus.send(can.Message(arbitration_id=lay.frame_id,
-                                          is_extended_id=lay.extended, is_fd=lay.fd,
-                                          bitrate_switch=lay.fd,
-                                          data=lay.payloads[0].tobytes()))
+                self.bus.send(msg)
                 self.sent += 1
                 j = 0
             self.pending[lay.name] = j

@@ -3,6 +3,8 @@
     quatd run --config FILE        run the service for one table
     quatd check-config FILE        exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
+    quatd bench hil --transport {can,modbus,udp} --rate HZ --sensors K --block N
+                    --seconds S --rounds R --json PATH [--report PNG]
     quatd demo                     the embedded demonstration (what `make demo` runs)
 """
 
@@ -76,6 +78,24 @@ def _status(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_hil(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from quatd.bench import Settings, hil, print_summary
+
+    st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
+                  block=args.block, seconds=args.seconds, rounds=args.rounds,
+                  with_relay=not args.no_relay, progress=args.progress)
+    res = hil(st, json_path=Path(args.json) if args.json else None,
+              report=Path(args.report) if args.report else None)
+    print_summary(res)
+    if args.json:
+        print(f"wrote {args.json}")
+    if res.get("report"):
+        print(f"report: {res['report']}")
+    return 0 if res["samples_lost"] == 0 else 1
+
+
 def _demo(args: argparse.Namespace) -> int:
     from quatd.bench import demo
 
@@ -101,6 +121,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", help="the daemon's configuration (to find its socket)")
     p.add_argument("--json", action="store_true", help="print the raw JSON document")
     p.set_defaults(fn=_status)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    bsub = p.add_subparsers(dest="bench", required=True)
+    h = bsub.add_parser("hil", help="loopback hardware-in-the-loop bench against a relay")
+    h.add_argument("--transport", choices=["can", "modbus", "udp"], default="can")
+    h.add_argument("--rate", type=float, default=4096.0, help="sample rate, Hz")
+    h.add_argument("--sensors", type=int, default=4)
+    h.add_argument("--block", type=int, default=8)
+    h.add_argument("--seconds", type=float, default=20.0, help="per round")
+    h.add_argument("--rounds", type=int, default=3)
+    h.add_argument("--json", help="write the results here")
+    h.add_argument("--report", help="write a PNG report here (needs matplotlib)")
+    h.add_argument("--no-relay", action="store_true", help="skip the relay rounds")
+    h.add_argument("--progress", action="store_true")
+    h.set_defaults(fn=_bench_hil)
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")
     p.add_argument("--seconds", type=float, default=8.0)

@@ -1,0 +1,88 @@
+"""The bench's floor: a bare relay over the same transport, with the same grouping.
+
+It collects a block of N input frames and sends them back unchanged — no decoding, no
+correction — so quatd's latency divided by the relay's isolates quatd's own work.
+
+    python -m quatd.relay can --channel 239.74.163.20 --port 43200 --block 8 \\
+        --in-id 0x100 --out-id 0x300
+    python -m quatd.relay udp --listen 127.0.0.1:9200 --to 127.0.0.1:9100
+
+Prints ``ready`` on stdout once listening; exits 0 on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import socket
+import sys
+
+
+def _stop(*_: object) -> None:
+    raise SystemExit(0)
+
+
+def relay_can(args: argparse.Namespace) -> None:
+    import can
+
+    from drivers import can_filter
+
+    bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port, fd=True)
+    # the same kernel filter quatd's CAN source uses: only the input id reaches Python
+    can_filter.attach(can_filter.bus_socket(bus), [args.in_id])
+    held: list[can.Message] = []
+    print("ready", flush=True)
+    try:
+        while True:
+            msg = bus.recv(1.0)
+            if msg is None or msg.arbitration_id != args.in_id:
+                continue
+            held.append(msg)
+            if len(held) == args.block:
+                for m in held:
+                    m.arbitration_id = args.out_id
+                    bus.send(m)
+                held.clear()
+    finally:
+        bus.shutdown()
+
+
+def relay_udp(args: argparse.Namespace) -> None:
+    from quatd.netaddr import parse_address
+
+    src, dst = parse_address(args.listen), parse_address(args.to)
+    rx = socket.socket(src.family, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    rx.bind(src.sockaddr)
+    tx = socket.socket(dst.family, socket.SOCK_DGRAM)
+    tx.connect(dst.sockaddr)
+    print("ready", flush=True)
+    while True:
+        data = rx.recv(70000)  # a datagram is already a block of N samples
+        try:
+            tx.send(data)
+        except OSError:
+            pass
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="quatd.relay", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="transport", required=True)
+    c = sub.add_parser("can")
+    c.add_argument("--channel", required=True)
+    c.add_argument("--port", type=int, required=True)
+    c.add_argument("--block", type=int, required=True)
+    c.add_argument("--in-id", type=lambda x: int(x, 0), required=True)
+    c.add_argument("--out-id", type=lambda x: int(x, 0), required=True)
+    u = sub.add_parser("udp")
+    u.add_argument("--listen", required=True)
+    u.add_argument("--to", required=True)
+    args = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    (relay_can if args.transport == "can" else relay_udp)(args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
