@@ -22,6 +22,7 @@ Transports: ``can`` (CAN FD over python-can's udp_multicast on loopback, the shi
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -238,7 +239,7 @@ address = "{self.out_addr}"
 """
         self.config = tmp / "quatd.toml"
         self.config.write_text(text)
-        cfg, _ = validate(__import__("tomllib").loads(text))
+        validate(__import__("tomllib").loads(text))  # fail early on a bad generated config
         self.block = Block(st.block, st.sensors)
         self.encoder = Encoder("hil", st.rate, "xyz", "g", st.sensors, "float64", frame="body",
                                with_angles=True)
@@ -267,10 +268,8 @@ address = "{self.out_addr}"
         if b.n < b.size:
             return math.nan  # not on the wire yet
         t = time.time()
-        try:
+        with contextlib.suppress(OSError):  # nobody bound yet: shows up as loss
             self.tx.send(self.encoder.encode(b))
-        except OSError:
-            pass  # nobody bound yet: counted as loss
         b.index += 1
         b.n = 0
         return t
@@ -315,12 +314,13 @@ def start_process(cmd: list[str], tmp: Path, kind: str) -> subprocess.Popen:
     if kind == "quatd":
         notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         path = tmp / "notify.sock"
-        with __import__("contextlib").suppress(FileNotFoundError):
+        with contextlib.suppress(FileNotFoundError):
             path.unlink()
         notify.bind(str(path))
         notify.settimeout(0.5)
         env["NOTIFY_SOCKET"] = str(path)
-    log = open(tmp / f"{kind}.log", "w+")  # never a pipe: a full pipe would stall the child
+    # a file, never a pipe: a full pipe would stall the child; closed by run_round
+    log = open(tmp / f"{kind}.log", "w+")  # noqa: SIM115
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE if kind == "relay"
                             else log, stderr=log, text=True)
     proc.log = log  # type: ignore[attr-defined]
@@ -390,6 +390,7 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.communicate()
+        proc.log.close()  # type: ignore[attr-defined]
     recv_at = np.full(n, np.nan)
     world: dict[int, np.ndarray] = {}
     for seq, t, w in got:

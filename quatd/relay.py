@@ -13,6 +13,7 @@ Prints ``ready`` on stdout once listening; exits 0 on SIGTERM.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import socket
 import sys
@@ -59,10 +60,8 @@ def relay_udp(args: argparse.Namespace) -> None:
     print("ready", flush=True)
     while True:
         data = rx.recv(70000)  # a datagram is already a block of N samples
-        try:
+        with contextlib.suppress(OSError):
             tx.send(data)
-        except OSError:
-            pass
 
 
 def main(argv: list[str] | None = None) -> int:
