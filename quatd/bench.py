@@ -17,7 +17,10 @@ rounds, each a fresh process, and the ratios are medians over rounds (this machi
 swings one run's p99 by up to 10×).
 
 Transports: ``can`` (CAN FD over python-can's udp_multicast on loopback, the shipped
-``config/can_fd.toml`` layout, K ≤ 4) and ``udp`` (msgpack block datagrams on 127.0.0.1).
+``config/can_fd.toml`` layout, K ≤ 4), ``udp`` (msgpack block datagrams on 127.0.0.1) and
+``modbus`` (Modbus TCP on 127.0.0.1: the controller's register map is served by this
+process, quatd polls it as a client, ``config/modbus_tcp.toml``).  For Modbus the relay
+output is the input slot's registers copied back, so its values are not checked.
 """
 
 from __future__ import annotations
@@ -301,7 +304,70 @@ address = "{self.out_addr}"
         self.tx.close()
 
 
-TRANSPORTS = {"can": CanTransport, "udp": UdpTransport}
+class ModbusTransport:
+    """Modbus TCP: this process serves the controller's register map (input and output
+    rings, ``drivers.modbus_sim``); quatd polls it as a client and writes results back."""
+
+    def __init__(self, st: Settings, tmp: Path) -> None:
+        from drivers.modbus_sim import ModbusController
+
+        self.st = st
+        self.ctl = ModbusController(st.sensors, st.rate)
+        self.ctl.open()
+        text = (CONFIG_DIR / "modbus_tcp.toml").read_text()
+        text = text.replace("port = 5020", f"port = {self.ctl.port}")
+        text = text.replace("sample_rate_hz = 1024", f"sample_rate_hz = {st.rate:g}")
+        text = text.replace("block_size = 8", f"block_size = {st.block}")
+        text = text.replace("sensors = 4", f"sensors = {st.sensors}")
+        text += f'\n[daemon]\ncontrol_socket = "{tmp / "ctl.sock"}"\n'
+        self.config = tmp / "quatd.toml"
+        self.config.write_text(text)
+        validate(__import__("tomllib").loads(text))
+        self.pending: list[int] = []
+        self.body = np.zeros((st.block, st.sensors, 3))
+        self.angles = np.zeros((st.block, 3))
+
+    def daemon_cmd(self) -> list[str]:
+        return [sys.executable, "-m", "quatd.cli", "run", "--config", str(self.config)]
+
+    def relay_cmd(self) -> list[str]:
+        return [sys.executable, "-m", "quatd.relay", "modbus", "--port", str(self.ctl.port),
+                "--sensors", str(self.st.sensors), "--rate", f"{self.st.rate:g}"]
+
+    def reset(self) -> None:
+        from drivers import modbus_sim as ms
+        from drivers.modbus import Counter
+
+        self.pending.clear()
+        self.ctl.read_upto = 0
+        self.ctl.written = 0
+        for m in (ms.INPUT, ms.OUTPUT):  # counters back to 0 for the new round
+            self.ctl.io.write(m.counter_address, Counter(m).encode(0))
+
+    def send(self, s: int, body: np.ndarray, angles: np.ndarray) -> float:
+        j = len(self.pending)
+        self.body[j] = body
+        self.angles[j] = angles
+        self.pending.append(s)
+        if len(self.pending) < self.st.block:
+            return math.nan
+        t = time.time()  # a controller publishes a block of samples at a time
+        self.ctl.push(np.array(self.pending), self.body, self.angles)
+        self.pending.clear()
+        return t
+
+    def poll(self, timeout: float, sink: list) -> None:
+        time.sleep(max(0.0, min(timeout, 0.0005)))
+        seq, _, world = self.ctl.pull()
+        t = time.time()
+        for i, s in enumerate(seq):
+            sink.append((int(s), t, world[i].copy()))
+
+    def close(self) -> None:
+        self.ctl.close()
+
+
+TRANSPORTS = {"can": CanTransport, "udp": UdpTransport, "modbus": ModbusTransport}
 
 
 # --- one round ---------------------------------------------------------------------------

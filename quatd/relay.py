@@ -6,6 +6,7 @@ correction — so quatd's latency divided by the relay's isolates quatd's own wo
     python -m quatd.relay can --channel 239.74.163.20 --port 43200 --block 8 \\
         --in-id 0x100 --out-id 0x300
     python -m quatd.relay udp --listen 127.0.0.1:9200 --to 127.0.0.1:9100
+    python -m quatd.relay modbus --port 5020 --sensors 4 --rate 1024
 
 Prints ``ready`` on stdout once listening; exits 0 on SIGTERM.
 """
@@ -64,6 +65,39 @@ def relay_udp(args: argparse.Namespace) -> None:
             tx.send(data)
 
 
+def relay_modbus(args: argparse.Namespace) -> None:
+    """Poll the controller's input ring as quatd does and copy each new slot's registers,
+    unchanged, into its output ring (as many registers as quatd's output slot), then the
+    counter."""
+    import time
+
+    from pymodbus.client import ModbusTcpClient
+
+    vin, vout = (3 * args.sensors + 3) * 2, (1 + 3 * args.sensors) * 2  # float32 registers
+    c = ModbusTcpClient("127.0.0.1", port=args.port, timeout=1, retries=0)
+    if not c.connect():
+        raise SystemExit("relay: cannot connect")
+    print("ready", flush=True)
+    cnt = c.read_holding_registers(0, count=2, device_id=1).registers
+    nxt = (cnt[0] << 16) | cnt[1]
+    interval = max(1, args.slots // 4) / args.rate
+    while True:
+        time.sleep(interval)
+        cnt = c.read_holding_registers(0, count=2, device_id=1).registers
+        top = (cnt[0] << 16) | cnt[1]
+        nxt = max(nxt, top - args.slots + 1)
+        while nxt < top:
+            slot = nxt % args.slots
+            take = min(top - nxt, args.slots - slot, 125 // vin)
+            regs = c.read_holding_registers(2 + slot * vin, count=take * vin,
+                                            device_id=1).registers
+            out = [r for i in range(take) for r in regs[i * vin:i * vin + vout]]
+            for j in range(0, len(out), 120):
+                c.write_registers(4002 + slot * vout + j, out[j:j + 120], device_id=1)
+            nxt += take
+        c.write_registers(4000, [top >> 16, top & 0xFFFF], device_id=1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="quatd.relay", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="transport", required=True)
@@ -73,13 +107,18 @@ def main(argv: list[str] | None = None) -> int:
     c.add_argument("--block", type=int, required=True)
     c.add_argument("--in-id", type=lambda x: int(x, 0), required=True)
     c.add_argument("--out-id", type=lambda x: int(x, 0), required=True)
+    m = sub.add_parser("modbus")
+    m.add_argument("--port", type=int, required=True)
+    m.add_argument("--sensors", type=int, required=True)
+    m.add_argument("--rate", type=float, required=True)
+    m.add_argument("--slots", type=int, default=64)
     u = sub.add_parser("udp")
     u.add_argument("--listen", required=True)
     u.add_argument("--to", required=True)
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    (relay_can if args.transport == "can" else relay_udp)(args)
+    {"can": relay_can, "udp": relay_udp, "modbus": relay_modbus}[args.transport](args)
     return 0
 
 

@@ -1,0 +1,43 @@
+"""Smoke runs of the loopback HIL bench for every transport, and of the demo."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from quatd.bench import Settings, hil
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.mark.parametrize(("transport", "rate", "tol"), [("udp", 2048, 1e-9),
+                                                         ("can", 2048, 1e-5),
+                                                         ("modbus", 1024, 1e-5)])
+def test_hil_smoke(transport, rate, tol, tmp_path):
+    st = Settings(transport=transport, rate=rate, sensors=4, block=8, seconds=1.5, rounds=1)
+    res = hil(st, json_path=tmp_path / "r.json")
+    assert res["samples_sent"] == int(1.5 * rate)
+    assert res["samples_lost"] == 0
+    assert res["max_error"] <= tol
+    assert res["max_distortion"] > 0.05  # uncorrected, the readings are plainly wrong
+    assert res["latency_us"]["p50"] > 0 and res["relay_latency_us"]["p50"] > 0
+    assert res["cpu_percent"] > 0
+    saved = json.loads((tmp_path / "r.json").read_text())
+    for key in ("transport", "sample_rate_hz", "block_size", "sensors", "seconds", "rounds",
+                "samples_sent", "samples_received", "samples_lost", "latency_us",
+                "relay_latency_us", "latency_ratio_p50", "latency_ratio_p99", "max_error",
+                "max_distortion", "cpu_percent", "relay_cpu_percent", "per_round"):
+        assert key in saved
+    assert set(saved["latency_us"]) == {"p50", "p99", "p999", "max"}
+
+
+def test_demo_runs_and_writes_its_report():
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", "demo", "--seconds", "2"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "every sample corrected" in r.stdout and "lost 0" in r.stdout
+    assert (ROOT / "benchmarks" / "results" / "demo.png").stat().st_size > 10_000

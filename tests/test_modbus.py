@@ -1,0 +1,361 @@
+"""Modbus TCP and RTU: register codec against pymodbus, end to end against the simulator's
+truth, interop with an independent implementation (pyModbusTCP), and a server restart."""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymodbus.client import ModbusTcpClient
+
+from drivers import modbus_regs as mr
+from drivers.modbus_sim import INPUT, OUTPUT, ModbusController
+from drivers.sim import SimSource
+from quatd.config import ConfigError, validate
+from quatd.pipeline import Pipeline
+from quatd.status import Status
+
+ROOT = Path(__file__).resolve().parent.parent
+DT = ModbusTcpClient.DATATYPE
+PM = {"int16": DT.INT16, "uint16": DT.UINT16, "int32": DT.INT32, "uint32": DT.UINT32,
+      "float32": DT.FLOAT32, "float64": DT.FLOAT64}
+
+
+def _swap_bytes(regs: list[int]) -> list[int]:
+    return [((r >> 8) | (r << 8)) & 0xFFFF for r in regs]
+
+
+def pymodbus_registers(value: float, dtype: str, order: str) -> list[int]:
+    """The oracle: pymodbus for word order; BADC / DCBA are its output byte-swapped."""
+    word = "little" if order in ("CDAB", "DCBA") else "big"
+    v = int(value) if "int" in dtype else value
+    regs = ModbusTcpClient.convert_to_registers(v, PM[dtype], word_order=word)
+    return _swap_bytes(regs) if order in ("BADC", "DCBA") else regs
+
+
+value_for = {
+    "int16": st.integers(-(2**15), 2**15 - 1), "uint16": st.integers(0, 2**16 - 1),
+    "int32": st.integers(-(2**31), 2**31 - 1), "uint32": st.integers(0, 2**32 - 1),
+    "float32": st.floats(width=32, allow_nan=False, allow_infinity=False),
+    "float64": st.floats(allow_nan=False, allow_infinity=False),
+}
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(list(PM)), st.sampled_from(mr.ORDERS), st.data())
+def test_register_codec_equals_pymodbus(dtype, order, data):
+    values = data.draw(st.lists(value_for[dtype], min_size=1, max_size=20))
+    regs = [r for v in values for r in pymodbus_registers(v, dtype, order)]
+    got = mr.decode(np.array(regs, dtype=np.uint16), dtype, order)
+    np.testing.assert_array_equal(got, np.array(values, dtype=np.float64))
+    enc, bad = mr.encode(np.array(values, dtype=np.float64), dtype, order)
+    assert enc.tolist() == regs and bad == 0
+
+
+def test_register_codec_scale_offset_and_saturation():
+    regs, bad = mr.encode(np.array([0.5, -3.2768, 10.0, np.nan]), "int16", "ABCD", 1e-4, 0.0)
+    assert bad == 2
+    back = mr.decode(regs, "int16", "ABCD", 1e-4, 0.0)
+    np.testing.assert_allclose(back, [0.5, -3.2768, 3.2767, 0.0], atol=1e-12)
+
+
+# --- end to end over TCP -----------------------------------------------------------------
+
+
+def sim_truth(k: int, rate: float, n: int) -> dict:
+    cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate},
+                          "source": [{"driver": "sim", "profile": "sine",
+                                      "rotation_deg": 15.0}], "sink": [{"driver": "memory"}]})
+    return SimSource(opts[("source", 0)], cfg.table).truth(np.arange(n))
+
+
+def regmap(m, **kw) -> dict:
+    return {"counter_address": m.counter_address, "data_address": m.data_address,
+            "slots": m.slots, **kw}
+
+
+def client_pipeline(k, rate, transport, **conn) -> Pipeline:
+    common = {"driver": "modbus", "transport": transport, "timeout_s": 0.5, **conn}
+    cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate, "block_size": 8},
+                          "source": [{**common, "registers": regmap(INPUT)}],
+                          "sink": [{**common, "registers": regmap(OUTPUT)},
+                                   {"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    return p
+
+
+def stream(ctl: ModbusController, p: Pipeline, tr: dict, n: int, chunk: int = 16):
+    deadline = time.monotonic() + 5
+    while p.sources[0].next is None and time.monotonic() < deadline:  # first counter read
+        p.step(0.01)
+    pulled = []
+    for s0 in range(0, n, chunk):
+        seq = np.arange(s0, min(n, s0 + chunk))
+        ctl.push(seq, tr["body"][seq], tr["angles"][seq])
+        end = time.monotonic() + 5
+        while p.counters.samples_out < seq[-1] + 1 and time.monotonic() < end:
+            p.step(0.005)
+        pulled.append(ctl.pull())
+    return [np.concatenate([x[i] for x in pulled]) for i in range(3)]
+
+
+def test_tcp_end_to_end_against_truth():
+    k, rate, n = 4, 1024.0, 512
+    ctl = ModbusController(k, rate)
+    ctl.open()
+    p = client_pipeline(k, rate, "tcp", port=ctl.port)
+    try:
+        seq, status, world = stream(ctl, p, sim_truth(k, rate, n), n)
+    finally:
+        p.close()
+        ctl.close()
+    tr = sim_truth(k, rate, n)
+    np.testing.assert_array_equal(seq, np.arange(n))
+    assert np.all(status == 0)
+    assert np.max(np.abs(world - tr["world"])) <= 1e-5  # float32 registers
+    assert np.max(np.abs(tr["body"] - tr["world"])) > 0.05
+    assert p.sources[0].counters["samples"] == n
+
+
+@pytest.fixture
+def pty_pair(tmp_path):
+    if shutil.which("socat") is None:
+        pytest.skip("socat not installed (.ci/run installs it)")
+    a, b = tmp_path / "ttyA", tmp_path / "ttyB"
+    proc = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                            stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 10
+    while not (a.exists() and b.exists()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    yield str(a), str(b)
+    proc.terminate()
+    proc.wait(5)
+
+
+def test_rtu_end_to_end_over_a_socat_pty_pair(pty_pair):
+    k, rate, n = 1, 100.0, 96
+    a, b = pty_pair
+    ctl = ModbusController(k, rate, transport="rtu", serial_port=a, baudrate=115200)
+    ctl.open()
+    p = client_pipeline(k, rate, "rtu", serial_port=b, baudrate=115200)
+    try:
+        seq, status, world = stream(ctl, p, sim_truth(k, rate, n), n, chunk=8)
+    finally:
+        p.close()
+        ctl.close()
+    tr = sim_truth(k, rate, n)
+    np.testing.assert_array_equal(seq, np.arange(n))
+    assert np.all(status == 0)
+    assert np.max(np.abs(world - tr["world"])) <= 1e-5
+
+
+def test_exception_responses_and_missing_server_are_counted():
+    ctl = ModbusController(1, 100.0)
+    ctl.open()
+    cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0},
+                          "source": [{"driver": "modbus", "port": ctl.port, "registers": {
+                              "counter_address": 60000, "data_address": 60002}}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    for _ in range(20):
+        p.step(0.01)
+    c = dict(p.sources[0].counters)
+    p.close()
+    ctl.close()
+    assert c.get("exceptions", 0) >= 1  # ILLEGAL ADDRESS beyond the map
+    with socketless_port() as port:
+        cfg, opts = validate({"table": {"sensors": 1},
+                              "source": [{"driver": "modbus", "port": port,
+                                          "reconnect_min_s": 0.05}],
+                              "sink": [{"driver": "memory"}]})
+        p = Pipeline.from_config(cfg, opts)
+        p.open()
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.5:
+            p.step(0.02)
+        c = dict(p.sources[0].counters)
+        p.close()
+    assert 2 <= c["connect_failures"] <= 8  # capped exponential backoff: no busy loop
+
+
+class socketless_port:
+    """A TCP port with nothing listening on it."""
+
+    def __enter__(self) -> int:
+        import socket
+
+        s = socket.socket()
+        s.bind(("127.0.0.1", 0))
+        self.port = s.getsockname()[1]
+        s.close()
+        return self.port
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
+def test_config_errors():
+    with pytest.raises(ConfigError) as ei:
+        validate({"table": {"block_size": 128},
+                  "source": [{"driver": "modbus", "transport": "rtu"}],
+                  "sink": [{"driver": "modbus", "registers": {"table": "input", "slots": 8}}]})
+    text = "\n".join(ei.value.problems)
+    assert "needs serial_port" in text and "cannot write input registers" in text
+    assert "sink.0.registers.slots: the ring must hold a whole block" in text
+
+
+# --- interop with an independent implementation ---------------------------------------
+
+
+def _py_values(regs: list[int], dtype: str, order: str) -> list[float]:
+    """Independent decoding: struct on the byte order, no quatd code."""
+    w = {"float32": 2, "float64": 4, "int16": 1, "uint16": 1, "int32": 2, "uint32": 2}[dtype]
+    fmt = {"float32": ">f", "float64": ">d", "int16": ">h", "uint16": ">H", "int32": ">i",
+           "uint32": ">I"}[dtype]
+    out = []
+    for i in range(0, len(regs), w):
+        group = regs[i:i + w]
+        if order in ("CDAB", "DCBA"):
+            group = group[::-1]
+        if order in ("BADC", "DCBA"):
+            group = _swap_bytes(group)
+        out.append(struct.unpack(fmt, b"".join(g.to_bytes(2, "big") for g in group))[0])
+    return out
+
+
+def _py_registers(values: list[float], dtype: str, order: str) -> list[int]:
+    fmt = {"float32": ">f", "float64": ">d"}[dtype]
+    regs = []
+    for v in values:
+        b = struct.pack(fmt, v)
+        group = [int.from_bytes(b[i:i + 2], "big") for i in range(0, len(b), 2)]
+        if order in ("BADC", "DCBA"):
+            group = _swap_bytes(group)
+        if order in ("CDAB", "DCBA"):
+            group = group[::-1]
+        regs += group
+    return regs
+
+
+@pytest.mark.parametrize("order", mr.ORDERS)
+def test_independent_client_reads_what_quatd_serves_and_writes_what_it_reads(order):
+    from pyModbusTCP.client import ModbusClient
+
+    k, rate, slots = 2, 1000.0, 32
+    regs = {"word_order": order, "dtype": "float32", "slots": slots}
+    cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate, "block_size": 8},
+                          "source": [{"driver": "modbus", "mode": "server", "port": 0,
+                                      "registers": regs}],
+                          "sink": [{"driver": "modbus", "mode": "server", "port": 0,
+                                    "registers": regs}, {"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    src_port = p.sources[0].io.port
+    out_port = p.sinks[0].io.port
+    writer = ModbusClient(host="127.0.0.1", port=src_port, auto_open=True, timeout=2)
+    reader = ModbusClient(host="127.0.0.1", port=out_port, auto_open=True, timeout=2)
+    tr = sim_truth(k, rate, 24)
+    try:
+        deadline = time.monotonic() + 5
+        while p.sources[0].next is None and time.monotonic() < deadline:
+            p.step(0.01)
+        vps = 3 * k + 3
+        for s in range(24):  # the independent client writes samples into quatd's ring
+            vals = [*tr["body"][s].reshape(-1), *tr["angles"][s]]
+            assert writer.write_multiple_registers(2 + (s % slots) * vps * 2,
+                                                   _py_registers(vals, "float32", order))
+            cnt = s + 1
+            cnt_regs = [cnt >> 16, cnt & 0xFFFF]
+            if order in ("CDAB", "DCBA"):
+                cnt_regs = cnt_regs[::-1]
+            if order in ("BADC", "DCBA"):
+                cnt_regs = _swap_bytes(cnt_regs)
+            assert writer.write_multiple_registers(0, cnt_regs)
+            if s % 8 == 7:
+                end = time.monotonic() + 5
+                while p.counters.samples_out < s + 1 and time.monotonic() < end:
+                    p.step(0.005)
+        mem = p.sinks[1].arrays()
+        np.testing.assert_array_equal(mem["seq"], np.arange(24))
+        # and reads quatd's output ring back: status + world per slot
+        ovps = 1 + 3 * k
+        for s in range(24):
+            raw = reader.read_holding_registers(2 + (s % slots) * ovps * 2, ovps * 2)
+            vals = _py_values(raw, "float32", order)
+            assert vals[0] == 0.0
+            np.testing.assert_allclose(vals[1:], mem["world"][s].reshape(-1), atol=1e-6)
+            np.testing.assert_allclose(vals[1:], tr["world"][s].reshape(-1), atol=1e-5)
+    finally:
+        writer.close()
+        reader.close()
+        p.close()
+
+
+# --- fault: the controller dies and comes back -------------------------------------
+
+
+def test_server_killed_and_restarted_mid_stream(tmp_path):
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    epoch = time.time() + 1.0
+    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate", "500",
+           "--sensors", "1", "--seconds", "30", "--epoch", str(epoch)]
+
+    def start() -> subprocess.Popen:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, text=True)
+        assert proc.stdout.readline().strip() == "ready"
+        return proc
+
+    ctl = start()
+    cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 500.0, "block_size": 4},
+                          "assembler": {"reorder_window": 2},
+                          "source": [{"driver": "modbus", "port": port, "timeout_s": 0.2,
+                                      "reconnect_min_s": 0.05, "reconnect_max_s": 0.2,
+                                      "registers": regmap(INPUT)}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    try:
+        def run_for(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                p.step(0.01)
+
+        run_for(2.0)
+        before = p.counters.samples_out
+        assert before > 300
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(5)
+        run_for(1.0)  # the pipeline keeps running while the controller is gone
+        ctl = start()
+        run_for(2.0)
+    finally:
+        ctl.send_signal(signal.SIGTERM)
+        ctl.wait(5)
+        p.close()
+    c = p.sources[0].counters
+    assert c.get("disconnects", 0) + c.get("timeouts", 0) >= 1 and c["reconnects"] >= 1
+    out = p.sinks[0].arrays()
+    assert p.counters.samples_out > before + 300  # resumed
+    assert p.counters.gaps >= 200  # about a second at 500 Hz was lost, and counted
+    flagged = out["seq"][(out["status"] & Status.GAP_BEFORE) != 0]
+    assert len(flagged) >= 1
+    assert np.all(np.diff(out["seq"]) > 0)
+    tr = sim_truth(1, 500.0, int(out["seq"].max()) + 1)
+    assert np.max(np.abs(out["world"] - tr["world"][out["seq"]])) <= 1e-5
