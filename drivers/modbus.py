@@ -126,6 +126,7 @@ class ClientIO:
         self.delay = cfg.reconnect_min_s
         self.next_try = 0.0
         self.connected = False
+        self.ever_connected = False
 
     def _make(self) -> Any:
         from pymodbus import FramerType
@@ -152,9 +153,10 @@ class ClientIO:
             self.client = self._make()
         if self.client.connect():
             self.connected = True
-            if self.counters.get("disconnects"):
+            if self.ever_connected:
                 self._count("reconnects")
                 log.info("%s: reconnected", self.name)
+            self.ever_connected = True
             self.delay = self.cfg.reconnect_min_s
             return True
         self._lost("connect failed")

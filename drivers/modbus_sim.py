@@ -23,7 +23,15 @@ import time
 import numpy as np
 
 from drivers import modbus_regs as mr
-from drivers.modbus import Counter, ModbusConfig, RegisterMap, ServerIO, map_size, slot_values
+from drivers.modbus import (
+    NO_SAMPLE,
+    Counter,
+    ModbusConfig,
+    RegisterMap,
+    ServerIO,
+    map_size,
+    slot_values,
+)
 
 INPUT = RegisterMap(counter_address=0, data_address=2, slots=64)
 OUTPUT = RegisterMap(counter_address=4000, data_address=4002, slots=64)
@@ -71,7 +79,11 @@ class ModbusController:
         self.io.write(r.counter_address, Counter(r).encode(self.written))
 
     def pull(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """New samples in the output ring since the last pull: seq, status, world (n, K, 3)."""
+        """New samples in the output ring since the last pull: seq, status, world (n, K, 3).
+
+        Like any ring reader, samples overwritten before they could be read are skipped
+        (they show up as loss), and NO_SAMPLE slots are not returned.
+        """
         r = self.out
         vps = slot_values(self.k, "out")
         w = mr.words(r.dtype)
@@ -89,8 +101,14 @@ class ModbusController:
             done += take
         status = mr.decode(raw[:, :w].reshape(-1), r.dtype, r.word_order)
         world = mr.decode(raw[:, w:].reshape(-1), r.dtype, r.word_order, r.scale, r.offset)
+        # slots the writer may have reused while we were reading them are not trusted
+        c2 = Counter(r).decode(self.io.read("holding", r.counter_address, 2))
+        keep = seq >= c2 - r.slots + 1
+        # a slot quatd wrote for a sample that never reached it is not a sample
+        keep &= status != NO_SAMPLE
         self.read_upto = c
-        return seq, status.astype(np.uint16), world.reshape(len(seq), self.k, 3)
+        return (seq[keep], status[keep].astype(np.uint16),
+                world.reshape(len(seq), self.k, 3)[keep])
 
     def close(self) -> None:
         self.io.close()

@@ -139,17 +139,17 @@ class _Base:
         """Complete samples (all sensors and attitude) in bulk; see ``Readings.samples``."""
         rn = recv_ns or time.monotonic_ns()
         for r in range(len(t)):
-            s = None if seq is None else int(seq[r])
-            self.accel_all(s, float(t[r]), accel[r], rn)
-            a = angles[r]
+            s = None if seq is None or seq[r] < 0 else int(seq[r])  # -1: "no counter"
+            a = angles[r]  # attitude first: a time join can then use it for this sample
             self.attitude(s, float(t[r]), float(a[0]), float(a[1]), float(a[2]), rn)
+            self.accel_all(s, float(t[r]), accel[r], rn)
 
     def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
                yaw: float, recv_ns: int = 0) -> None:
         """One complete sample (all K sensors and the attitude) from one frame."""
         rn = recv_ns or time.monotonic_ns()
+        self.attitude(seq, t, roll, pitch, yaw, rn)  # first, for the time join's sake
         self.accel_all(seq, t, values, rn)
-        self.attitude(seq, t, roll, pitch, yaw, rn)
 
     def accel_all(self, seq: int | None, t: float, values: np.ndarray, recv_ns: int = 0) -> None:
         rn = recv_ns or time.monotonic_ns()
@@ -196,19 +196,18 @@ class SeqAssembler(_Base):
             self.next_seq = seq
             self.max_seq = seq - 1
         elif seq < self.next_seq:
-            if self.next_seq - seq > self.ring:  # counter restarted: resynchronise
-                self.flush()
-                self.c.resyncs += 1
-                self.next_seq = seq
-                self.max_seq = seq - 1
-                self.pending_gap = True
-            else:
-                idx = seq & self.rmask
-                if self.tag[idx] == seq and self.done[idx]:
-                    self.c.duplicates += 1
-                else:
-                    self.c.late += 1
+            idx = seq & self.rmask
+            if self.tag[idx] == seq and self.done[idx]:  # already published: a duplicate
+                self.c.duplicates += 1
                 return -1
+            if self.next_seq - seq <= self.ring:
+                self.c.late += 1
+                return -1
+            self.flush()  # far behind and not a duplicate: the counter restarted
+            self.c.resyncs += 1
+            self.next_seq = seq
+            self.max_seq = seq - 1
+            self.pending_gap = True
         if seq >= self.next_seq + self.ring:  # far ahead: resolve what is pending, then jump
             self._drain(force_until=self.max_seq)
             if seq >= self.next_seq + self.ring:
@@ -478,6 +477,7 @@ class TimeAssembler(_Base):
         self.last_seq: int | None = None
         self.pending_gap = False  # a gap was seen in the input before the next sample
         self.dropped_gap = False  # a sample was dropped (stale policy) before the next output
+        self.rejected: tuple[int | None, float] | None = None  # the last refused sample
 
     # -- intake ---------------------------------------------------------------------------
 
@@ -488,8 +488,12 @@ class TimeAssembler(_Base):
             same = (seq == self.p_seq[cur]) if seq is not None else (t == self.p_t[cur])
             if not same:
                 self._close()
-        if not self.open and not self._start(seq, t, recv_ns):
-            return
+        if not self.open:
+            if (seq, t) == self.rejected:
+                return  # another sensor of a sample already refused (and counted once)
+            if not self._start(seq, t, recv_ns):
+                self.rejected = (seq, t)
+                return
         cur = (self.tail - 1) & (self.cap - 1)
         bit = 1 << sensor
         if self.p_mask[cur] & bit:

@@ -71,6 +71,8 @@ class RoundResult:
     cpu_percent: float
     max_error: float = math.nan
     world: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
+    #: stream time (s) of each latency figure's block
+    latency_t: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def summary(self) -> dict:
         lat = self.latency_us
@@ -417,8 +419,9 @@ def _log(proc: subprocess.Popen) -> str:
     return proc.log.read()  # type: ignore[attr-defined]
 
 
-def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=None
-              ) -> RoundResult:
+def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=None,
+              monitor=None) -> RoundResult:
+    """One round against a fresh process; ``monitor(pid, elapsed_s)`` is called each second."""
     proc = start_process(tr.daemon_cmd() if kind == "quatd" else tr.relay_cmd(), tmp, kind)
     tr.reset()
     n = int(st.seconds * st.rate)
@@ -439,9 +442,12 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
                 continue
             sent_at[i] = tr.send(i, body[i], angles[i])  # NaN while a datagram fills
             i += 1
-            if on_progress is not None and now >= next_progress:
+            if now >= next_progress:
                 next_progress = now + 1.0
-                on_progress(i, now - t0, got)
+                if on_progress is not None:
+                    on_progress(i, now - t0, got)
+                if monitor is not None:
+                    monitor(proc.pid, now - t0)
         end = time.monotonic() + 2.0
         while time.monotonic() < end:
             before = len(got)
@@ -466,8 +472,9 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
                 world[seq] = w
     last = np.arange(st.block - 1, n, st.block)  # each block's last sample
     lat = (recv_at[last] - sent_at[last]) * 1e6
-    lat = lat[np.isfinite(lat)]
-    res = RoundResult(kind, n, int(np.sum(np.isfinite(recv_at))), lat, cpu, world=world)
+    timed = np.isfinite(lat)
+    res = RoundResult(kind, n, int(np.sum(np.isfinite(recv_at))), lat[timed], cpu,
+                      world=world, latency_t=last[timed] / st.rate)
     if world:
         seqs = np.fromiter(world, dtype=np.int64)
         w = np.stack([world[s] for s in seqs])

@@ -1,0 +1,395 @@
+"""Fault injection against a real ``quatd run`` process (one test per row of RELIABILITY.md).
+
+Every test drives the daemon into a fault, checks the defined behaviour (flag, count, log,
+recover) from its published output and its control-socket counters, and checks that it is
+still alive and correct afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim import SimSource
+from quatd.block import Block
+from quatd.client import Subscriber
+from quatd.config import validate
+from quatd.status import Status
+from quatd.wire import Encoder
+from tests.faults import QuatdProcess, sim_config
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config"
+
+
+def collect(sub: Subscriber, seconds: float) -> list:
+    out, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        m = sub.recv(timeout=0.1)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def truth_for(seq: np.ndarray, rate: float, **sim) -> dict:
+    cfg, opts = validate({"table": {"sensors": 4, "sample_rate_hz": rate},
+                          "source": [{"driver": "sim", "profile": "sine",
+                                      "rotation_deg": 15.0, **sim}],
+                          "sink": [{"driver": "memory"}]})
+    return SimSource(opts[("source", 0)], cfg.table).truth(seq)
+
+
+def joined(msgs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return (np.concatenate([m.seq for m in msgs]), np.concatenate([m.status for m in msgs]),
+            np.concatenate([m.data for m in msgs]))
+
+
+def test_nan_and_inf_input_is_flagged_never_leaked(tmp_path):
+    with Subscriber("127.0.0.1:0") as sub, QuatdProcess(
+            tmp_path, sim_config(sub.address, nan_prob=0.01, nan_burst=3)) as q:
+        msgs = collect(sub, 2.5)
+        snap = q.status()
+    seq, st, data = joined(msgs)
+    bad = (st & Status.INVALID_INPUT) != 0
+    assert bad.any() and snap["counters"]["invalid"] >= bad.sum()
+    assert np.all(np.isfinite(data[~bad]))  # nothing non-finite goes out unflagged
+    assert np.all(np.isnan(data[bad]).any(axis=(1, 2)))
+    tr = truth_for(seq, 1024)
+    assert np.max(np.abs(data[~bad] - tr["world"][~bad])) <= 1e-9
+
+
+def test_sequence_gaps_duplicates_and_reordering(tmp_path):
+    faults = {"drop_prob": 0.02, "dup_prob": 0.02, "reorder_prob": 0.05, "frames": "split",
+              "seed": 11}
+    with Subscriber("127.0.0.1:0") as sub, QuatdProcess(
+            tmp_path, sim_config(sub.address, **faults)) as q:
+        msgs = collect(sub, 2.5)
+        c = q.status()["counters"]
+    seq, st, data = joined(msgs)
+    assert np.all(np.diff(seq) > 0)  # in order, no duplicate ever published
+    assert c["gaps"] > 0 and c["duplicates"] > 0 and c["reordered"] > 0
+    jumps = np.flatnonzero(np.diff(seq) > 1) + 1
+    assert np.all(st[jumps] & Status.GAP_BEFORE)
+    ok = st == 0
+    tr = truth_for(seq, 1024, seed=11)
+    assert np.max(np.abs(data[ok] - tr["world"][ok])) <= 1e-9
+
+
+def test_attitude_stream_stopping_goes_stale(tmp_path):
+    cfg = sim_config("127.0.0.1:9", attitude_stop_s=1.0, frames="split",
+                     assembler='stale_timeout_s = 0.05\nstale_policy = "passthrough"')
+    with Subscriber("127.0.0.1:0") as sub:
+        cfg = cfg.replace("127.0.0.1:9", sub.address)
+        with QuatdProcess(tmp_path, cfg) as q:
+            msgs = collect(sub, 2.5)
+            c = q.status()["counters"]
+    seq, st, data = joined(msgs)
+    t = seq / 1024
+    late = t > 1.0 + 0.06
+    assert late.any()
+    assert np.all(st[late] == Status.STALE | Status.PASSTHROUGH)
+    assert np.all(st[t < 1.0] == 0)
+    assert c["stale"] >= late.sum() and c["passthrough"] >= late.sum()
+    tr = truth_for(seq, 1024)  # passthrough publishes the raw body-frame readings
+    np.testing.assert_allclose(data[late], tr["body"][late], atol=1e-12)
+
+
+@pytest.fixture
+def multicast_route():
+    from tests.test_can import multicast_on_loopback  # noqa: F401 (documented set-up)
+
+    have = subprocess.run(["ip", "route", "get", "239.74.163.50"], capture_output=True,
+                          text=True)
+    if " dev lo " not in have.stdout:
+        r = subprocess.run(["ip", "route", "add", "239.0.0.0/8", "dev", "lo", "src",
+                            "127.0.0.1"], capture_output=True, text=True)
+        if r.returncode:
+            pytest.skip("cannot route multicast to loopback")
+        yield
+        subprocess.run(["ip", "route", "del", "239.0.0.0/8", "dev", "lo", "src",
+                        "127.0.0.1"], capture_output=True)
+    else:
+        yield
+
+
+def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_route):
+    import tomllib
+
+    import can
+
+    from drivers.can import CanReadingsSender
+
+    port = 42500 + os.getpid() % 400
+    group = "239.74.163.50"
+    text = (CONFIG / "can_fd.toml").read_text()
+    text = text.replace('channel = "239.74.163.2", port = 43113',
+                        f'channel = "{group}", port = {port}')
+    text = text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG / "table_fd.dbc"}"')
+    cfg, opts = validate(tomllib.loads(text))
+    bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
+    rng = random.Random(5)
+    with QuatdProcess(tmp_path, text) as q:
+        tx = can.Bus(**bus)
+        sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+        tr = truth_for(np.arange(400), 4096)
+        for s in range(400):
+            a = tr["angles"][s]
+            sender.sample(s, s / 4096, tr["body"][s], *map(float, a))
+            if s % 4 == 0:  # garbage between the good frames
+                n = rng.choice([0, 1, 7, 12, 33])
+                tx.send(can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True,
+                                    data=bytes(rng.getrandbits(8) for _ in range(n))))
+                tx.send(can.Message(arbitration_id=rng.randrange(0x7FF),
+                                    is_extended_id=False, data=os.urandom(8)))
+            time.sleep(0.0005)
+        snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 400, timeout=10)
+        tx.shutdown()
+        assert q.alive()
+    src = snap["sources"][0]
+    assert src["wrong_length"] == 100 and src["frames"] == 400
+    assert snap["counters"]["samples_out"] == 400 and snap["counters"]["gaps"] == 0
+
+
+class BadModbusServer:
+    """Answers every Modbus TCP request with one of: a truncated frame, an exception
+    response, garbage, or nothing (then closes)."""
+
+    def __init__(self) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(4)
+        self.port = self.sock.getsockname()[1]
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        self.sock.settimeout(0.2)
+        k = 0
+        while not self.stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except TimeoutError:
+                continue
+            conn.settimeout(0.5)
+            with conn:
+                while not self.stop.is_set():
+                    try:
+                        req = conn.recv(260)
+                    except (TimeoutError, OSError):
+                        break
+                    if len(req) < 8:
+                        break
+                    tid, fc = req[:2], req[7]
+                    k += 1
+                    kind = k % 4
+                    if kind == 0:  # truncated: header promises 9 bytes, sends 3
+                        conn.sendall(tid + b"\x00\x00\x00\x09\x01" + bytes([fc]) + b"\x04")
+                    elif kind == 1:  # exception response: illegal data address
+                        conn.sendall(tid + b"\x00\x00\x00\x03\x01" + bytes([fc | 0x80, 2]))
+                    elif kind == 2:
+                        conn.sendall(os.urandom(11))
+                    else:
+                        break  # drop the connection
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def test_modbus_truncated_malformed_and_exception_responses(tmp_path):
+    bad = BadModbusServer()
+    text = f"""
+[table]
+sensors = 4
+sample_rate_hz = 1024
+block_size = 8
+
+[[source]]
+driver = "modbus"
+port = {bad.port}
+timeout_s = 0.1
+reconnect_min_s = 0.05
+reconnect_max_s = 0.2
+
+[[sink]]
+driver = "udp"
+address = "127.0.0.1:9"
+"""
+    try:
+        with QuatdProcess(tmp_path, text) as q:
+            snap = q.wait_for(lambda s: sum(s["sources"][0].get(k, 0) for k in (
+                "exceptions", "timeouts", "short_responses")) >= 6, timeout=20)
+            assert q.alive()
+            assert q.stop() == 0
+    finally:
+        bad.close()
+    src = snap["sources"][0]
+    assert src.get("exceptions", 0) >= 1
+    assert src.get("timeouts", 0) + src.get("short_responses", 0) >= 1
+    assert "exception response" in q.log.read_text()
+
+
+def test_controller_disconnects_and_comes_back(tmp_path):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    epoch = time.time() + 2.0
+    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate", "512",
+           "--sensors", "4", "--seconds", "60", "--epoch", str(epoch)]
+
+    def controller() -> subprocess.Popen:
+        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                             text=True)
+        assert p.stdout.readline().strip() == "ready"
+        return p
+
+    text = (CONFIG / "modbus_tcp.toml").read_text().replace("port = 5020", f"port = {port}")
+    text = text.replace("sample_rate_hz = 1024", "sample_rate_hz = 512")
+    text = text.replace("timeout_s = 0.1", "timeout_s = 0.1\nreconnect_min_s = 0.05\n"
+                        "reconnect_max_s = 0.2")
+    ctl = controller()
+    try:
+        with Subscriber("127.0.0.1:0") as sub:
+            text2 = text.replace('[[sink]]\ndriver = "modbus"',
+                                 f'[[sink]]\ndriver = "udp"\naddress = "{sub.address}"\n\n'
+                                 '[[sink]]\ndriver = "modbus"')
+            with QuatdProcess(tmp_path, text2) as q:
+                collect(sub, 2.5)
+                ctl.send_signal(signal.SIGKILL)
+                ctl.wait(5)
+                time.sleep(1.0)
+                assert q.alive()
+                ctl = controller()
+                msgs = collect(sub, 3.0)
+                snap = q.status()
+    finally:
+        ctl.kill()
+        ctl.wait(5)
+    # the source and the Modbus sink share one connection: either may notice the loss
+    both = [snap["sources"][0], snap["sinks"][1]]
+    assert sum(c.get("reconnects", 0) for c in both) >= 1
+    assert sum(c.get("disconnects", 0) + c.get("timeouts", 0) for c in both) >= 1
+    assert snap["counters"]["gaps"] >= 256  # the second or more the controller was down
+    seq, st, data = joined(msgs)
+    assert len(seq) > 500  # resumed
+    assert (st & Status.GAP_BEFORE).any()
+    ok = st == 0
+    tr = truth_for(seq, 512)
+    assert np.max(np.abs(data[ok] - tr["world"][ok])) <= 1e-5
+
+
+def test_sink_destination_vanishes_and_returns(tmp_path):
+    path = tmp_path / "out.sock"
+    cfg = sim_config(f"unix:{path}").replace('address = "unix:', 'retry_s = 0.2\naddress = '
+                                             '"unix:')
+    sub = Subscriber(f"unix:{path}")
+    with QuatdProcess(tmp_path, cfg) as q:
+        assert collect(sub, 1.0)
+        sub.close()  # the consumer goes away (its socket file too)
+        time.sleep(1.0)
+        mid = q.status()
+        assert q.alive()
+        sub = Subscriber(f"unix:{path}")
+        back = collect(sub, 1.5)
+        sub.close()
+        end = q.status()
+    sink = mid["sinks"][0]
+    assert sink.get("dropped", 0) + sink.get("refused", 0) + sink.get("errors", 0) > 0
+    assert back, "blocks flow again once the consumer is back"
+    assert end["counters"]["samples_out"] > mid["counters"]["samples_out"]
+
+
+def test_slow_consumer_never_slows_the_pipeline(tmp_path):
+    """UDP: a consumer that stops reading loses datagrams at its own socket — quatd's sends
+    never wait, it keeps real time, and the consumer sees the loss as a block-number gap."""
+    with Subscriber("127.0.0.1:0", rcvbuf=4096) as stuck, QuatdProcess(
+            tmp_path, sim_config(stuck.address, rate=2048)) as q:
+        a = q.status()["counters"]["samples_out"]
+        time.sleep(2.0)
+        snap = q.status()
+        while stuck.recv(timeout=0) is not None:  # what fitted in its buffer
+            pass
+        late = stuck.recv(timeout=2.0)
+    rate = (snap["counters"]["samples_out"] - a) / 2.0
+    assert rate > 1500  # keeps real time (2048 Hz) although nobody reads
+    assert snap["sinks"][0]["sent"] >= snap["counters"]["blocks"] - 1
+    assert late is not None and late.missed_before > 100
+
+
+def test_sigkill_then_restart(tmp_path):
+    with Subscriber("127.0.0.1:0") as sub:
+        q = QuatdProcess(tmp_path, sim_config(sub.address)).start()
+        assert collect(sub, 1.0)
+        assert q.kill(signal.SIGKILL) == -signal.SIGKILL
+        assert q.ctl.exists()  # a stale control socket is left behind
+        q.start()  # the new process replaces it and runs normally
+        try:
+            msgs = collect(sub, 1.5)
+            assert q.status()["counters"]["samples_out"] > 0
+        finally:
+            assert q.stop() == 0
+    assert msgs and msgs[0].missed_before == 0 and msgs[0].block == 0  # a restart, not a gap
+
+
+def test_timestamp_jumps_backwards_and_forwards(tmp_path):
+    port = Subscriber("127.0.0.1:0")
+    in_addr = port.address
+    port.close()
+    with Subscriber("127.0.0.1:0") as sub:
+        text = f"""
+[table]
+sensors = 4
+sample_rate_hz = 1000
+block_size = 8
+
+[assembler]
+join = "time"
+
+[[source]]
+driver = "udp"
+address = "{in_addr}"
+
+[[sink]]
+driver = "udp"
+address = "{sub.address}"
+"""
+        with QuatdProcess(tmp_path, text) as q:
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            host, p = in_addr.rsplit(":", 1)
+            enc = Encoder("t", 1000.0, "xyz", "g", 4, "float64", frame="body",
+                          with_angles=True)
+            b = Block(8, 4)
+            times = [*range(0, 64), *range(40, 48), *range(64, 80), *range(500, 524)]
+            for i in range(0, len(times), 8):  # 8 samples a datagram
+                b.n = 8
+                b.seq[:] = -1
+                b.t[:] = np.array(times[i:i + 8]) / 1000.0
+                b.accel[:] = [0.0, 0.0, 1.0]
+                b.angles[:] = 0.0
+                b.index = i // 8
+                tx.sendto(enc.encode(b), (host, int(p)))
+                time.sleep(0.01)
+            tx.close()
+            snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 100, timeout=10)
+            msgs = collect(sub, 0.5)
+            assert q.alive()
+    c = snap["counters"]
+    assert c["time_backwards"] == 8  # the 8 samples that went back in time: dropped
+    assert c["gaps"] == 500 - 80 and c["gap_events"] == 1
+    seq_t = np.concatenate([m.t for m in msgs])
+    st = np.concatenate([m.status for m in msgs])
+    assert np.all(np.diff(seq_t) > 0)
+    assert st[np.flatnonzero(np.isclose(seq_t, 0.5))[0]] & Status.GAP_BEFORE
