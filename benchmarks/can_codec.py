@@ -17,10 +17,10 @@ Times are per frame.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
+import _results
 import cantools
 import numpy as np
 
@@ -119,10 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
           ", ".join(f"{r['message']} {r['decode_us']['kernel_only']:.3f} µs "
                     f"({r['decode_us']['speedup_kernel_only']:.0f}×)" for r in rows), ")")
     result = {"benchmark": "can_codec", "quick": args.quick, "cases": rows}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.json}")
-    return result
+    return _results.write(args.json, result)
 
 
 if __name__ == "__main__":

@@ -16,11 +16,11 @@ the public API and through the block kernel the pipeline calls.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
 
+import _results
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -153,10 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
                     "python": platform.python_version(), "numpy": np.__version__},
         "throughput": rows, "latency": lat,
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {args.json}")
-    return result
+    return _results.write(args.json, result)
 
 
 if __name__ == "__main__":

@@ -20,10 +20,10 @@ of N.  Overhead ratio = pipeline time ÷ kernel time.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
+import _results
 import numpy as np
 
 from quatd import kernel
@@ -132,10 +132,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"{r.get('overhead_ratio', 1.0):9.1f}")
     result = {"benchmark": "pipeline", "quick": args.quick, "block_size": n_block,
               "sensors": k, "samples": total, "results": res}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.json}")
-    return result
+    return _results.write(args.json, result)
 
 
 if __name__ == "__main__":

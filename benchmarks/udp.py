@@ -17,13 +17,13 @@ to a listener that reads, to a port nobody listens on, and to a listener that ne
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import socket
 import struct
 import time
 from pathlib import Path
 
+import _results
 import numpy as np
 
 from quatd.block import Block
@@ -169,10 +169,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{k_:8} {v:12.0f}  ({v / thr['live']:.2f} × live)")
     result = {"benchmark": "udp", "quick": args.quick, "latency_us": med, "rounds": per_round,
               "throughput_samples_per_s": thr}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2))
-    print(f"wrote {args.json}")
-    return result
+    return _results.write(args.json, result)
 
 
 if __name__ == "__main__":

@@ -198,6 +198,15 @@ def compile_layouts(opts: CanConfig, k: int, direction: str,
     return layouts, db
 
 
+def layout_problems(options: CanConfig, table: TableConfig, direction: str) -> list[str]:
+    """Configuration problems of a CAN source (``"in"``) or sink (``"out"``) section."""
+    try:
+        compile_layouts(options, table.sensors, direction)
+    except ValueError as exc:
+        return str(exc).split("; ")
+    return []
+
+
 # --- the bus ---------------------------------------------------------------------------
 
 
@@ -301,13 +310,7 @@ class CanSource(Source):
     class Config(CanConfig):
         pass
 
-    @classmethod
-    def check(cls, options: CanConfig, table: TableConfig) -> list[str]:
-        try:
-            compile_layouts(options, table.sensors, "in")
-        except ValueError as exc:
-            return str(exc).split("; ")
-        return []
+    check = classmethod(lambda cls, options, table: layout_problems(options, table, "in"))
 
     def __init__(self, options: CanConfig, table: TableConfig) -> None:
         super().__init__(options, table)
@@ -464,13 +467,7 @@ class CanSink(Sink):
     class Config(CanConfig):
         pass
 
-    @classmethod
-    def check(cls, options: CanConfig, table: TableConfig) -> list[str]:
-        try:
-            compile_layouts(options, table.sensors, "out")
-        except ValueError as exc:
-            return str(exc).split("; ")
-        return []
+    check = classmethod(lambda cls, options, table: layout_problems(options, table, "out"))
 
     def __init__(self, options: CanConfig, table: TableConfig) -> None:
         super().__init__(options, table)

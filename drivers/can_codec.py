@@ -89,6 +89,25 @@ def _byte_base(i, nbytes, order):
     return 8 * i if order == INTEL else 8 * (nbytes - 1 - i)
 
 
+@nb.njit(cache=True, inline="always")
+def _window(nbytes, order, pos, length):
+    """First and last byte index a signal touches."""
+    top = pos + length - 1
+    if order == INTEL:
+        return pos // 8, top // 8
+    return nbytes - 1 - top // 8, nbytes - 1 - pos // 8
+
+
+@nb.njit(cache=True, inline="always")
+def _span(i, nbytes, order, pos, length):
+    """For byte ``i`` of a signal's window: its LSB bit number, the lowest signal bit in it
+    and the mask of the signal's bits there (shifted down to bit 0)."""
+    base = _byte_base(i, nbytes, order)
+    lo = max(pos, base)
+    width = min(pos + length - 1, base + 7) - lo + 1
+    return base, lo, (np.uint64(1) << np.uint64(width)) - np.uint64(1)
+
+
 @nb.njit(cache=True)
 def _extract(payload, nbytes, order, pos, length):  # pragma: no cover - compiled
     """The raw bits of one signal as uint64."""
@@ -104,35 +123,18 @@ def _extract(payload, nbytes, order, pos, length):  # pragma: no cover - compile
             for i in range(nb_):
                 raw = (raw << np.uint64(8)) | np.uint64(payload[first + i])
         return raw
-    top = pos + length - 1
-    if order == INTEL:
-        first, last = pos // 8, top // 8
-    else:
-        first, last = nbytes - 1 - top // 8, nbytes - 1 - pos // 8
+    first, last = _window(nbytes, order, pos, length)
     for i in range(first, last + 1):
-        base = _byte_base(i, nbytes, order)
-        lo = max(pos, base)
-        hi = min(top, base + 7)
-        width = hi - lo + 1
-        chunk = (np.uint64(payload[i]) >> np.uint64(lo - base)) & (
-            (np.uint64(1) << np.uint64(width)) - np.uint64(1))
-        raw |= chunk << np.uint64(lo - pos)
+        base, lo, m = _span(i, nbytes, order, pos, length)
+        raw |= ((np.uint64(payload[i]) >> np.uint64(lo - base)) & m) << np.uint64(lo - pos)
     return raw
 
 
 @nb.njit(cache=True)
 def _insert(payload, nbytes, order, pos, length, raw):  # pragma: no cover - compiled
-    top = pos + length - 1
-    if order == INTEL:
-        first, last = pos // 8, top // 8
-    else:
-        first, last = nbytes - 1 - top // 8, nbytes - 1 - pos // 8
+    first, last = _window(nbytes, order, pos, length)
     for i in range(first, last + 1):
-        base = _byte_base(i, nbytes, order)
-        lo = max(pos, base)
-        hi = min(top, base + 7)
-        width = hi - lo + 1
-        m = (np.uint64(1) << np.uint64(width)) - np.uint64(1)
+        base, lo, m = _span(i, nbytes, order, pos, length)
         chunk = (raw >> np.uint64(lo - pos)) & m
         keep = np.uint64(payload[i]) & ~(m << np.uint64(lo - base)) & np.uint64(0xFF)
         payload[i] = np.uint8(keep | (chunk << np.uint64(lo - base)))

@@ -477,14 +477,20 @@ class ModbusSource(Source):
         values = self._read_slots(self.next, new)
         if values is None:
             return 0
-        if new > r.slots // 2:  # near overrun: were the oldest slots rewritten meanwhile?
-            c2 = self._read_counter()
-            if c2 is not None and c2 - r.slots >= self.next:
-                lost = c2 - r.slots - self.next + 1
-                self.count("missed_slots", lost)
-                values = values[lost:]
-                self.next += lost
-                new -= lost
+        # were any of the slots just read rewritten meanwhile?  (the writer may have gone
+        # round the ring during a slow read: such samples are lost, never published wrong)
+        c2 = self._read_counter()
+        if c2 is None:
+            return 0
+        if c2 - r.slots >= self.next:
+            lost = min(new, c2 - r.slots - self.next + 1)
+            self.count("missed_slots", lost)
+            values = values[lost:]
+            self.next += lost
+            new -= lost
+            if new <= 0:
+                self.next = c
+                return 0
         seq = np.arange(self.next, self.next + new)
         k3 = 3 * self.k
         into.samples(seq, seq / self.rate, values[:, :k3].reshape(new, self.k, 3),

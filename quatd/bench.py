@@ -26,6 +26,7 @@ output is the input slot's registers copied back, so its values are not checked.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import math
 import os
@@ -428,6 +429,10 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
     body, angles = truth["body"], truth["angles"]
     sent_at = np.full(n, np.nan)
     got: list = []
+    # this process is the controller: a collection of its growing result lists would stall
+    # its sending and show up as a burst the daemon must queue, so no GC while streaming
+    gc.collect()
+    gc.disable()
     try:
         time.sleep(0.2)
         cpu0, wall0 = cpu_seconds(proc.pid), time.monotonic()
@@ -456,6 +461,7 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
                 break
         cpu = (cpu_seconds(proc.pid) - cpu0) / (time.monotonic() - wall0) * 100.0
     finally:
+        gc.enable()
         proc.send_signal(signal.SIGTERM)
         try:
             proc.communicate(timeout=10)
