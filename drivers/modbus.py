@@ -586,7 +586,8 @@ class ModbusSink(Sink):
         else:
             # the newest samples up to `last`, each in slot seq % slots; a sample missing
             # from the block is written as NO_SAMPLE so the reader never sees stale data
-            first = max(int(block.seq[0]), last - r.slots + 1, self.written)
+            # from the first slot not yet written (samples lost between two blocks too)
+            first = max(last - r.slots + 1, self.written)
             span = last - first + 1
             rows = self.rows[:span]
             rows[:] = np.nan

@@ -159,8 +159,7 @@ def test_status_over_the_control_socket(tmp_path, proc_guard):
         assert sub.recv(timeout=60) is not None
         ctl = tmp_path / "ctl.sock"
         assert stat.S_IMODE(ctl.stat().st_mode) == 0o600
-        time.sleep(0.3)
-        snap = query(str(ctl))
+        snap = query(str(ctl))  # a block was received, so it was counted and timed
         assert snap["table"] == "t1" and snap["counters"]["samples_out"] > 0
         assert snap["latency_us"]["count"] > 0
         out = subprocess.run([*QUATD, "status", "--config", str(cfg)], cwd=ROOT,

@@ -359,3 +359,35 @@ def test_server_killed_and_restarted_mid_stream(tmp_path):
     assert np.all(np.diff(out["seq"]) > 0)
     tr = sim_truth(1, 500.0, int(out["seq"].max()) + 1)
     assert np.max(np.abs(out["world"] - tr["world"][out["seq"]])) <= 1e-5
+
+
+def test_output_ring_never_exposes_stale_slots_after_a_gap():
+    """Samples lost between two blocks: their slots are written NO_SAMPLE, so a reader
+    trusting the counter never gets an older sample's values (a bug the bench found)."""
+    from drivers.modbus import ModbusSink
+    from quatd.block import Block
+
+    ctl = ModbusController(1, 100.0)
+    ctl.open()
+    cfg, opts = validate({"table": {"sensors": 1, "block_size": 8},
+                          "source": [{"driver": "sim"}],
+                          "sink": [{"driver": "modbus", "port": ctl.port,
+                                    "registers": regmap(OUTPUT)}]})
+    sink = ModbusSink(opts[("sink", 0)], cfg.table)
+    sink.open()
+    b = Block(8, 1)
+    try:
+        for first in [*range(0, 64, 8), 100]:  # 64 samples, then 36 lost, then 100..107
+            b.n = 8
+            b.seq[:] = np.arange(first, first + 8)
+            b.world[:, 0, :] = b.seq[:, None] + np.array([0.1, 0.2, 0.3])
+            sink.send(b)
+            if first == 56:  # a full ring: the oldest slot is the next to be rewritten
+                seq, _, world = ctl.pull()
+                np.testing.assert_array_equal(seq, np.arange(1, 64))
+        seq, status, world = ctl.pull()
+    finally:
+        sink.close()
+        ctl.close()
+    np.testing.assert_array_equal(seq, np.arange(100, 108))
+    np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)

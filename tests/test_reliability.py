@@ -106,8 +106,7 @@ def test_attitude_stream_stopping_goes_stale(tmp_path):
 
 @pytest.fixture
 def multicast_route():
-    from tests.test_can import multicast_on_loopback  # noqa: F401 (documented set-up)
-
+    """Route 239.0.0.0/8 to lo for the test (DESIGN §6); removed again if we added it."""
     have = subprocess.run(["ip", "route", "get", "239.74.163.50"], capture_output=True,
                           text=True)
     if " dev lo " not in have.stdout:
