@@ -390,4 +390,5 @@ def test_output_ring_never_exposes_stale_slots_after_a_gap():
         sink.close()
         ctl.close()
     np.testing.assert_array_equal(seq, np.arange(100, 108))
+    assert np.all(status == 0)
     np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)
