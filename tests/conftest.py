@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 ORDERS6 = ["xyz", "xzy", "yxz", "yzx", "zxy", "zyx"]
@@ -28,3 +31,20 @@ def scipy_apply(order: str, angles: np.ndarray, vectors: np.ndarray,
     if v.ndim == 2:
         return r.apply(v, inverse=inverse)
     return np.stack([r.apply(v[:, m], inverse=inverse) for m in range(v.shape[1])], axis=1)
+
+
+@pytest.fixture(scope="session")
+def multicast_on_loopback():
+    """Route 239.0.0.0/8 to lo (DESIGN §6) for the test, and remove it if we added it."""
+    route = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
+    have = subprocess.run(["ip", "route", "get", "239.74.163.9"], capture_output=True,
+                          text=True)
+    added = False
+    if " dev lo " not in have.stdout:
+        r = subprocess.run(["ip", "route", "add", *route], capture_output=True, text=True)
+        if r.returncode != 0:
+            pytest.skip(f"cannot route multicast to loopback: {r.stderr.strip()}")
+        added = True
+    yield
+    if added:
+        subprocess.run(["ip", "route", "del", *route], capture_output=True)

@@ -236,23 +236,6 @@ def test_config_errors_name_the_signal(tmp_path):
 # --- two processes over udp_multicast -----------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def multicast_on_loopback():
-    """Route 239.0.0.0/8 to lo (DESIGN §6) for the test, and remove it if we added it."""
-    route = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
-    have = subprocess.run(["ip", "route", "get", "239.74.163.9"], capture_output=True,
-                          text=True)
-    added = False
-    if " dev lo " not in have.stdout:
-        r = subprocess.run(["ip", "route", "add", *route], capture_output=True, text=True)
-        if r.returncode != 0:
-            pytest.skip(f"cannot route multicast to loopback: {r.stderr.strip()}")
-        added = True
-    yield
-    if added:
-        subprocess.run(["ip", "route", "del", *route], capture_output=True)
-
-
 def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loopback):
     port = 42000 + os.getpid() % 1000
     group = "239.74.163.9"

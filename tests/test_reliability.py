@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from drivers.sim import SimSource
 from quatd.block import Block
@@ -104,24 +103,7 @@ def test_attitude_stream_stopping_goes_stale(tmp_path):
     np.testing.assert_allclose(data[late], tr["body"][late], atol=1e-12)
 
 
-@pytest.fixture
-def multicast_route():
-    """Route 239.0.0.0/8 to lo for the test (DESIGN §6); removed again if we added it."""
-    have = subprocess.run(["ip", "route", "get", "239.74.163.50"], capture_output=True,
-                          text=True)
-    if " dev lo " not in have.stdout:
-        r = subprocess.run(["ip", "route", "add", "239.0.0.0/8", "dev", "lo", "src",
-                            "127.0.0.1"], capture_output=True, text=True)
-        if r.returncode:
-            pytest.skip("cannot route multicast to loopback")
-        yield
-        subprocess.run(["ip", "route", "del", "239.0.0.0/8", "dev", "lo", "src",
-                        "127.0.0.1"], capture_output=True)
-    else:
-        yield
-
-
-def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_route):
+def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
     import tomllib
 
     import can
