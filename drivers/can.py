@@ -443,8 +443,7 @@ class FrameEncoder:
     """Encodes rows of values into frames of the output (or, for a controller, input)
     layouts: all frames of one message in one call."""
 
-    def __init__(self, layouts: list[Layout], seq_bits: int) -> None:
-        self.layouts = layouts
+    def __init__(self, seq_bits: int) -> None:
         self.mod = 1 << seq_bits
         self.bits = np.zeros(1, dtype=np.uint64)
         self.clipped = 0
@@ -474,7 +473,7 @@ class CanSink(Sink):
         self.layouts, _ = compile_layouts(options, table.sensors, "out",
                                           capacity=table.block_size)
         self.k = table.sensors
-        self.encoder = FrameEncoder(self.layouts, options.seq_bits)
+        self.encoder = FrameEncoder(options.seq_bits)
         self.send_errors = 0
         # the sink never reads its bus: the kernel drops what udp_multicast delivers to it
         self.handle = BusHandle(options.bus, options.rcvbuf,
@@ -546,12 +545,10 @@ class CanReadingsSender:
                  bus: can.BusABC | None = None) -> None:
         self.layouts, _ = compile_layouts(options, table.sensors, "in")
         self.k = table.sensors
-        self.encoder = FrameEncoder(self.layouts, options.seq_bits)
+        self.encoder = FrameEncoder(options.seq_bits)
         self.bus = bus or can.Bus(**options.bus)
         self.pending = {lay.name: 0 for lay in self.layouts}
         self.sent = 0
-        self.period = 1.0 / table.sample_rate_hz
-        self.last_send_ns = 0
         self.messages = {lay.name: can.Message(arbitration_id=lay.frame_id,
                                                is_extended_id=lay.extended, is_fd=lay.fd,
                                                bitrate_switch=lay.fd, data=bytes(lay.length))
@@ -572,7 +569,6 @@ class CanReadingsSender:
                 self.encoder.encode(lay, 1)
                 msg = self.messages[lay.name]
                 msg.data = lay.payloads[0].tobytes()
-                self.last_send_ns = time.monotonic_ns()
                 self.bus.send(msg)
                 self.sent += 1
                 j = 0

@@ -109,6 +109,14 @@ def ensure_multicast_route(group: str) -> None:
                          "dev lo src 127.0.0.1")
 
 
+def can_fd_config(group: str, port: int) -> str:
+    """The shipped ``config/can_fd.toml`` on multicast ``group:port``, DBC path absolute."""
+    text = (CONFIG_DIR / "can_fd.toml").read_text()
+    text = text.replace('channel = "239.74.163.2", port = 43113',
+                        f'channel = "{group}", port = {port}')
+    return text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG_DIR / "table_fd.dbc"}"')
+
+
 # --- transports (the controller's side) ------------------------------------------------
 
 
@@ -126,10 +134,7 @@ class CanTransport:
         self.group = f"239.74.163.{20 + os.getpid() % 200}"
         self.port = free_port()
         ensure_multicast_route(self.group)
-        text = (CONFIG_DIR / "can_fd.toml").read_text()
-        text = text.replace('channel = "239.74.163.2", port = 43113',
-                            f'channel = "{self.group}", port = {self.port}')
-        text = text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG_DIR / "table_fd.dbc"}"')
+        text = can_fd_config(self.group, self.port)
         text = text.replace("block_size = 8", f"block_size = {st.block}")
         text = text.replace("sample_rate_hz = 4096", f"sample_rate_hz = {st.rate:g}")
         text = text.replace("sensors = 4", f"sensors = {st.sensors}")

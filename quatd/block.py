@@ -65,10 +65,6 @@ class Block:
         self.n = 0
         self.index = 0
 
-    @property
-    def full(self) -> bool:
-        return self.n >= self.size
-
     def reset(self) -> None:
         """Start the next block: advance ``index``, clear the fill count and status bits."""
         self.index += 1

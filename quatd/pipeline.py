@@ -50,7 +50,6 @@ class Pipeline:
         self.block_hist = Histogram()
         #: arrival of a block's last input reading → its hand-over to the sinks done (ns)
         self.latency_hist = Histogram()
-        self.on_block: Callable[[Block], None] | None = None
         self._sink_error_logged: dict[int, int] = {}
         self._last_input = time.monotonic()
         self._selector = selectors.DefaultSelector()
@@ -110,8 +109,6 @@ class Pipeline:
                     log.warning("sink %d (%s) failed on block %d: %s (%d so far)", i,
                                 type(sink).__name__, b.index, exc, n + 1)
                 self._sink_error_logged[i] = n + 1
-        if self.on_block is not None:
-            self.on_block(b)
         self.counters.blocks += 1
         self.block_hist.add(time.perf_counter_ns() - t0)
         last_in = int(b.recv_ns[b.n - 1])
@@ -124,9 +121,6 @@ class Pipeline:
     def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
         """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable."""
         self._selector.register(fd, selectors.EVENT_READ, callback)
-
-    def remove_reader(self, fd: int) -> None:
-        self._selector.unregister(fd)
 
     def step(self, timeout: float) -> int:
         """Wait at most ``timeout`` s for input, handle it; returns the source frames read.

@@ -19,6 +19,7 @@ import pytest
 
 from drivers.can import CanReadingsSender
 from drivers.sim import SimSource
+from quatd.bench import can_fd_config
 from quatd.config import validate
 from quatd.pipeline import Pipeline
 
@@ -239,10 +240,7 @@ def test_config_errors_name_the_signal(tmp_path):
 def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loopback):
     port = 42000 + os.getpid() % 1000
     group = "239.74.163.9"
-    text = (CONFIG / "can_fd.toml").read_text()
-    text = text.replace('channel = "239.74.163.2", port = 43113',
-                        f'channel = "{group}", port = {port}')
-    text = text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG / "table_fd.dbc"}"')
+    text = can_fd_config(group, port)
     text = text.replace("[assembler]", f'[daemon]\ncontrol_socket = "{tmp_path}/c.sock"\n\n'
                         "[assembler]")
     cfg_path = tmp_path / "can.toml"

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers.sim import SimSource
+from quatd.bench import can_fd_config
 from quatd.block import Block
 from quatd.client import Subscriber
 from quatd.config import validate
@@ -112,10 +113,7 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
 
     port = 42500 + os.getpid() % 400
     group = "239.74.163.50"
-    text = (CONFIG / "can_fd.toml").read_text()
-    text = text.replace('channel = "239.74.163.2", port = 43113',
-                        f'channel = "{group}", port = {port}')
-    text = text.replace('dbc = "table_fd.dbc"', f'dbc = "{CONFIG / "table_fd.dbc"}"')
+    text = can_fd_config(group, port)
     cfg, opts = validate(tomllib.loads(text))
     bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
     rng = random.Random(5)
