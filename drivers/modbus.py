@@ -12,11 +12,15 @@ Register maps (``[source.registers]`` / ``[sink.registers]``)::
     data_address = 2           # ring: first slot; latest: the values
     slots = 64                 # ring only
 
-A slot (or the latest block) holds, in ``dtype``: for a source ``accel 0..K-1 (x, y, z)``
-then ``roll, pitch, yaw``; for a sink ``status`` (unscaled) then ``world 0..K-1 (x, y, z)``.
-Sample n of a ring lives in slot ``n % slots``; the writer fills the slot, then advances
-the counter.  An output slot whose sample never reached quatd (a gap) is written with status
-``0xFFFF`` (``NO_SAMPLE``) and NaN (0 for integer types), never left stale.
+A source slot (or the latest block) holds, in ``dtype``: ``accel 0..K-1 (x, y, z)`` then
+``roll, pitch, yaw``.  A sink slot holds two uint16 registers, ``tag`` (the sample number
+mod 65536) and ``status`` (the ``quatd.status`` bits; both byte-swapped for BADC/DCBA),
+then ``world 0..K-1 (x, y, z)`` in ``dtype``.  Sample n of a ring lives in slot
+``n % slots``; the writer fills the slot, then advances the counter.  An output slot whose
+sample never reached quatd (a gap) is written with status ``0xFFFF`` (``NO_SAMPLE``) and
+NaN (0 for integer types), never left stale.  A reader accepts slot ``n % slots`` as
+sample n only if its tag is ``n % 65536``: a write that lands late (a timed-out request
+the server executes after newer ones) then shows as a lost sample, never as wrong data.
 
 Modes: ``client`` (quatd polls the controller's registers and writes results into them) and
 ``server`` (quatd serves a register map: a controller writes its samples into it, or polls
@@ -96,13 +100,50 @@ class ModbusConfig(Strict):
         return self
 
 
+#: registers at the start of every sink slot: tag (sample number mod 65536), status
+OUT_HEADER = 2
+
+
 def slot_values(k: int, direction: str) -> int:
-    return 3 * k + 3 if direction == "in" else 1 + 3 * k
+    """Values in ``dtype`` per slot: accel + attitude (``"in"``) or world (``"out"``)."""
+    return 3 * k + 3 if direction == "in" else 3 * k
+
+
+def slot_registers(regs: RegisterMap, k: int, direction: str) -> int:
+    """Registers per slot (a sink slot starts with the ``OUT_HEADER`` registers)."""
+    header = OUT_HEADER if direction == "out" else 0
+    return header + slot_values(k, direction) * mr.words(regs.dtype)
+
+
+def encode_out(regs: RegisterMap, seq: np.ndarray, status: np.ndarray,
+               world: np.ndarray) -> tuple[np.ndarray, int]:
+    """Registers of sink slots for samples ``seq`` (n,), ``status`` (n,), ``world`` (n, 3K).
+
+    Returns the registers (n × slot size) and how many values saturated or were NaN.
+    """
+    n = len(seq)
+    tag, _ = mr.encode(np.asarray(seq, dtype=np.float64) % 65536, "uint16", regs.word_order)
+    st, _ = mr.encode(status, "uint16", regs.word_order)
+    vec, bad = mr.encode(world, regs.dtype, regs.word_order, regs.scale, regs.offset)
+    out = np.hstack([tag.reshape(n, 1), st.reshape(n, 1), vec.reshape(n, -1)])
+    return out.reshape(-1), bad
+
+
+def decode_out(regs: RegisterMap, raw: np.ndarray,
+               k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sink slots' registers (n × slot size) → tag (n,), status (n,) uint16, world (n, K, 3)."""
+    raw = np.asarray(raw, dtype=np.uint16).reshape(-1, slot_registers(regs, k, "out"))
+    n = len(raw)
+    tag = mr.decode(raw[:, 0], "uint16", regs.word_order).astype(np.uint16)
+    status = mr.decode(raw[:, 1], "uint16", regs.word_order).astype(np.uint16)
+    world = mr.decode(raw[:, OUT_HEADER:].reshape(-1), regs.dtype, regs.word_order,
+                      regs.scale, regs.offset)
+    return tag, status, world.reshape(n, k, 3)
 
 
 def map_size(regs: RegisterMap, k: int, direction: str) -> int:
     """Registers from address 0 to the end of the map."""
-    per = slot_values(k, direction) * mr.words(regs.dtype)
+    per = slot_registers(regs, k, direction)
     n = per * (regs.slots if regs.layout == "ring" else 1)
     return max(regs.counter_address + 2, regs.data_address + n)
 
@@ -558,11 +599,11 @@ class ModbusSink(Sink):
         super().__init__(options, table)
         self.k = table.sensors
         self.regs = options.registers
-        self.vps = slot_values(self.k, "out")
-        self.words = mr.words(self.regs.dtype)
+        self.per = slot_registers(self.regs, self.k, "out")
         self.io = make_io(options, self.k, "out", self.counters, "modbus sink")
         self.counter = Counter(self.regs)
-        self.rows = np.zeros((max(self.regs.slots, 1), self.vps))
+        self.status = np.zeros(self.regs.slots, dtype=np.uint16)
+        self.world = np.zeros((self.regs.slots, 3 * self.k))
         self.written = 0
 
     def open(self) -> None:
@@ -574,13 +615,11 @@ class ModbusSink(Sink):
     def send(self, block: Block) -> None:
         n = block.n
         r = self.regs
-        per = self.vps * self.words
+        per = self.per
         last = int(block.seq[n - 1])
         if r.layout == "latest":
-            row = self.rows[0]
-            row[0] = block.status[n - 1]
-            row[1:] = block.world[n - 1].reshape(-1)
-            regs, bad = self._encode(self.rows[:1])
+            regs, bad = encode_out(r, block.seq[n - 1:n], block.status[n - 1:n],
+                                   block.world[n - 1:n].reshape(1, -1))
             ok = self.io.write(r.data_address, regs) and self.io.write(
                 r.counter_address, self.counter.encode(last + 1))
         else:
@@ -589,14 +628,14 @@ class ModbusSink(Sink):
             # from the first slot not yet written (samples lost between two blocks too)
             first = max(last - r.slots + 1, self.written)
             span = last - first + 1
-            rows = self.rows[:span]
-            rows[:] = np.nan
-            rows[:, 0] = NO_SAMPLE
+            status, world = self.status[:span], self.world[:span]
+            status[:] = NO_SAMPLE
+            world[:] = np.nan
             idx = block.seq[:n] - first
             keep = idx >= 0
-            rows[idx[keep], 0] = block.status[:n][keep]
-            rows[idx[keep], 1:] = block.world[:n][keep].reshape(-1, 3 * self.k)
-            regs, bad = self._encode(rows)
+            status[idx[keep]] = block.status[:n][keep]
+            world[idx[keep]] = block.world[:n][keep].reshape(-1, 3 * self.k)
+            regs, bad = encode_out(r, np.arange(first, last + 1), status, world)
             ok = True
             done = 0
             per_req = max(1, MAX_WRITE // per)
@@ -614,15 +653,6 @@ class ModbusSink(Sink):
             self.count("blocks")
         else:
             self.count("dropped_blocks")
-
-    def _encode(self, rows: np.ndarray) -> tuple[np.ndarray, int]:
-        """Registers of rows [status, world...]: status unscaled, the vectors scaled."""
-        r = self.regs
-        st, _ = mr.encode(rows[:, 0], r.dtype, r.word_order)
-        vec, bad = mr.encode(rows[:, 1:], r.dtype, r.word_order, r.scale, r.offset)
-        w = self.words
-        out = np.hstack([st.reshape(len(rows), w), vec.reshape(len(rows), -1)])
-        return out.reshape(-1), bad
 
     def close(self) -> None:
         self.io.close()

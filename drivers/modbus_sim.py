@@ -29,7 +29,9 @@ from drivers.modbus import (
     ModbusConfig,
     RegisterMap,
     ServerIO,
+    decode_out,
     map_size,
+    slot_registers,
     slot_values,
 )
 
@@ -54,6 +56,8 @@ class ModbusController:
         self.io = ServerIO(cfg, size, self.counters, "simulated controller")
         self.written = 0
         self.read_upto = 0
+        #: output slots whose tag was not the sample expected there (a late write landed)
+        self.stale_slots = 0
 
     def open(self) -> None:
         self.io.open()
@@ -82,12 +86,11 @@ class ModbusController:
         """New samples in the output ring since the last pull: seq, status, world (n, K, 3).
 
         Like any ring reader, samples overwritten before they could be read are skipped
-        (they show up as loss), and NO_SAMPLE slots are not returned.
+        (they show up as loss), and NO_SAMPLE slots and slots whose tag is not the sample
+        expected there (counted in ``stale_slots``) are not returned.
         """
         r = self.out
-        vps = slot_values(self.k, "out")
-        w = mr.words(r.dtype)
-        per = vps * w
+        per = slot_registers(r, self.k, "out")
         c = Counter(r).decode(self.io.read("holding", r.counter_address, 2))
         first = max(self.read_upto, c - r.slots)
         seq = np.arange(first, c)
@@ -99,16 +102,18 @@ class ModbusController:
             raw[done:done + take] = self.io.read("holding", r.data_address + slot * per,
                                                  take * per).reshape(take, per)
             done += take
-        status = mr.decode(raw[:, :w].reshape(-1), r.dtype, r.word_order)
-        world = mr.decode(raw[:, w:].reshape(-1), r.dtype, r.word_order, r.scale, r.offset)
+        tag, status, world = decode_out(r, raw, self.k)
         # slots the writer may have reused while we were reading them are not trusted
         c2 = Counter(r).decode(self.io.read("holding", r.counter_address, 2))
         keep = seq >= c2 - r.slots + 1
         # a slot quatd wrote for a sample that never reached it is not a sample
         keep &= status != NO_SAMPLE
+        # a slot still holding another sample (a late write) is not this sample
+        stale = keep & (tag != (seq & 0xFFFF))
+        self.stale_slots += int(np.count_nonzero(stale))
+        keep &= ~stale
         self.read_upto = c
-        return (seq[keep], status[keep].astype(np.uint16),
-                world.reshape(len(seq), self.k, 3)[keep])
+        return seq[keep], status[keep], world[keep]
 
     def close(self) -> None:
         self.io.close()

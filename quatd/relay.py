@@ -67,13 +67,14 @@ def relay_udp(args: argparse.Namespace) -> None:
 
 def relay_modbus(args: argparse.Namespace) -> None:
     """Poll the controller's input ring as quatd does and copy each new slot's registers,
-    unchanged, into its output ring (as many registers as quatd's output slot), then the
-    counter."""
+    unchanged, into its output ring (the tag and a zero status, then as many registers as
+    quatd's world values), then the counter."""
     import time
 
     from pymodbus.client import ModbusTcpClient
 
-    vin, vout = (3 * args.sensors + 3) * 2, (1 + 3 * args.sensors) * 2  # float32 registers
+    vin, vals = (3 * args.sensors + 3) * 2, 3 * args.sensors * 2  # float32 registers
+    vout = 2 + vals  # tag, status, world
     c = ModbusTcpClient("127.0.0.1", port=args.port, timeout=1, retries=0)
     if not c.connect():
         raise SystemExit("relay: cannot connect")
@@ -91,7 +92,8 @@ def relay_modbus(args: argparse.Namespace) -> None:
             take = min(top - nxt, args.slots - slot, 125 // vin)
             regs = c.read_holding_registers(2 + slot * vin, count=take * vin,
                                             device_id=1).registers
-            out = [r for i in range(take) for r in regs[i * vin:i * vin + vout]]
+            out = [r for i in range(take)
+                   for r in ((nxt + i) & 0xFFFF, 0, *regs[i * vin:i * vin + vals])]
             for j in range(0, len(out), 120):
                 c.write_registers(4002 + slot * vout + j, out[j:j + 120], device_id=1)
             nxt += take

@@ -288,14 +288,15 @@ def test_independent_client_reads_what_quatd_serves_and_writes_what_it_reads(ord
                     p.step(0.005)
         mem = p.sinks[1].arrays()
         np.testing.assert_array_equal(mem["seq"], np.arange(24))
-        # and reads quatd's output ring back: status + world per slot
-        ovps = 1 + 3 * k
+        # and reads quatd's output ring back: uint16 tag and status, then world per slot
+        oregs = 2 + 3 * k * 2
         for s in range(24):
-            raw = reader.read_holding_registers(2 + (s % slots) * ovps * 2, ovps * 2)
-            vals = _py_values(raw, "float32", order)
-            assert vals[0] == 0.0
-            np.testing.assert_allclose(vals[1:], mem["world"][s].reshape(-1), atol=1e-6)
-            np.testing.assert_allclose(vals[1:], tr["world"][s].reshape(-1), atol=1e-5)
+            raw = reader.read_holding_registers(2 + (s % slots) * oregs, oregs)
+            tag, status = _py_values(raw[:2], "uint16", order)
+            assert (tag, status) == (s, 0)
+            vals = _py_values(raw[2:], "float32", order)
+            np.testing.assert_allclose(vals, mem["world"][s].reshape(-1), atol=1e-6)
+            np.testing.assert_allclose(vals, tr["world"][s].reshape(-1), atol=1e-5)
     finally:
         writer.close()
         reader.close()
@@ -391,4 +392,41 @@ def test_output_ring_never_exposes_stale_slots_after_a_gap():
         ctl.close()
     np.testing.assert_array_equal(seq, np.arange(100, 108))
     assert np.all(status == 0)
+    np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)
+
+
+def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
+    """A timed-out write the server executes after newer ones puts an older sample back in
+    a slot; the slot's tag no longer matches the sample the counter says is there, so the
+    reader drops and counts it instead of publishing the older sample's values."""
+    from drivers.modbus import ModbusSink, slot_registers
+    from quatd.block import Block
+
+    ctl = ModbusController(1, 100.0)
+    ctl.open()
+    cfg, opts = validate({"table": {"sensors": 1, "block_size": 8},
+                          "source": [{"driver": "sim"}],
+                          "sink": [{"driver": "modbus", "port": ctl.port,
+                                    "registers": regmap(OUTPUT)}]})
+    sink = ModbusSink(opts[("sink", 0)], cfg.table)
+    sink.open()
+    per = slot_registers(OUTPUT, 1, "out")
+    addr = OUTPUT.data_address + 2 * per  # the slot of samples 2, 66, 130, ...
+    b = Block(8, 1)
+    try:
+        for first in range(0, 72, 8):
+            if first == 64:
+                old = ctl.io.read("holding", addr, per)  # sample 2's write, delayed
+                ctl.pull()
+            b.n = 8
+            b.seq[:] = np.arange(first, first + 8)
+            b.world[:, 0, :] = b.seq[:, None] + np.array([0.1, 0.2, 0.3])
+            sink.send(b)
+        ctl.io.write(addr, old)  # ... lands after sample 66's
+        seq, status, world = ctl.pull()
+    finally:
+        sink.close()
+        ctl.close()
+    np.testing.assert_array_equal(seq, [64, 65, *range(67, 72)])
+    assert ctl.stale_slots == 1
     np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)
