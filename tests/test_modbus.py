@@ -429,4 +429,5 @@ def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
         ctl.close()
     np.testing.assert_array_equal(seq, [64, 65, *range(67, 72)])
     assert ctl.stale_slots == 1
+    assert np.all(status == 0)
     np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)
