@@ -42,7 +42,7 @@ import numpy as np
 from pydantic import Field, ValidationInfo, field_validator
 
 from drivers import can_codec as cc
-from drivers import can_filter
+from drivers import can_filter, can_mcast
 from quatd.assembler import SeqUnwrapper
 from quatd.block import Block
 from quatd.config import Strict, TableConfig
@@ -75,6 +75,9 @@ class CanConfig(Strict):
     #: drop unwanted ids in the kernel (udp_multicast: a BPF socket filter; socketcan:
     #: CAN_RAW filters).  Such frames are then not counted as ``unknown`` / ``other_dbc``.
     kernel_filter: bool = True
+    #: udp_multicast: receive and send on the bus's socket directly, in python-can's wire
+    #: format (``drivers.can_mcast``), instead of ``bus.recv`` / ``bus.send``
+    fast_path: bool = True
     #: capped exponential backoff between bus reopen attempts, seconds
     reopen_min_s: float = Field(0.1, gt=0)
     reopen_max_s: float = Field(5.0, gt=0)
@@ -115,6 +118,13 @@ class Layout:
     attitude: bool = False
     has_seq: bool = False
     has_ts: bool = False
+
+    @property
+    def whole(self) -> bool:
+        """Each sample slot carries a whole sample: counter, every sensor and the attitude."""
+        # value columns: 3·K accel, 3 angles, seq, timestamp, status
+        return self.attitude and self.has_seq and 3 * len(self.sensors) + 6 == (
+            self.values.shape[1])
 
 
 def columns(k: int) -> dict[str, int]:
@@ -329,6 +339,21 @@ class CanSource(Source):
                                 f"can source {options.bus.get('channel', '')}",
                                 accept_ids=[lay.frame_id for lay in self.layouts],
                                 kernel_filter=options.kernel_filter)
+        self._rx_bus: object = None
+        self._rx = self._recv_message
+
+    def _receiver(self, bus: can.BusABC) -> Any:
+        """``recv(timeout) -> Frame | None`` for ``bus``: the udp_multicast fast path, or
+        python-can's ``recv``."""
+        if bus is not self._rx_bus:
+            fast = can_mcast.reader(bus, self.counters) if self.options.fast_path else None
+            self._rx = fast.recv if fast is not None else self._recv_message
+            self._rx_bus = bus
+        return self._rx
+
+    def _recv_message(self, timeout: float) -> can_mcast.Frame | None:
+        msg = self.handle.bus.recv(timeout)
+        return None if msg is None else can_mcast.from_message(msg)
 
     def open(self) -> None:
         cc.warm()
@@ -361,9 +386,10 @@ class CanSource(Source):
             fill[name] = 0
         frames = 0
         wait = timeout
+        recv = self._receiver(bus)
         try:
             while frames < self.options.burst:
-                msg = bus.recv(wait)
+                msg = recv(wait)
                 if msg is None:
                     break
                 wait = 0.0
@@ -376,7 +402,7 @@ class CanSource(Source):
                     lay.flat[i * L:(i + 1) * L] = data if len(data) == L else (
                         memoryview(data)[:L])
                     fill[lay.name] = i + 1
-                    arrived.append((lay, i, float(msg.timestamp)))
+                    arrived.append((lay, i, msg.timestamp))
         except can.CanError as exc:
             self.handle.failed(exc)
         for lay in self.layouts:
@@ -384,11 +410,33 @@ class CanSource(Source):
                 cc.decode(lay.payloads, fill[lay.name], lay.length, lay.sigs, self.bits,
                           lay.values)
         rn = time.monotonic_ns()
-        for lay, i, stamp in arrived:
-            self._push(lay, i, stamp, rn, into)
+        if len(arrived) > 1 and fill[arrived[0][0].name] == len(arrived) and (
+                arrived[0][0].whole):
+            self._push_bulk(arrived, rn, into)  # the usual case: one message, whole samples
+        else:
+            for lay, i, stamp in arrived:
+                self._push(lay, i, stamp, rn, into)
         return frames
 
-    def _classify(self, msg: can.Message) -> Layout | None:
+    def _push_bulk(self, arrived: list[tuple[Layout, int, float]], rn: int,
+                   into: Readings) -> None:
+        """Frames all of one layout that carries whole samples: one ``samples`` call."""
+        lay = arrived[0][0]
+        n = len(arrived) * lay.samples
+        rows = lay.values[:n]
+        k, k3 = self.k, 3 * self.k
+        unwrap = self.unwrap
+        seq = np.fromiter((unwrap(int(v)) for v in rows[:, self.col_seq]), np.int64, n)
+        mode = self.options.time_source
+        if mode == "signal":
+            t = rows[:, self.col_ts].copy()
+        elif mode == "receive":
+            t = np.repeat(np.array([a[2] for a in arrived]), lay.samples)
+        else:
+            t = seq * self.period
+        into.samples(seq, t, rows[:, :k3].reshape(n, k, 3), rows[:, k3:k3 + 3], rn)
+
+    def _classify(self, msg: can_mcast.Frame) -> Layout | None:
         """The input layout of ``msg``, or None (counted) for anything quatd cannot use."""
         if msg.is_error_frame:
             self.count("error_frames")
@@ -474,6 +522,7 @@ class CanSink(Sink):
                                           capacity=table.block_size)
         self.k = table.sensors
         self.encoder = FrameEncoder(options.seq_bits)
+        self.mod = 1 << options.seq_bits if options.seq_bits < 63 else 0  # counter wrap
         self.send_errors = 0
         # the sink never reads its bus: the kernel drops what udp_multicast delivers to it
         self.handle = BusHandle(options.bus, options.rcvbuf,
@@ -487,9 +536,26 @@ class CanSink(Sink):
                                    data=bytes(lay.length))
                        for _ in range(-(-table.block_size // lay.samples))]
             for lay in self.layouts}
+        #: per message, a memoryview of each frame's payload row (made once: no per-frame
+        #: NumPy indexing on the hot path)
+        self.views = {lay.name: [memoryview(row) for row in lay.payloads]
+                      for lay in self.layouts}
+        self._tx_bus: object = None
+        self._tx: dict[str, can_mcast.FastWriter | None] = {}
+
+    def _writers(self, bus: can.BusABC) -> dict[str, can_mcast.FastWriter | None]:
+        """Per output message, the udp_multicast fast path's writer (None: ``bus.send``)."""
+        if bus is not self._tx_bus:
+            self._tx = {name: can_mcast.writer(bus, msgs[0]) if self.options.fast_path
+                        else None for name, msgs in self.messages.items()}
+            self._tx_bus = bus
+        return self._tx
 
     def open(self) -> None:
         cc.warm()
+        b = Block(1, self.k, self.table.dtype)  # compile stage_block for this block's types
+        for lay in self.layouts:
+            cc.stage_block(b.world.reshape(1, -1), b.seq, b.status, 1, self.mod, 1, lay.values)
         self.handle.open()
 
     def send(self, block: Block) -> None:
@@ -498,35 +564,37 @@ class CanSink(Sink):
         if bus is None:
             self.count("dropped_blocks")
             return
-        k3 = 3 * self.k
-        world = block.world.reshape(block.size, k3)
+        world = block.world.reshape(block.size, 3 * self.k)
         before = self.encoder.clipped
+        writers = self._writers(bus)
+        sent = 0
         for lay in self.layouts:
-            m = lay.samples
-            vals = lay.values
-            vals[:n, :k3] = world[:n]
-            vals[:n, k3 + 3] = block.seq[:n] % self.encoder.mod
-            vals[:n, k3 + 5] = block.status[:n]
-            nframes = -(-n // m)
-            if nframes * m > n:  # a short last block: repeat its last sample to fill
-                vals[n:nframes * m] = vals[n - 1]
+            nframes = -(-n // lay.samples)
+            cc.stage_block(world, block.seq, block.status, n, self.mod,
+                           nframes * lay.samples, lay.values)
             self.encoder.encode(lay, nframes)
-            msgs = self.messages[lay.name]
+            fast = writers[lay.name]
+            views = self.views[lay.name]
             for f in range(nframes):
-                msg = msgs[f]
-                msg.data = lay.payloads[f].tobytes()
                 try:
-                    bus.send(msg, timeout=0.0)
+                    if fast is not None:
+                        fast.send(views[f])
+                    else:
+                        msg = self.messages[lay.name][f]
+                        msg.data = views[f].tobytes()
+                        bus.send(msg, timeout=0.0)
                 except can.CanError as exc:  # a full transmit queue, or the bus is gone
                     self.count("dropped")
                     self.send_errors += 1
                     if self.send_errors >= self.FAILS_BEFORE_REOPEN:
                         self.send_errors = 0
                         self.handle.failed(exc)
+                        self.count("frames", sent)
                         return
                 else:
                     self.send_errors = 0
-                    self.count("frames")
+                    sent += 1
+        self.count("frames", sent)
         if self.encoder.clipped != before:
             self.count("saturated", self.encoder.clipped - before)
 

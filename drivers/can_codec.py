@@ -217,6 +217,24 @@ def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover -
     return clipped
 
 
+@nb.njit(cache=True, nogil=True)
+def stage_block(world, seq, status, n, mod, rows, values):  # pragma: no cover - compiled
+    """Fill the value matrix of an output layout from a block, for ``encode``.
+
+    ``world`` (N, 3K), ``seq`` (N,) int64, ``status`` (N,): columns 0..3K-1 get the world
+    vectors, ``3K + 3`` the counter ``seq mod mod``, ``3K + 5`` the status (the layout's
+    columns, ``drivers.can.columns``; ``mod`` 0: no wrap).  Rows ``n .. rows-1`` (the unused
+    samples of a short block's last frame) repeat sample ``n - 1``.
+    """
+    k3 = world.shape[1]
+    for r in range(rows):
+        s = min(r, n - 1)
+        for c in range(k3):
+            values[r, c] = world[s, c]
+        values[r, k3 + 3] = seq[s] % mod if mod > 0 else seq[s]
+        values[r, k3 + 5] = status[s]
+
+
 def warm() -> None:
     """Compile decode / encode for the signatures the CAN driver uses."""
     sigs = np.zeros(1, dtype=SIG_DTYPE)

@@ -61,6 +61,17 @@ class Settings:
     rotation_deg: float = 12.0
     with_relay: bool = True
     progress: bool = False
+    #: pin the controller (this process) and the process under test (quatd or the relay)
+    #: to separate CPUs, as a real installation pins the daemon (``daemon.cpu_affinity``)
+    pin: bool = True
+
+
+def pinning(st: Settings) -> tuple[set[int], set[int]] | None:
+    """(controller CPUs, daemon / relay CPUs), or None when not pinned (fewer than 2 CPUs)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if not st.pin or len(cpus) < 2:
+        return None
+    return {cpus[0]}, {cpus[1]}
 
 
 @dataclass
@@ -381,8 +392,10 @@ TRANSPORTS = {"can": CanTransport, "udp": UdpTransport, "modbus": ModbusTranspor
 # --- one round ---------------------------------------------------------------------------
 
 
-def start_process(cmd: list[str], tmp: Path, kind: str) -> subprocess.Popen:
-    """Start the daemon (ready = sd_notify READY=1) or the relay (ready = a line on stdout)."""
+def start_process(cmd: list[str], tmp: Path, kind: str,
+                  cpus: set[int] | None = None) -> subprocess.Popen:
+    """Start the daemon (ready = sd_notify READY=1) or the relay (ready = a line on stdout),
+    on ``cpus`` if given."""
     env = dict(os.environ)
     notify = None
     if kind == "quatd":
@@ -395,8 +408,9 @@ def start_process(cmd: list[str], tmp: Path, kind: str) -> subprocess.Popen:
         env["NOTIFY_SOCKET"] = str(path)
     # a file, never a pipe: a full pipe would stall the child; closed by run_round
     log = open(tmp / f"{kind}.log", "w+")  # noqa: SIM115
+    pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE if kind == "relay"
-                            else log, stderr=log, text=True)
+                            else log, stderr=log, text=True, preexec_fn=pin)
     proc.log = log  # type: ignore[attr-defined]
     deadline = time.monotonic() + 120
     try:
@@ -428,7 +442,12 @@ def _log(proc: subprocess.Popen) -> str:
 def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=None,
               monitor=None) -> RoundResult:
     """One round against a fresh process; ``monitor(pid, elapsed_s)`` is called each second."""
-    proc = start_process(tr.daemon_cmd() if kind == "quatd" else tr.relay_cmd(), tmp, kind)
+    pins = pinning(st)
+    proc = start_process(tr.daemon_cmd() if kind == "quatd" else tr.relay_cmd(), tmp, kind,
+                         None if pins is None else pins[1])
+    mine = os.sched_getaffinity(0)
+    if pins is not None:
+        os.sched_setaffinity(0, pins[0])
     tr.reset()
     n = int(st.seconds * st.rate)
     body, angles = truth["body"], truth["angles"]
@@ -467,6 +486,7 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
         cpu = (cpu_seconds(proc.pid) - cpu0) / (time.monotonic() - wall0) * 100.0
     finally:
         gc.enable()
+        os.sched_setaffinity(0, mine)
         proc.send_signal(signal.SIGTERM)
         try:
             proc.communicate(timeout=10)
@@ -567,6 +587,8 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
         "per_round": [r.summary() for r in rounds],
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                     "platform": sys.platform},
+        "pinned": None if (pins := pinning(st)) is None else {
+            "controller": sorted(pins[0]), "daemon": sorted(pins[1])},
     }
 
 

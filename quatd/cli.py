@@ -85,7 +85,7 @@ def _bench_hil(args: argparse.Namespace) -> int:
 
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
-                  with_relay=not args.no_relay, progress=args.progress)
+                  with_relay=not args.no_relay, progress=args.progress, pin=not args.no_pin)
     res = hil(st, json_path=Path(args.json) if args.json else None,
               report=Path(args.report) if args.report else None)
     print_summary(res)
@@ -135,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--report", help="write a PNG report here (needs matplotlib)")
     h.add_argument("--no-relay", action="store_true", help="skip the relay rounds")
     h.add_argument("--progress", action="store_true")
+    h.add_argument("--no-pin", action="store_true",
+                   help="do not pin the controller and the daemon / relay to separate CPUs")
     h.set_defaults(fn=_bench_hil)
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")

@@ -147,6 +147,10 @@ class DaemonConfig(Strict):
     prometheus_address: str = "127.0.0.1"
     #: seconds without any reading after which pending samples are flushed.
     idle_flush_s: float = Field(0.1, gt=0, le=60)
+    #: when frames arrive paced at the sample rate, sleep while a block fills instead of
+    #: waking for every frame, and be back in ``select`` before its last frame is due
+    #: (``quatd.pipeline``): the same latency for a fraction of the wake-ups
+    coalesce_wakeups: bool = True
 
 
 class DriverSection(BaseModel):

@@ -5,6 +5,17 @@ writes samples into the block; a full block is corrected in place and handed to 
 then reused.  Sinks must not block (they drop and count); an exception from a sink is
 counted and logged, never fatal.  Waiting is done in ``select`` or in the sources' own
 blocking reads with a timeout: the loop never spins.
+
+Wake-up coalescing (``daemon.coalesce_wakeups``): nothing can be published before a block
+is full, so while one fills from paced input (the previous block's readings arrived spread
+over its duration, as from a controller sending each sample as it is taken) the loop sleeps
+until a margin (``COALESCE_MARGIN`` periods, at least ``COALESCE_MARGIN_MIN_S``) before the
+block's last sample is due, reads what arrived meanwhile in one go, and waits in ``select``
+for the rest.  A block's latency is set by the arrival of its last reading, which is still
+met in ``select``; the wake-ups per block drop from one per frame to about two.  Input in
+bursts (a whole block at once) is never slept on: its blocks are not paced.  A block whose
+last reading was already waiting when a sleep ended (the sleep overshot) turns coalescing
+off for the next block, which re-anchors the schedule on a reading met in ``select``.
 """
 
 from __future__ import annotations
@@ -28,6 +39,13 @@ from quatd.plugins import Sink, Source, find_driver
 from quatd.rotation import warmup
 
 log = logging.getLogger("quatd.pipeline")
+
+#: sample periods before a block's last sample is due at which a coalescing sleep ends
+#: (covers the sleep's overshoot; at 4096 Hz one period is 244 µs)
+COALESCE_MARGIN = 2.0
+COALESCE_MARGIN_MIN_S = 400e-6
+#: shortest coalescing sleep worth a system call, s
+COALESCE_MIN_S = 300e-6
 
 
 class Pipeline:
@@ -55,6 +73,14 @@ class Pipeline:
         self._selector = selectors.DefaultSelector()
         self._source_fd: dict[int, tuple[int | None, int]] = {}
         self._unselectable: list[Source] = []
+        self._period_ns = 1e9 / t.sample_rate_hz
+        #: the previous block's readings arrived spread over its duration
+        self._paced = False
+        self._coalesce = cfg.daemon.coalesce_wakeups
+        self._margin_ns = max(COALESCE_MARGIN * self._period_ns, COALESCE_MARGIN_MIN_S * 1e9)
+        self._last_end_ns = 0  # arrival (read) of the previous block's last reading
+        self._slept = False  # this step began with a coalescing sleep
+        self._block_slept = False  # a coalescing sleep happened while this block filled
 
     @classmethod
     def from_config(cls, cfg: Config, options: dict[tuple[str, int], BaseModel]) -> Pipeline:
@@ -114,7 +140,25 @@ class Pipeline:
         last_in = int(b.recv_ns[b.n - 1])
         if last_in:
             self.latency_hist.add(time.monotonic_ns() - last_in)
+        # paced: the last reading was met in select, and the readings came spread over the
+        # block (when none was slept on, so their read times are their arrival times)
+        if self._slept:
+            self._paced = False
+        elif not self._block_slept:
+            self._paced = last_in - int(b.recv_ns[0]) >= 0.5 * (b.n - 1) * self._period_ns > 0
+        self._block_slept = False
+        self._last_end_ns = last_in
         b.reset()
+
+    def coalesce_sleep_s(self) -> float:
+        """How long to sleep before waiting for input (0: wait now); see the module doc."""
+        b = self.block
+        if not (self._coalesce and self._paced) or self._unselectable:
+            return 0.0
+        last = int(b.recv_ns[b.n - 1]) if b.n else self._last_end_ns
+        due = last + (b.size - b.n) * self._period_ns  # the block's last reading
+        hold = (due - self._margin_ns - time.monotonic_ns()) * 1e-9
+        return hold if hold >= COALESCE_MIN_S else 0.0
 
     # -- the loop -------------------------------------------------------------------------
 
@@ -130,6 +174,11 @@ class Pipeline:
         ones are then polled without waiting.
         """
         self._sync_sources()
+        hold = self.coalesce_sleep_s()
+        self._slept = hold > 0
+        if hold:
+            self._block_slept = True
+            time.sleep(min(hold, timeout))
         frames = 0
         wait = 0.0 if self._unselectable else timeout
         if self._selector.get_map():

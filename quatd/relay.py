@@ -25,25 +25,33 @@ def _stop(*_: object) -> None:
 
 
 def relay_can(args: argparse.Namespace) -> None:
+    """udp_multicast through the same socket-level path quatd's CAN driver uses
+    (``drivers.can_mcast``), so the floor is not python-can's per-frame overhead."""
     import can
 
-    from drivers import can_filter
+    from drivers import can_filter, can_mcast
 
     bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port, fd=True)
     # the same kernel filter quatd's CAN source uses: only the input id reaches Python
     can_filter.attach(can_filter.bus_socket(bus), [args.in_id])
-    held: list[can.Message] = []
+    rx = can_mcast.reader(bus)
+    writers: dict[int, can_mcast.FastWriter] = {}  # by payload length
+    held: list[bytes] = []
     print("ready", flush=True)
     try:
         while True:
-            msg = bus.recv(1.0)
-            if msg is None or msg.arbitration_id != args.in_id:
+            frame = rx.recv(1.0)
+            if frame is None or frame.arbitration_id != args.in_id:
                 continue
-            held.append(msg)
+            held.append(frame.data)
             if len(held) == args.block:
-                for m in held:
-                    m.arbitration_id = args.out_id
-                    bus.send(m)
+                for data in held:
+                    w = writers.get(len(data))
+                    if w is None:
+                        w = writers[len(data)] = can_mcast.writer(bus, can.Message(
+                            arbitration_id=args.out_id, is_extended_id=False, is_fd=True,
+                            bitrate_switch=True, data=data))
+                    w.send(data)
                 held.clear()
     finally:
         bus.shutdown()

@@ -75,6 +75,32 @@ def test_modbus_register_decode_never_fails_on_whole_values(regs, dtype, order):
     assert out.shape == (len(regs) // w,)
 
 
+_MSGPACK_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
+    | st.text(max_size=8) | st.binary(max_size=70),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["arbitration_id", "is_extended_id", "is_error_frame", "data",
+                         "timestamp", "x"]), inner, max_size=6), max_leaves=12)
+
+
+@FUZZ
+@given(st.one_of(st.binary(max_size=300), _MSGPACK_VALUES.map(msgpack.packb)))
+def test_udp_multicast_datagram_parser(data):
+    """Random bytes and hostile msgpack maps: a Frame with well-typed fields, or a count."""
+    import socket
+
+    from drivers.can_mcast import FastReader
+
+    counters: dict[str, int] = {}
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        f = FastReader(sock, True, counters)._parse(data, [])
+    if f is None:
+        assert counters == {"malformed": 1}
+    else:
+        assert type(f.arbitration_id) is int and 0 <= f.arbitration_id < 1 << 29
+        assert type(f.data) is bytes and type(f.is_error_frame) is bool
+
+
 @FUZZ
 @given(st.binary(min_size=64, max_size=64))
 def test_can_decoder_random_payloads(payload):

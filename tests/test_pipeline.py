@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from quatd.metrics import Histogram
+from quatd.pipeline import Pipeline
 from quatd.plugins import Sink
 from quatd.status import Status
 from tests.helpers import run_sim, sim_pipeline
@@ -94,3 +97,91 @@ def test_histogram_percentiles_track_numpy():
 def test_status_bits_are_distinct():
     vals = [int(b) for b in Status]
     assert len(set(vals)) == len(vals) and all(v & (v - 1) == 0 for v in vals)
+
+
+# --- wake-up coalescing --------------------------------------------------------------
+
+
+def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 1024.0):
+    """Send ``n`` one-sample datagrams (``pattern`` "paced" at ``rate``, or "burst": a
+    block's 8 at once) to an in-process UDP-source pipeline; returns (steps that had input
+    or slept, output seq, the pipeline's latency histogram)."""
+    import socket
+    import threading
+
+    from quatd import wire
+    from quatd.block import Block
+    from quatd.config import validate
+
+    cfg, opts = validate({"table": {"sensors": 1, "block_size": 8, "sample_rate_hz": rate},
+                          "daemon": {"coalesce_wakeups": coalesce},
+                          "source": [{"driver": "udp", "address": "127.0.0.1:0"}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    host, port = p.sources[0].bound.rsplit(":", 1)
+    enc = wire.Encoder("t", rate, "xyz", "g", 1, "float64", frame="body", with_angles=True)
+
+    def send() -> None:
+        b = Block(1, 1)
+        b.n = 1
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            t0 = time.perf_counter()
+            for s in range(n):
+                due = t0 + (s if pattern == "paced" else s - s % 8) / rate
+                while (wait := due - time.perf_counter()) > 0:
+                    time.sleep(wait)
+                b.seq[0] = s
+                b.accel[0, 0] = (0.0, 0.0, 1.0)
+                tx.sendto(enc.encode(b), (host, int(port)))
+
+    th = threading.Thread(target=send)
+    th.start()
+    wakes = 0
+    deadline = time.monotonic() + 20
+    while p.counters.samples_out < n and time.monotonic() < deadline:
+        wakes += p.step(0.05) > 0 or p._slept
+    th.join()
+    p.close()
+    return wakes, p.sinks[0].arrays()["seq"], p.latency_hist
+
+
+def test_coalescing_wakes_about_twice_per_block_and_loses_nothing():
+    wakes_on, seq_on, _ = _paced_udp_run(True, "paced")
+    wakes_off, seq_off, _ = _paced_udp_run(False, "paced")
+    np.testing.assert_array_equal(seq_on, np.arange(256))
+    np.testing.assert_array_equal(seq_off, np.arange(256))
+    blocks = 256 // 8
+    assert wakes_off >= 6 * blocks  # one wake per datagram (a few may coincide)
+    assert wakes_on <= 4 * blocks, (wakes_on, wakes_off)
+
+
+def test_coalescing_never_sleeps_on_bursts():
+    """A block's readings arriving together are not paced: no sleep, one wake per block."""
+    wakes, seq, _ = _paced_udp_run(True, "burst")
+    np.testing.assert_array_equal(seq, np.arange(256))
+    assert wakes <= 2 * (256 // 8)
+
+
+def test_coalesce_schedule_rules():
+    p = sim_pipeline(table={"block_size": 8, "sample_rate_hz": 1000.0})
+    p._unselectable = []  # as if every source were selectable
+    b = p.block
+    period = 1_000_000  # ns at 1 kHz
+
+    def complete(spread_ns: int, slept: bool = False) -> None:
+        b.n = 8
+        now = time.monotonic_ns()
+        b.recv_ns[:8] = now - spread_ns + np.arange(8) * (spread_ns // 7)
+        p._slept = slept
+        p.process()
+
+    complete(7 * period)  # paced
+    hold = p.coalesce_sleep_s()  # next block's last reading is due in ~8 ms
+    assert 8e-3 - 2.5e-3 < hold < 8e-3 - 1.9e-3  # wake the margin (2 periods) earlier
+    complete(0)  # a burst: not paced
+    assert p.coalesce_sleep_s() == 0.0
+    complete(7 * period)
+    complete(7 * period, slept=True)  # the last reading was already there after a sleep
+    assert p.coalesce_sleep_s() == 0.0
+    p.close()

@@ -1,0 +1,177 @@
+"""python-can's udp_multicast wire format, read and written on its socket directly.
+
+python-can's ``udp_multicast`` bus carries one msgpack map per datagram (``pack_message`` /
+``unpack_message`` in ``can.interfaces.udp_multicast.utils``).  Its ``recv`` costs a
+``select`` plus a validated ``can.Message`` per frame and its ``send`` packs a fresh dict,
+together about half of quatd's CPU time at 4096 frames/s.  This module keeps python-can for
+opening, joining the group and closing the socket, and does the per-frame work itself:
+
+* ``FastReader``: non-blocking ``recvmsg`` (a ``select`` only when the socket is empty),
+  ``msgpack.unpackb`` and the four fields quatd uses.  A datagram that is not a CAN frame
+  is counted (``malformed``) and skipped; python-can would raise and the bus be reopened.
+* ``FastWriter``: the frame is packed once by python-can's own ``pack_message``; per send
+  only the payload bytes of that packed image change before ``sendto``.
+
+Both are tested against python-can (``tests/test_can_mcast.py``): what one writes the other
+reads identically.  ``attach`` returns None when the bus is not udp_multicast or python-can's
+internals are not where this module expects them; the caller then uses ``bus.recv`` /
+``bus.send``.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import struct
+import time
+from typing import NamedTuple
+
+import can
+import msgpack
+from can.interfaces.udp_multicast.utils import pack_message
+
+log = logging.getLogger("quatd.can")
+
+#: python-can's udp_multicast datagrams are far below this
+MAX_DATAGRAM = 4096
+_TS = struct.Struct("@ll")  # struct timespec (SO_TIMESTAMPNS) or timeval (SO_TIMESTAMP)
+SO_TIMESTAMP, SO_TIMESTAMPNS = 29, 35  # Linux; python-can enables one of them
+
+
+class Frame(NamedTuple):
+    """The parts of a received CAN frame quatd uses."""
+
+    arbitration_id: int
+    is_extended_id: bool
+    is_error_frame: bool
+    data: bytes
+    #: receive time, s since the epoch (kernel timestamp where the socket has one)
+    timestamp: float
+
+
+def from_message(msg: can.Message) -> Frame:
+    """A python-can ``Message`` as a ``Frame`` (the path for every other interface)."""
+    return Frame(msg.arbitration_id, msg.is_extended_id, msg.is_error_frame, bytes(msg.data),
+                 float(msg.timestamp))
+
+
+def _multicast(bus: object) -> object | None:
+    mc = getattr(bus, "_multicast", None)
+    if mc is None or not isinstance(getattr(mc, "_socket", None), socket.socket):
+        return None
+    return mc
+
+
+class FastReader:
+    """Receive frames from a udp_multicast bus's socket (see the module docstring)."""
+
+    def __init__(self, sock: socket.socket, nanoseconds: bool,
+                 counters: dict[str, int] | None = None) -> None:
+        self.sock = sock
+        self.nanoseconds = nanoseconds
+        self.anc = socket.CMSG_SPACE(_TS.size)
+        #: where ``malformed`` (datagrams that were not a python-can frame) is counted
+        self.counters = {} if counters is None else counters
+
+    def recv(self, timeout: float) -> Frame | None:
+        """The next frame, waiting at most ``timeout`` s; None if there is none.
+
+        Raises ``can.CanOperationError`` if the socket itself fails.
+        """
+        while True:
+            try:
+                data, anc, _, _ = self.sock.recvmsg(MAX_DATAGRAM, self.anc,
+                                                    socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                if timeout <= 0:
+                    return None
+                try:
+                    ready, _, _ = select.select([self.sock], [], [], timeout)
+                except (OSError, ValueError) as exc:
+                    raise can.CanOperationError(f"udp_multicast select failed: {exc}") from exc
+                if not ready:
+                    return None
+                timeout = 0.0
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+            frame = self._parse(data, anc)
+            if frame is not None:
+                return frame
+
+    def _parse(self, data: bytes, anc: list) -> Frame | None:
+        try:
+            d = msgpack.unpackb(data, raw=False)
+            fid = d["arbitration_id"]
+            ext = d.get("is_extended_id", True)
+            err = d.get("is_error_frame", False)
+            payload = d.get("data", b"")
+            if not (type(fid) is int and 0 <= fid < (1 << 29) and type(ext) is bool
+                    and type(err) is bool and type(payload) is bytes):
+                raise TypeError("a field has the wrong type or range")
+        except Exception as exc:  # msgpack raises many types; none may escape
+            n = self.counters["malformed"] = self.counters.get("malformed", 0) + 1
+            if n & (n - 1) == 0:
+                log.warning("can: udp_multicast datagram of %d bytes is not a CAN frame "
+                            "(%s: %s; %d so far)", len(data), type(exc).__name__, exc, n)
+            return None
+        ts = 0.0
+        want = SO_TIMESTAMPNS if self.nanoseconds else SO_TIMESTAMP
+        for level, kind, cdata in anc:
+            if level == socket.SOL_SOCKET and kind == want and len(cdata) >= _TS.size:
+                sec, frac = _TS.unpack_from(cdata)
+                ts = sec + frac * (1e-9 if self.nanoseconds else 1e-6)
+        return Frame(fid, ext, err, payload, ts or time.time())
+
+
+class FastWriter:
+    """Send frames of one message to a udp_multicast bus's group (see the module docstring)."""
+
+    def __init__(self, sock: socket.socket, destination: tuple, msg: can.Message) -> None:
+        self.sock = sock
+        self.destination = destination
+        self.length = len(msg.data)
+        self.image = bytearray(pack_message(msg))
+        marker = b"\xa4data\xc4" + bytes([self.length])  # "data": bin8 of the payload
+        at = self.image.find(marker)
+        if self.length > 255 or at < 0 or self.image.find(marker, at + 1) >= 0:
+            raise ValueError("python-can's packed frame is not laid out as expected")
+        self.offset = at + len(marker)
+
+    def packed(self, payload: bytes | memoryview) -> bytearray:
+        """The datagram for ``payload`` (exactly ``length`` bytes); reused between calls."""
+        self.image[self.offset:self.offset + self.length] = payload
+        return self.image
+
+    def send(self, payload: bytes | memoryview) -> None:
+        """Send one frame without blocking; ``can.CanOperationError`` if the socket refuses."""
+        try:
+            self.sock.sendto(self.packed(payload), socket.MSG_DONTWAIT, self.destination)
+        except OSError as exc:
+            raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+
+def reader(bus: object, counters: dict[str, int] | None = None) -> FastReader | None:
+    """A ``FastReader`` for ``bus`` if it is a python-can udp_multicast bus, else None."""
+    mc = _multicast(bus)
+    if mc is None:
+        return None
+    return FastReader(mc._socket, bool(getattr(mc, "timestamp_nanosecond", False)), counters)
+
+
+def writer(bus: object, msg: can.Message) -> FastWriter | None:
+    """A ``FastWriter`` of ``msg``'s kind of frame for ``bus``, or None (use ``bus.send``)."""
+    mc = _multicast(bus)
+    dest = getattr(mc, "_send_destination", None)
+    if mc is None or not isinstance(dest, tuple):
+        return None
+    fd_bus = getattr(bus, "protocol", None) in (can.CanProtocol.CAN_FD,
+                                                can.CanProtocol.CAN_FD_NON_ISO)
+    if msg.is_fd and not fd_bus:
+        return None  # python-can refuses these with an error the caller should see
+    try:
+        return FastWriter(mc._socket, dest, msg)
+    except ValueError as exc:
+        log.info("can: udp_multicast fast path off for 0x%X: %s", msg.arbitration_id, exc)
+        return None

@@ -1,0 +1,143 @@
+"""The udp_multicast fast path (drivers.can_mcast) against python-can itself: what python-can
+sends it reads identically, what it sends python-can reads identically, and its packed
+image is byte for byte python-can's ``pack_message``."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+import can
+import pytest
+from can.interfaces.udp_multicast.utils import pack_message
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers import can_mcast
+
+GROUP = "239.74.163.11"
+
+
+def _bus(port: int, fd: bool = True) -> can.BusABC:
+    return can.Bus(interface="udp_multicast", channel=GROUP, port=port, fd=fd)
+
+
+def _port() -> int:
+    return 43000 + os.getpid() % 1000
+
+
+frames = st.builds(
+    lambda ext, fd, fid, data: can.Message(
+        arbitration_id=fid & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext, is_fd=fd,
+        bitrate_switch=fd, data=data[:64 if fd else 8]),
+    st.booleans(), st.booleans(), st.integers(0, 0x1FFFFFFF),
+    st.binary(min_size=1, max_size=64))
+
+
+@settings(max_examples=200, deadline=None)
+@given(frames, st.binary(min_size=64, max_size=64))
+def test_packed_image_is_python_cans_pack_message(msg, other):
+    w = can_mcast.FastWriter(socket.socket(socket.AF_INET, socket.SOCK_DGRAM), ("", 0), msg)
+    payload = other[:len(msg.data)]
+    want = pack_message(can.Message(arbitration_id=msg.arbitration_id,
+                                    is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
+                                    bitrate_switch=msg.bitrate_switch, data=payload))
+    assert bytes(w.packed(payload)) == want
+    w.sock.close()
+
+
+def _recv_all(recv, n: int, timeout: float = 5.0) -> list:
+    out: list = []
+    end = time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        m = recv(0.2)
+        if m is not None:
+            out.append(m)
+    return out
+
+
+def test_reads_what_python_can_sends_and_python_can_reads_what_it_sends(
+        multicast_on_loopback):
+    port = _port()
+    a, b = _bus(port), _bus(port)
+    try:
+        fast_b = can_mcast.reader(b)
+        assert fast_b is not None, "python-can's udp_multicast internals moved: fast path off"
+        sent = [can.Message(arbitration_id=i * 97 % 0x7FF, is_extended_id=False, is_fd=True,
+                            bitrate_switch=True, data=os.urandom(64)) for i in range(20)]
+        sent += [can.Message(arbitration_id=0x1ABCDE0 + i, is_extended_id=True, is_fd=False,
+                             data=os.urandom(8)) for i in range(5)]
+        sent.append(can.Message(is_error_frame=True, arbitration_id=0, data=b""))
+        for m in sent:
+            a.send(m)
+        time.sleep(0.3)
+        read_at = time.time()
+        got = _recv_all(fast_b.recv, len(sent))
+        assert [(f.arbitration_id, f.is_extended_id, f.is_error_frame, f.data) for f in got] \
+            == [(m.arbitration_id, m.is_extended_id, m.is_error_frame, bytes(m.data))
+                for m in sent]
+        # the kernel's receive time, not the time of reading
+        assert all(read_at - 5 < f.timestamp < read_at - 0.25 for f in got)
+        _recv_all(a.recv, len(sent), timeout=1)  # a's own copies
+
+        # the other way: the fast writer sends, python-can receives
+        writers = {}
+        for m in sent[:-1]:
+            w = writers.get(m.arbitration_id) or can_mcast.writer(a, m)
+            assert w is not None
+            w.send(m.data)
+        got = _recv_all(b.recv, len(sent) - 1)
+        assert [(m.arbitration_id, m.is_extended_id, m.is_fd, bytes(m.data)) for m in got] \
+            == [(m.arbitration_id, m.is_extended_id, m.is_fd, bytes(m.data))
+                for m in sent[:-1]]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_datagram_that_is_not_a_frame_is_counted_and_skipped(multicast_on_loopback):
+    port = _port() + 1
+    bus = _bus(port)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+    counters: dict[str, int] = {}
+    try:
+        rx = can_mcast.reader(bus, counters)
+        good = can.Message(arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02")
+        bad = [os.urandom(40), b"", b"\x81\xa4data\xc4\x01\x00",  # random, empty, no id
+               pack_message(good).replace(b"\xcd\x01\x23", b"\xa3abc"),  # id is a string
+               b"\xc1" * 10]
+        for d in bad:
+            raw.sendto(d, (GROUP, port))
+        raw.sendto(pack_message(good), (GROUP, port))
+        got = _recv_all(rx.recv, 1)
+        assert [(f.arbitration_id, f.data) for f in got] == [(0x123, b"\x01\x02")]
+        assert counters["malformed"] == len(bad)
+        assert rx.recv(0.05) is None
+    finally:
+        raw.close()
+        bus.shutdown()
+
+
+def test_classic_bus_refuses_fd_frames_through_python_can():
+    """An FD frame on a bus opened without fd is left to python-can, which raises."""
+    class Classic:
+        protocol = can.CanProtocol.CAN_20
+
+        class _multicast:  # mimics python-can's attribute
+            _socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            _send_destination = (GROUP, 1)
+
+    fd_msg = can.Message(arbitration_id=1, is_fd=True, data=bytes(12))
+    assert can_mcast.writer(Classic(), fd_msg) is None
+    assert can_mcast.writer(Classic(), can.Message(arbitration_id=1, data=bytes(8))) is not None
+    Classic._multicast._socket.close()
+    assert can_mcast.reader(object()) is None
+
+
+@pytest.mark.parametrize("data", [b"", b"\x80", b"\x81\xaearbitration_id\xd9"])
+def test_parse_never_raises(data):
+    rx = can_mcast.FastReader(socket.socket(socket.AF_INET, socket.SOCK_DGRAM), True)
+    assert rx._parse(data, []) is None
+    rx.sock.close()
