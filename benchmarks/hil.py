@@ -34,8 +34,8 @@ def machine() -> str:
             break
     kernel = platform.release()
     return (f"{os.cpu_count()} × {cpu}{mhz}, Linux {kernel}, Python "
-            f"{platform.python_version()}; everything on loopback, controller (this "
-            "process), daemon and relay sharing the cores")
+            f"{platform.python_version()}; everything on loopback; the controller (this "
+            "process) pinned to one CPU, the daemon or the relay to another")
 
 
 def run(st: Settings) -> dict:
@@ -107,8 +107,14 @@ def write_markdown(out: dict, quick: bool) -> None:
         "CAN). The relay is the floor: the same transport, the same frames and grouping, "
         "sent back unchanged. Ratios are medians over rounds of quatd ÷ relay, rounds "
         "alternating. Errors are against the simulator's truth; distortion is what the "
-        "uncorrected readings are off by (seismic-like motion, ±12° rotations). Modbus is "
-        "polled: its latency is set by the polling cadence (a quarter of the 64-slot ring).",
+        "uncorrected readings are off by (seismic-like motion, ±12° rotations). The CAN "
+        "relay reads and writes the udp_multicast socket at the same level as quatd's CAN "
+        "driver (``drivers.can_mcast``), so python-can's per-frame cost is in neither. "
+        "Modbus is polled: its latency is set by the polling cadence (a quarter of the "
+        "64-slot ring) and the number of requests per poll; every output slot carries a "
+        "tag (the sample number mod 65536) and readers reject slots whose tag is not the "
+        "sample expected there, so an overloaded server loses samples (counted) but never "
+        "publishes stale values.",
         "", "## Headline: 4096 Hz, 4 sensors, block 8", "", HEADER,
         *(_row(r) for r in out["headline"].values()), "",
         "## Block sizes 1, 8 and 64", "", HEADER, *(_row(r) for r in out["blocks"]), "",

@@ -6,7 +6,9 @@ attaches a socket filter that drops, in the kernel, the datagrams whose CAN arbi
 is not wanted.  It reads the id where python-can's msgpack encoding puts it (``pack_message``:
 a map whose first entries are ``timestamp`` as float64 and then ``arbitration_id``) and
 accepts every datagram whose prefix is not laid out that way, so a sender that encodes
-differently is never silently lost: userspace still checks every id it receives.
+differently is never silently lost: userspace still checks every id it receives.  A
+datagram too short to hold that prefix (under 36 bytes; no python-can frame is) is dropped:
+a classic BPF load beyond the packet ends the program with "drop".
 
 SocketCAN needs none of this: it has kernel filters of its own (python-can ``can_filters``).
 """

@@ -85,6 +85,9 @@ class RoundResult:
     world: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
     #: stream time (s) of each latency figure's block
     latency_t: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    #: how late (µs) the controller sent each timed block's last sample against its
+    #: schedule: a late controller sends a burst, which queues in any receiver
+    send_late_us: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def summary(self) -> dict:
         lat = self.latency_us
@@ -328,12 +331,25 @@ class ModbusTransport:
     rings, ``drivers.modbus_sim``); quatd polls it as a client and writes results back."""
 
     def __init__(self, st: Settings, tmp: Path) -> None:
-        from drivers.modbus_sim import ModbusController
+        from drivers.modbus import map_size
+        from drivers.modbus_sim import INPUT, OUTPUT, ModbusController
 
         self.st = st
-        self.ctl = ModbusController(st.sensors, st.rate)
+        # rings of at least 4 blocks: a reader can then always read a block before the
+        # writer comes round (with a ring of one block the oldest slot is never safe)
+        slots = max(INPUT.slots, 4 * st.block)
+        self.inp = INPUT.model_copy(update={"slots": slots})
+        at = max(OUTPUT.counter_address, map_size(self.inp, st.sensors, "in"))
+        self.out = OUTPUT.model_copy(update={"slots": slots, "counter_address": at,
+                                             "data_address": at + 2})
+        if map_size(self.out, st.sensors, "out") > 65536:
+            raise SystemExit(f"bench: Modbus rings of {slots} slots do not fit the map")
+        self.ctl = ModbusController(st.sensors, st.rate, inputs=self.inp, outputs=self.out)
         self.ctl.open()
         text = (CONFIG_DIR / "modbus_tcp.toml").read_text()
+        text = text.replace("slots = 64", f"slots = {slots}")
+        text = text.replace("counter_address = 4000", f"counter_address = {at}")
+        text = text.replace("data_address = 4002", f"data_address = {at + 2}")
         text = text.replace("port = 5020", f"port = {self.ctl.port}")
         text = text.replace("sample_rate_hz = 1024", f"sample_rate_hz = {st.rate:g}")
         text = text.replace("block_size = 8", f"block_size = {st.block}")
@@ -351,16 +367,17 @@ class ModbusTransport:
 
     def relay_cmd(self) -> list[str]:
         return [sys.executable, "-m", "quatd.relay", "modbus", "--port", str(self.ctl.port),
-                "--sensors", str(self.st.sensors), "--rate", f"{self.st.rate:g}"]
+                "--sensors", str(self.st.sensors), "--rate", f"{self.st.rate:g}",
+                "--slots", str(self.inp.slots), "--out-slots", str(self.out.slots),
+                "--out-address", str(self.out.counter_address)]
 
     def reset(self) -> None:
-        from drivers import modbus_sim as ms
         from drivers.modbus import Counter
 
         self.pending.clear()
         self.ctl.read_upto = 0
         self.ctl.written = 0
-        for m in (ms.INPUT, ms.OUTPUT):  # counters back to 0 for the new round
+        for m in (self.inp, self.out):  # counters back to 0 for the new round
             self.ctl.io.write(m.counter_address, Counter(m).encode(0))
 
     def send(self, s: int, body: np.ndarray, angles: np.ndarray) -> float:
@@ -504,8 +521,9 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
     last = np.arange(st.block - 1, n, st.block)  # each block's last sample
     lat = (recv_at[last] - sent_at[last]) * 1e6
     timed = np.isfinite(lat)
+    late = (sent_at[last] - sent_at[0] - last / st.rate) * 1e6
     res = RoundResult(kind, n, int(np.sum(np.isfinite(recv_at))), lat[timed], cpu,
-                      world=world, latency_t=last[timed] / st.rate)
+                      world=world, latency_t=last[timed] / st.rate, send_late_us=late[timed])
     if world:
         seqs = np.fromiter(world, dtype=np.int64)
         w = np.stack([world[s] for s in seqs])

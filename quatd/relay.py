@@ -100,12 +100,16 @@ def relay_modbus(args: argparse.Namespace) -> None:
             take = min(top - nxt, args.slots - slot, 125 // vin)
             regs = c.read_holding_registers(2 + slot * vin, count=take * vin,
                                             device_id=1).registers
-            out = [r for i in range(take)
-                   for r in ((nxt + i) & 0xFFFF, 0, *regs[i * vin:i * vin + vals])]
-            for j in range(0, len(out), 120):
-                c.write_registers(4002 + slot * vout + j, out[j:j + 120], device_id=1)
+            i = 0
+            while i < take:  # runs of whole slots that do not wrap in the output ring
+                oslot = (nxt + i) % args.out_slots
+                run = min(take - i, args.out_slots - oslot, 123 // vout)
+                out = [r for j in range(i, i + run)
+                       for r in ((nxt + j) & 0xFFFF, 0, *regs[j * vin:j * vin + vals])]
+                c.write_registers(args.out_address + 2 + oslot * vout, out, device_id=1)
+                i += run
             nxt += take
-        c.write_registers(4000, [top >> 16, top & 0xFFFF], device_id=1)
+        c.write_registers(args.out_address, [top >> 16, top & 0xFFFF], device_id=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,7 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     m.add_argument("--port", type=int, required=True)
     m.add_argument("--sensors", type=int, required=True)
     m.add_argument("--rate", type=float, required=True)
-    m.add_argument("--slots", type=int, default=64)
+    m.add_argument("--slots", type=int, default=64, help="input ring slots")
+    m.add_argument("--out-slots", type=int, default=64, help="output ring slots")
+    m.add_argument("--out-address", type=int, default=4000,
+                   help="output ring: counter register (slots follow it)")
     u = sub.add_parser("udp")
     u.add_argument("--listen", required=True)
     u.add_argument("--to", required=True)

@@ -117,6 +117,7 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
     cfg, opts = validate(tomllib.loads(text))
     bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
     rng = random.Random(5)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # datagrams that are no frame
     with QuatdProcess(tmp_path, text) as q:
         tx = can.Bus(**bus)
         sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
@@ -124,6 +125,9 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
         for s in range(400):
             a = tr["angles"][s]
             sender.sample(s, s / 4096, tr["body"][s], *map(float, a))
+            if s % 8 == 0:
+                # (shorter than a frame header they are dropped by the kernel filter)
+                raw.sendto(os.urandom(40 + s % 160), (group, port))
             if s % 4 == 0:  # garbage between the good frames
                 n = rng.choice([0, 1, 7, 12, 33])
                 tx.send(can.Message(arbitration_id=0x100, is_extended_id=False, is_fd=True,
@@ -133,9 +137,11 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
             time.sleep(0.0005)
         snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 400, timeout=10)
         tx.shutdown()
+        raw.close()
         assert q.alive()
     src = snap["sources"][0]
     assert src["wrong_length"] == 100 and src["frames"] == 400
+    assert src["malformed"] == 50 and "bus_errors" not in src  # counted, bus kept open
     assert snap["counters"]["samples_out"] == 400 and snap["counters"]["gaps"] == 0
 
 
