@@ -362,11 +362,9 @@ def test_server_killed_and_restarted_mid_stream(tmp_path):
     assert np.max(np.abs(out["world"] - tr["world"][out["seq"]])) <= 1e-5
 
 
-def test_output_ring_never_exposes_stale_slots_after_a_gap():
-    """Samples lost between two blocks: their slots are written NO_SAMPLE, so a reader
-    trusting the counter never gets an older sample's values (a bug the bench found)."""
+def _controller_and_sink():
+    """A simulated controller (1 sensor) and a quatd Modbus sink writing its output ring."""
     from drivers.modbus import ModbusSink
-    from quatd.block import Block
 
     ctl = ModbusController(1, 100.0)
     ctl.open()
@@ -376,6 +374,15 @@ def test_output_ring_never_exposes_stale_slots_after_a_gap():
                                     "registers": regmap(OUTPUT)}]})
     sink = ModbusSink(opts[("sink", 0)], cfg.table)
     sink.open()
+    return ctl, sink
+
+
+def test_output_ring_never_exposes_stale_slots_after_a_gap():
+    """Samples lost between two blocks: their slots are written NO_SAMPLE, so a reader
+    trusting the counter never gets an older sample's values (a bug the bench found)."""
+    from quatd.block import Block
+
+    ctl, sink = _controller_and_sink()
     b = Block(8, 1)
     try:
         for first in [*range(0, 64, 8), 100]:  # 64 samples, then 36 lost, then 100..107
@@ -399,17 +406,10 @@ def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
     """A timed-out write the server executes after newer ones puts an older sample back in
     a slot; the slot's tag no longer matches the sample the counter says is there, so the
     reader drops and counts it instead of publishing the older sample's values."""
-    from drivers.modbus import ModbusSink, slot_registers
+    from drivers.modbus import slot_registers
     from quatd.block import Block
 
-    ctl = ModbusController(1, 100.0)
-    ctl.open()
-    cfg, opts = validate({"table": {"sensors": 1, "block_size": 8},
-                          "source": [{"driver": "sim"}],
-                          "sink": [{"driver": "modbus", "port": ctl.port,
-                                    "registers": regmap(OUTPUT)}]})
-    sink = ModbusSink(opts[("sink", 0)], cfg.table)
-    sink.open()
+    ctl, sink = _controller_and_sink()
     per = slot_registers(OUTPUT, 1, "out")
     addr = OUTPUT.data_address + 2 * per  # the slot of samples 2, 66, 130, ...
     b = Block(8, 1)
