@@ -16,8 +16,8 @@ Bus settings go to ``can.Bus`` unchanged, so socketcan, pcan, kvaser, vector, vi
 udp_multicast all work from configuration alone.  Decoding and encoding never call cantools
 on the hot path: each layout is compiled once (``drivers.can_codec``).  On udp_multicast the
 frames themselves are read and written on the bus's socket in python-can's wire format
-(``drivers.can_mcast``, ``fast_path = true`` by default), which halves the per-frame cost of
-``bus.recv`` / ``bus.send``; every other interface goes through python-can.
+(``drivers.can_mcast``, ``fast_path = true`` by default), without the select and validated
+``can.Message`` python-can spends per frame; every other interface goes through python-can.
 
 Robustness: unknown IDs are ignored and counted (``unknown``; IDs of the DBC that are not
 inputs, such as our own output echoed back by udp_multicast, go to ``other_dbc``) — with
