@@ -299,3 +299,40 @@ def _drain_bus(bus: can.BusABC, first_timeout: float = 0.0) -> list[can.Message]
         out.append(m)
         m = bus.recv(0)
     return out
+
+
+def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
+    """On udp_multicast the socket-level reader is used; a failing socket is a bus error:
+    counted, the bus closed and reopened with backoff, and frames flow again."""
+    port = 44000 + os.getpid() % 900
+    bus = {"interface": "udp_multicast", "channel": "239.74.163.13", "port": port, "fd": True}
+    data = shipped("can_fd.toml", bus)
+    data["sink"] = [{"driver": "memory"}]
+    data["source"][0]["reopen_min_s"] = 0.05
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    src = p.sources[0]
+    tx = can.Bus(**bus)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    try:
+        sender.sample(0, 0.0, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+        deadline = time.monotonic() + 5
+        while p.counters.samples_in < 1 and time.monotonic() < deadline:
+            p.step(0.01)
+        assert src._rx.__self__.__class__.__name__ == "FastReader"  # the fast path is on
+        src._rx.__self__.sock.close()  # the socket fails under the reader
+        p.step(0.01)
+        assert src.counters["bus_errors"] == 1 and src.handle.bus is None
+        deadline = time.monotonic() + 5
+        while src.handle.bus is None and time.monotonic() < deadline:
+            p.step(0.02)
+        assert src.counters["reopens"] == 1
+        sender.sample(1, 1 / 4096, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+        deadline = time.monotonic() + 5
+        while p.counters.samples_in < 2 and time.monotonic() < deadline:
+            p.step(0.01)
+        assert p.counters.samples_in == 2
+    finally:
+        p.close()
+        tx.shutdown()
