@@ -336,3 +336,42 @@ def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
     finally:
         p.close()
         tx.shutdown()
+
+
+def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loopback):
+    from drivers.can import CanSink
+    from quatd.block import Block
+
+    port = 44000 + os.getpid() % 900 + 1
+    bus = {"interface": "udp_multicast", "channel": "239.74.163.14", "port": port, "fd": True}
+    data = shipped("can_fd.toml", bus)
+    data["sink"][0]["reopen_min_s"] = 0.05
+    cfg, opts = validate(data, base_dir=CONFIG)
+    sink = CanSink(opts[("sink", 0)], cfg.table)
+    sink.open()
+    listener = can.Bus(**bus)
+    b = Block(8, 4)
+    b.n = 8
+    try:
+        sink.send(b)
+        assert sink.counters["frames"] == 8
+        writer = next(iter(sink._tx.values()))
+        assert writer is not None  # the fast path is on
+        writer.sock.close()
+        for _ in range(4):  # 32 refused frames in a row: the bus is treated as failed
+            sink.send(b)
+        assert sink.counters["dropped"] == 32 and sink.counters["bus_errors"] == 1
+        assert sink.handle.bus is None
+        sink.send(b)  # while it is down: the block is dropped and counted
+        assert sink.counters["dropped_blocks"] == 1
+        time.sleep(0.1)
+        while listener.recv(0) is not None:  # forget the first block's frames
+            pass
+        sink.send(b)  # reopened after the backoff
+        assert sink.counters["reopens"] == 1 and sink.counters["frames"] == 16
+        got = [m for m in iter(lambda: listener.recv(1.0), None) if m.arbitration_id ==
+               sink.layouts[0].frame_id][:8]
+        assert len(got) == 8
+    finally:
+        sink.close()
+        listener.shutdown()
