@@ -344,6 +344,9 @@ class CanSource(Source):
                                 kernel_filter=options.kernel_filter)
         self._rx_bus: object = None
         self._rx = self._recv_message
+        most = options.burst * max(lay.samples for lay in self.layouts)
+        self.bulk_seq = np.zeros(most, dtype=np.int64)
+        self.bulk_t = np.zeros(most)
 
     def _receiver(self, bus: can.BusABC) -> Any:
         """``recv(timeout) -> Frame | None`` for ``bus``: the udp_multicast fast path, or
@@ -428,15 +431,18 @@ class CanSource(Source):
         n = len(arrived) * lay.samples
         rows = lay.values[:n]
         k, k3 = self.k, 3 * self.k
+        seq, t = self.bulk_seq[:n], self.bulk_t[:n]  # preallocated: burst × samples
         unwrap = self.unwrap
-        seq = np.fromiter((unwrap(int(v)) for v in rows[:, self.col_seq]), np.int64, n)
+        for i, v in enumerate(rows[:, self.col_seq].tolist()):
+            seq[i] = unwrap(int(v))
         mode = self.options.time_source
         if mode == "signal":
-            t = rows[:, self.col_ts].copy()
+            t[:] = rows[:, self.col_ts]
         elif mode == "receive":
-            t = np.repeat(np.array([a[2] for a in arrived]), lay.samples)
+            for f, (_, _, stamp) in enumerate(arrived):
+                t[f * lay.samples:(f + 1) * lay.samples] = stamp
         else:
-            t = seq * self.period
+            np.multiply(seq, self.period, out=t)
         into.samples(seq, t, rows[:, :k3].reshape(n, k, 3), rows[:, k3:k3 + 3], rn)
 
     def _classify(self, msg: can_mcast.Frame) -> Layout | None:

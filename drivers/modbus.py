@@ -590,9 +590,11 @@ class ModbusSink(Sink):
         if options.registers.table == "input" and options.mode == "client":
             problems.append("registers.table: a client cannot write input registers: use "
                             "'holding'")
-        if options.registers.layout == "ring" and options.registers.slots < table.block_size:
-            problems.append(f"registers.slots: the ring must hold a whole block "
-                            f"({table.block_size} samples)")
+        # a reader never trusts the oldest slot (the writer may be rewriting it), so a ring
+        # of exactly one block would lose one sample of every block
+        if options.registers.layout == "ring" and options.registers.slots <= table.block_size:
+            problems.append(f"registers.slots: the ring must hold a whole block and more "
+                            f"(> {table.block_size} slots; 4 blocks leave the reader time)")
         return problems
 
     def __init__(self, options: ModbusConfig, table: TableConfig) -> None:

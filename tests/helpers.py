@@ -31,3 +31,25 @@ def run_sim(**kw: Any) -> tuple[Pipeline, dict, dict]:
     out = p.sinks[0].arrays()
     truth = p.sources[0].truth(out["seq"])
     return p, out, truth
+
+
+def modbus_controller(port: int, rate: float, sensors: int, seconds: float,
+                      epoch: float, ready_s: float = 30.0):
+    """Start ``python -m drivers.modbus_sim`` on ``port`` (counter following ``epoch``) and
+    wait, at most ``ready_s``, for its ``ready`` line; the caller terminates it."""
+    import select
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate",
+           f"{rate:g}", "--sensors", str(sensors), "--seconds", f"{seconds:g}", "--epoch",
+           str(epoch)]
+    proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parent.parent,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    ready, _, _ = select.select([proc.stdout], [], [], ready_s)
+    if not ready or proc.stdout.readline().strip() != "ready":
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"simulated Modbus controller not ready within {ready_s} s")
+    return proc

@@ -17,6 +17,7 @@ import cantools
 import numpy as np
 import pytest
 
+from drivers import can_mcast
 from drivers.can import CanReadingsSender
 from drivers.sim import SimSource
 from quatd.bench import can_fd_config
@@ -188,14 +189,20 @@ def test_bad_frames_are_counted_never_fatal():
     assert c["error_frames"] == 1 and c["frames"] == 1
 
 
-def test_bus_error_reopens_with_backoff(monkeypatch):
-    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
-    data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
+def _reopening_pipeline(bus: dict):
+    """The shipped CAN FD source on ``bus`` into a memory sink, reopening after 50 ms."""
+    data = shipped("can_fd.toml", bus)
     data["sink"] = [{"driver": "memory"}]
     data["source"][0]["reopen_min_s"] = 0.05
     cfg, opts = validate(data, base_dir=CONFIG)
     p = Pipeline.from_config(cfg, opts)
     p.open()
+    return cfg, opts, p
+
+
+def test_bus_error_reopens_with_backoff(monkeypatch):
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    cfg, opts, p = _reopening_pipeline({"interface": "virtual", "channel": channel})
     src = p.sources[0]
 
     def boom(timeout=None):
@@ -306,12 +313,7 @@ def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
     counted, the bus closed and reopened with backoff, and frames flow again."""
     port = 44000 + os.getpid() % 900
     bus = {"interface": "udp_multicast", "channel": "239.74.163.13", "port": port, "fd": True}
-    data = shipped("can_fd.toml", bus)
-    data["sink"] = [{"driver": "memory"}]
-    data["source"][0]["reopen_min_s"] = 0.05
-    cfg, opts = validate(data, base_dir=CONFIG)
-    p = Pipeline.from_config(cfg, opts)
-    p.open()
+    cfg, opts, p = _reopening_pipeline(bus)
     src = p.sources[0]
     tx = can.Bus(**bus)
     sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
@@ -320,7 +322,7 @@ def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
         deadline = time.monotonic() + 5
         while p.counters.samples_in < 1 and time.monotonic() < deadline:
             p.step(0.01)
-        assert src._rx.__self__.__class__.__name__ == "FastReader"  # the fast path is on
+        assert isinstance(src._rx.__self__, can_mcast.FastReader)  # the fast path is on
         src._rx.__self__.sock.close()  # the socket fails under the reader
         p.step(0.01)
         assert src.counters["bus_errors"] == 1 and src.handle.bus is None
@@ -364,9 +366,10 @@ def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loo
         assert sink.handle.bus is None
         sink.send(b)  # while it is down: the block is dropped and counted
         assert sink.counters["dropped_blocks"] == 1
-        time.sleep(0.1)
         while listener.recv(0) is not None:  # forget the first block's frames
             pass
+        while sink.handle.wait_s() > 0:  # the reopen is due at a known time (50 ms)
+            time.sleep(sink.handle.wait_s())
         sink.send(b)  # reopened after the backoff
         assert sink.counters["reopens"] == 1 and sink.counters["frames"] == 16
         got = [m for m in iter(lambda: listener.recv(1.0), None) if m.arbitration_id ==
@@ -375,3 +378,39 @@ def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loo
     finally:
         sink.close()
         listener.shutdown()
+
+
+@pytest.mark.parametrize("time_source", ["counter", "receive"])
+def test_frames_read_together_keep_their_sample_times(time_source):
+    """Several whole-sample frames in one read go to the assembler in one call; each
+    sample keeps its own counter and time (counter / rate, or its frame's receive time)."""
+    from drivers.can import CanSource
+
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
+    data["source"][0]["time_source"] = time_source
+    cfg, opts = validate(data, base_dir=CONFIG)
+    src = CanSource(opts[("source", 0)], cfg.table)
+    src.open()
+    tx = can.Bus(interface="virtual", channel=channel)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    for s in range(5):
+        sender.sample(s, 0.0, np.full((4, 3), float(s)), 0.0, 0.0, 0.0)
+    got: list = []
+
+    class Into:  # records what the source hands over
+        def samples(self, seq, t, accel, angles, recv_ns=0):
+            got.append((seq.copy(), t.copy(), accel[:, 0, 0].copy()))
+
+    try:
+        assert src.read(Into(), 1.0) == 5  # the virtual bus holds all five: one read
+    finally:
+        src.close()
+        tx.shutdown()
+    (seq, t, x), = got
+    np.testing.assert_array_equal(seq, np.arange(5))
+    np.testing.assert_array_equal(x, np.arange(5.0))
+    if time_source == "counter":
+        np.testing.assert_allclose(t, np.arange(5) / cfg.table.sample_rate_hz)
+    else:  # the virtual bus stamps each frame when it is sent
+        assert np.all(np.diff(t) >= 0) and abs(t[0] - time.time()) < 60

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import shutil
 import signal
+import socket
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,9 +20,11 @@ from pymodbus.client import ModbusTcpClient
 from drivers import modbus_regs as mr
 from drivers.modbus_sim import INPUT, OUTPUT, ModbusController
 from drivers.sim import SimSource
+from quatd.bench import free_port
 from quatd.config import ConfigError, validate
 from quatd.pipeline import Pipeline
 from quatd.status import Status
+from tests.helpers import modbus_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 DT = ModbusTcpClient.DATATYPE
@@ -109,6 +111,15 @@ def stream(ctl: ModbusController, p: Pipeline, tr: dict, n: int, chunk: int = 16
     return [np.concatenate([x[i] for x in pulled]) for i in range(3)]
 
 
+def _check_against_truth(seq, status, world, k: int, rate: float, n: int) -> dict:
+    """Every sample back, clean, and equal to the simulator's truth (float32 registers)."""
+    tr = sim_truth(k, rate, n)
+    np.testing.assert_array_equal(seq, np.arange(n))
+    assert np.all(status == 0)
+    assert np.max(np.abs(world - tr["world"])) <= 1e-5
+    return tr
+
+
 def test_tcp_end_to_end_against_truth():
     k, rate, n = 4, 1024.0, 512
     ctl = ModbusController(k, rate)
@@ -119,10 +130,7 @@ def test_tcp_end_to_end_against_truth():
     finally:
         p.close()
         ctl.close()
-    tr = sim_truth(k, rate, n)
-    np.testing.assert_array_equal(seq, np.arange(n))
-    assert np.all(status == 0)
-    assert np.max(np.abs(world - tr["world"])) <= 1e-5  # float32 registers
+    tr = _check_against_truth(seq, status, world, k, rate, n)
     assert np.max(np.abs(tr["body"] - tr["world"])) > 0.05
     assert p.sources[0].counters["samples"] == n
 
@@ -153,10 +161,7 @@ def test_rtu_end_to_end_over_a_socat_pty_pair(pty_pair):
     finally:
         p.close()
         ctl.close()
-    tr = sim_truth(k, rate, n)
-    np.testing.assert_array_equal(seq, np.arange(n))
-    assert np.all(status == 0)
-    assert np.max(np.abs(world - tr["world"])) <= 1e-5
+    _check_against_truth(seq, status, world, k, rate, n)
 
 
 def test_exception_responses_and_missing_server_are_counted():
@@ -174,35 +179,19 @@ def test_exception_responses_and_missing_server_are_counted():
     p.close()
     ctl.close()
     assert c.get("exceptions", 0) >= 1  # ILLEGAL ADDRESS beyond the map
-    with socketless_port() as port:
-        cfg, opts = validate({"table": {"sensors": 1},
-                              "source": [{"driver": "modbus", "port": port,
-                                          "reconnect_min_s": 0.05}],
-                              "sink": [{"driver": "memory"}]})
-        p = Pipeline.from_config(cfg, opts)
-        p.open()
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 0.5:
-            p.step(0.02)
-        c = dict(p.sources[0].counters)
-        p.close()
+    port = free_port(socket.SOCK_STREAM)  # nothing listens on it
+    cfg, opts = validate({"table": {"sensors": 1},
+                          "source": [{"driver": "modbus", "port": port,
+                                      "reconnect_min_s": 0.05}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.5:
+        p.step(0.02)
+    c = dict(p.sources[0].counters)
+    p.close()
     assert 2 <= c["connect_failures"] <= 8  # capped exponential backoff: no busy loop
-
-
-class socketless_port:
-    """A TCP port with nothing listening on it."""
-
-    def __enter__(self) -> int:
-        import socket
-
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        self.port = s.getsockname()[1]
-        s.close()
-        return self.port
-
-    def __exit__(self, *exc) -> None:
-        pass
 
 
 def test_config_errors():
@@ -213,6 +202,10 @@ def test_config_errors():
     text = "\n".join(ei.value.problems)
     assert "needs serial_port" in text and "cannot write input registers" in text
     assert "sink.0.registers.slots: the ring must hold a whole block" in text
+    with pytest.raises(ConfigError) as ei:  # exactly one block: its oldest slot is unsafe
+        validate({"table": {"block_size": 64}, "source": [{"driver": "sim"}],
+                  "sink": [{"driver": "modbus", "registers": {"slots": 64}}]})
+    assert "the ring must hold a whole block and more" in "\n".join(ei.value.problems)
 
 
 # --- interop with an independent implementation ---------------------------------------
@@ -307,21 +300,11 @@ def test_independent_client_reads_what_quatd_serves_and_writes_what_it_reads(ord
 
 
 def test_server_killed_and_restarted_mid_stream(tmp_path):
-    import socket
-
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port(socket.SOCK_STREAM)
     epoch = time.time() + 1.0
-    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate", "500",
-           "--sensors", "1", "--seconds", "30", "--epoch", str(epoch)]
 
     def start() -> subprocess.Popen:
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True)
-        assert proc.stdout.readline().strip() == "ready"
-        return proc
+        return modbus_controller(port, 500, 1, 30, epoch)
 
     ctl = start()
     cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 500.0, "block_size": 4},

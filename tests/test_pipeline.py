@@ -163,22 +163,23 @@ def test_coalescing_never_sleeps_on_bursts():
     assert wakes <= 2 * (256 // 8)
 
 
-def test_coalesce_schedule_rules():
+def test_coalesce_schedule_rules(monkeypatch):
     p = sim_pipeline(table={"block_size": 8, "sample_rate_hz": 1000.0})
     p._unselectable = []  # as if every source were selectable
     b = p.block
     period = 1_000_000  # ns at 1 kHz
+    now = 10**15
+    monkeypatch.setattr(time, "monotonic_ns", lambda: now)  # a clock that stands still
 
     def complete(spread_ns: int, slept: bool = False) -> None:
         b.n = 8
-        now = time.monotonic_ns()
         b.recv_ns[:8] = now - spread_ns + np.arange(8) * (spread_ns // 7)
         p._slept = slept
         p.process()
 
     complete(7 * period)  # paced
-    hold = p.coalesce_sleep_s()  # next block's last reading is due in ~8 ms
-    assert 8e-3 - 2.5e-3 < hold < 8e-3 - 1.9e-3  # wake the margin (2 periods) earlier
+    hold = p.coalesce_sleep_s()  # next block's last reading is due in 8 ms
+    assert hold == pytest.approx(8e-3 - 2e-3)  # wake the margin (2 periods) earlier
     complete(0)  # a burst: not paced
     assert p.coalesce_sleep_s() == 0.0
     complete(7 * period)

@@ -12,7 +12,6 @@ import random
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -20,13 +19,14 @@ from pathlib import Path
 import numpy as np
 
 from drivers.sim import SimSource
-from quatd.bench import can_fd_config
+from quatd.bench import can_fd_config, free_port
 from quatd.block import Block
 from quatd.client import Subscriber
 from quatd.config import validate
 from quatd.status import Status
 from quatd.wire import Encoder
 from tests.faults import QuatdProcess, sim_config
+from tests.helpers import modbus_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -227,19 +227,11 @@ address = "127.0.0.1:9"
 
 
 def test_controller_disconnects_and_comes_back(tmp_path):
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port(socket.SOCK_STREAM)
     epoch = time.time() + 2.0
-    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate", "512",
-           "--sensors", "4", "--seconds", "60", "--epoch", str(epoch)]
 
     def controller() -> subprocess.Popen:
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                             text=True)
-        assert p.stdout.readline().strip() == "ready"
-        return p
+        return modbus_controller(port, 512, 4, 60, epoch)
 
     text = (CONFIG / "modbus_tcp.toml").read_text().replace("port = 5020", f"port = {port}")
     text = text.replace("sample_rate_hz = 1024", "sample_rate_hz = 512")
