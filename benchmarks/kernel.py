@@ -94,16 +94,14 @@ def latency(n: int, k: int, calls: int) -> dict:
     v = rng.normal(size=(n, k, 3))
     out = np.empty_like(v)
     status = np.zeros(n, dtype=np.uint16)
-    scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * n)
-    mount = np.array([[1.0, 0.0, 0.0, 0.0]])
-    e, gx, gy, gz = quatd.ORDERS["body"]
+    scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(n, kernel.CHUNK))
+    plan = kernel.make_plan(quatd.ORDERS["body"], k)
 
     def api() -> None:
         quatd.correct(v, ang, out=out)
 
     def block() -> None:
-        kernel.correct_block(ang, v, mount, e, gx, gy, gz, False, False, 0.0, out, status, n,
-                             scratch, np.inf, np.inf)
+        kernel.correct_block(ang, v, out, status, n, plan, scratch)
 
     res = {}
     for name, fn in (("api", api), ("block_kernel", block)):

@@ -103,15 +103,13 @@ def main(argv: list[str] | None = None) -> dict:
     def run_kernel() -> float:
         out = np.empty((n_block, k, 3))
         status = np.zeros(n_block, dtype=np.uint16)
-        scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * n_block)
-        mount = np.array([[1.0, 0.0, 0.0, 0.0]])
-        e, gx, gy, gz = ORDERS["body"]
+        scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(n_block, kernel.CHUNK))
+        plan = kernel.make_plan(ORDERS["body"], k)
         blocks_a = [np.ascontiguousarray(ang[s:s + n_block]) for s in range(0, total, n_block)]
         blocks_v = [np.ascontiguousarray(body[s:s + n_block]) for s in range(0, total, n_block)]
         t0 = time.perf_counter()
         for a_, v_ in zip(blocks_a, blocks_v, strict=True):
-            kernel.correct_block(a_, v_, mount, e, gx, gy, gz, False, False, 0.0, out, status,
-                                 n_block, scratch, np.inf, np.inf)
+            kernel.correct_block(a_, v_, out, status, n_block, plan, scratch)
         return time.perf_counter() - t0
 
     run_kernel()

@@ -545,6 +545,19 @@ class CanSink(Sink):
                                    data=bytes(lay.length))
                        for _ in range(-(-table.block_size // lay.samples))]
             for lay in self.layouts}
+        #: per message, python-can's packed datagrams of a block's frames back to back; the
+        #: encoder writes their payload bytes in place, so the udp_multicast fast path sends
+        #: them as they are (``can_mcast.datagram_images``)
+        self.datagrams: dict[str, list[memoryview]] = {}
+        for lay in self.layouts:
+            try:
+                images = can_mcast.datagram_images(self.messages[lay.name][0],
+                                                   lay.payloads.shape[0])
+            except ValueError as exc:
+                log.info("can: packed datagrams off for %s: %s", lay.name, exc)
+                continue
+            lay.payloads = images.payloads
+            self.datagrams[lay.name] = images.datagrams
         #: per message, a memoryview of each frame's payload row (made once: no per-frame
         #: NumPy indexing on the hot path)
         self.views = {lay.name: [memoryview(row) for row in lay.payloads]
@@ -565,6 +578,7 @@ class CanSink(Sink):
         b = Block(1, self.k, self.table.dtype)  # compile stage_block for this block's types
         for lay in self.layouts:
             cc.stage_block(b.world.reshape(1, -1), b.seq, b.status, 1, self.mod, 1, lay.values)
+            self.encoder.encode(lay, 1)  # payloads may be a strided view: its own signature
         self.handle.open()
 
     def send(self, block: Block) -> None:
@@ -584,9 +598,12 @@ class CanSink(Sink):
             self.encoder.encode(lay, nframes)
             fast = writers[lay.name]
             views = self.views[lay.name]
+            packed = self.datagrams.get(lay.name) if fast is not None else None
             for f in range(nframes):
                 try:
-                    if fast is not None:
+                    if packed is not None:
+                        fast.send_datagram(packed[f])
+                    elif fast is not None:
                         fast.send(views[f])
                     else:
                         msg = self.messages[lay.name][f]

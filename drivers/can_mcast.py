@@ -11,6 +11,10 @@ opening, joining the group and closing the socket, and does the per-frame work i
   is counted (``malformed``) and skipped; python-can would raise and the bus be reopened.
 * ``FastWriter``: the frame is packed once by python-can's own ``pack_message``; per send
   only the payload bytes of that packed image change before ``sendto``.
+  ``datagram_images`` goes one step further for a sink that sends a block of frames: N
+  packed images back to back, with a (N, length) array view of their payload bytes that
+  the frame encoder writes into directly, so sending is one ``sendto`` per frame and no
+  copy.
 
 Both are tested against python-can (``tests/test_can_mcast.py``): what one writes the other
 reads identically.  ``attach`` returns None when the bus is not udp_multicast or python-can's
@@ -29,6 +33,7 @@ from typing import NamedTuple
 
 import can
 import msgpack
+import numpy as np
 from can.interfaces.udp_multicast.utils import pack_message
 
 log = logging.getLogger("quatd.can")
@@ -125,6 +130,16 @@ class FastReader:
         return Frame(fid, ext, err, payload, ts or time.time())
 
 
+def _payload_offset(image: bytes | bytearray, length: int) -> int:
+    """Where the payload bytes start in python-can's packed datagram of a frame of
+    ``length`` bytes; ``ValueError`` if the datagram is not laid out as expected."""
+    marker = b"\xa4data\xc4" + bytes([length])  # "data": bin8 of the payload
+    at = image.find(marker)
+    if length > 255 or at < 0 or image.find(marker, at + 1) >= 0:
+        raise ValueError("python-can's packed frame is not laid out as expected")
+    return at + len(marker)
+
+
 class FastWriter:
     """Send frames of one message to a udp_multicast bus's group (see the module docstring)."""
 
@@ -133,11 +148,7 @@ class FastWriter:
         self.destination = destination
         self.length = len(msg.data)
         self.image = bytearray(pack_message(msg))
-        marker = b"\xa4data\xc4" + bytes([self.length])  # "data": bin8 of the payload
-        at = self.image.find(marker)
-        if self.length > 255 or at < 0 or self.image.find(marker, at + 1) >= 0:
-            raise ValueError("python-can's packed frame is not laid out as expected")
-        self.offset = at + len(marker)
+        self.offset = _payload_offset(self.image, self.length)
 
     def packed(self, payload: bytes | memoryview) -> bytearray:
         """The datagram for ``payload`` (exactly ``length`` bytes); reused between calls."""
@@ -146,10 +157,45 @@ class FastWriter:
 
     def send(self, payload: bytes | memoryview) -> None:
         """Send one frame without blocking; ``can.CanOperationError`` if the socket refuses."""
+        self.send_datagram(self.packed(payload))
+
+    def send_datagram(self, datagram: bytes | bytearray | memoryview) -> None:
+        """Send an already packed datagram (``datagram_images``) without blocking."""
         try:
-            self.sock.sendto(self.packed(payload), socket.MSG_DONTWAIT, self.destination)
+            self.sock.sendto(datagram, socket.MSG_DONTWAIT, self.destination)
         except OSError as exc:
             raise can.CanOperationError(f"udp_multicast send failed: {exc}") from exc
+
+
+class DatagramImages(NamedTuple):
+    """``frames`` packed datagrams of one message, back to back in ``buffer``."""
+
+    buffer: bytearray
+    #: (frames, length) uint8 view of each datagram's payload bytes (rows not contiguous
+    #: with each other: stride = one datagram)
+    payloads: np.ndarray
+    #: one memoryview per datagram, for ``FastWriter.send_datagram``
+    datagrams: list[memoryview]
+
+
+def datagram_images(msg: can.Message, frames: int) -> DatagramImages:
+    """``frames`` copies of python-can's packed datagram of ``msg`` and views into them.
+
+    Writing payload row f then sending ``datagrams[f]`` sends exactly what python-can's
+    ``pack_message`` would pack for ``msg`` with that payload (``tests/test_can_mcast.py``).
+    ``ValueError`` if python-can's layout is not the expected one.
+    """
+    image = pack_message(msg)
+    length = len(msg.data)
+    offset = _payload_offset(image, length)
+    size = len(image)
+    buffer = bytearray(image * frames)
+    whole = np.frombuffer(buffer, dtype=np.uint8)
+    payloads = np.lib.stride_tricks.as_strided(whole[offset:], shape=(frames, length),
+                                               strides=(size, 1))
+    mv = memoryview(buffer)
+    return DatagramImages(buffer, payloads, [mv[f * size:(f + 1) * size]
+                                             for f in range(frames)])
 
 
 def reader(bus: object, counters: dict[str, int] | None = None) -> FastReader | None:

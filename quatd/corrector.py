@@ -26,27 +26,18 @@ class Corrector:
     def __init__(self, order: str, sensors: int, block_size: int,
                  mount: np.ndarray | None = None, gravity: float = 0.0,
                  accel_limit: float = np.inf, angle_limit: float = np.inf) -> None:
-        self.signs = parse_order(order)
-        self.accel_limit = float(accel_limit)
-        self.angle_limit = float(angle_limit)
         self.use_mount = mount is not None
-        self.mount = (normalize_mount(mount, sensors) if mount is not None
-                      else np.array([[1.0, 0.0, 0.0, 0.0]]))
-        self.gravity = float(gravity)
-        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * block_size)
+        self.mount = normalize_mount(mount, sensors) if mount is not None else None
+        self.plan = kernel.make_plan(parse_order(order), sensors, self.mount,
+                                     gravity=float(gravity), accel_limit=accel_limit,
+                                     angle_limit=angle_limit)
+        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(block_size, kernel.CHUNK))
 
     def __call__(self, block: Block) -> int:
         """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
-        e, gx, gy, gz = self.signs
-        if block.use_quat:
-            bad = kernel.correct_block_quat(block.quat, block.accel, self.mount, False,
-                                            self.use_mount, self.gravity, block.world,
-                                            block.status, block.n, self.accel_limit)
-        else:
-            bad = kernel.correct_block(block.angles, block.accel, self.mount, e, gx, gy, gz,
-                                       False, self.use_mount, self.gravity, block.world,
-                                       block.status, block.n, self.scratch,
-                                       self.accel_limit, self.angle_limit)
+        kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
+        bad = kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
+                   block.status, block.n, self.plan, self.scratch)
         kernel.passthrough_rows(block.status, _PASS, block.accel, block.world, block.n)
         return bad
 

@@ -139,37 +139,6 @@ def quat_from_euler(angles, e, gx, gy, gz, out):  # pragma: no cover - compiled
         out[n, 3] = z
 
 
-#: float64 elements of kernel scratch per sample of a chunk: 3 half-angle sines, 3 cosines.
-SCRATCH_PER_SAMPLE = 6
-
-
-@nb.njit(cache=True, fastmath=_FM)
-def _half_sincos(angles, start, count, scratch):  # pragma: no cover - compiled
-    """sin and cos of the half angles of ``angles[start:start+count]`` into ``scratch``.
-
-    ``scratch`` (flat, C = len // 6 >= count) receives the sines in ``[0, 3C)`` and the
-    cosines in ``[3C, 6C)``, in the (N, 3) order of ``angles``.  The loop runs over a flat,
-    contiguous, branch-free sequence so LLVM vectorises it (slice views, not offset
-    arithmetic: only those vectorise); angles beyond the polynomial's range are redone with
-    libm afterwards.
-    """
-    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
-    flat = angles.reshape(angles.shape[0] * 3)[3 * start : 3 * (start + count)]
-    sins = scratch[: 3 * cap]
-    coss = scratch[3 * cap : 6 * cap]
-    for t in range(3 * count):
-        sn, cs = sincos_poly(0.5 * np.float64(flat[t]))
-        sins[t] = sn
-        coss[t] = cs
-    lim = 2.0 * _REDUCE_LIMIT
-    for t in range(3 * count):
-        x = np.float64(flat[t])
-        if abs(x) > lim:
-            sn, cs = sincos(0.5 * x)
-            sins[t] = sn
-            coss[t] = cs
-
-
 @nb.njit(cache=True, inline="always")
 def qmul(
     a1: float, b1: float, c1: float, d1: float, a2: float, b2: float, c2: float, d2: float
@@ -208,108 +177,288 @@ def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool)
     )
 
 
-# --- the block kernel --------------------------------------------------------------------
+# --- the block kernels -------------------------------------------------------------------
+#
+# A block is processed in chunks of C samples (C = scratch capacity) in four passes, each a
+# flat loop over contiguous memory so that LLVM vectorises what it can and nothing is
+# allocated:
+#
+#   1. half angles, transposed to one run per axis (structure of arrays), noting whether
+#      every half angle is within ±0.785 rad (then no reduction is needed) or any beyond
+#      1e6 rad (then libm redoes those);
+#   2. sin and cos of every half angle (the polynomial above);
+#   3. per sample, the quaternion (Eq. 9 / 11 generalised by the order's signs) and the
+#      nine coefficients of its Eq. 13 / 15 matrix, again one run per coefficient;
+#   4. per sample and sensor, ``out = M · (A_m · v) - g ẑ`` (A_m the mounting matrix), and
+#      one flat pass over the chunk's inputs that checks every value against its limit;
+#      only a chunk that fails it is revisited sample by sample to flag and blank the bad
+#      sensors, so a bad value never reaches another sample or sensor.
+#
+# The scalars and mounting matrices a kernel needs come in one float64 ``plan`` array
+# (``make_plan``): numba's dispatch costs ~0.1 µs per argument, a third of a 64-sample
+# block's budget.
+
+#: float64 elements of kernel scratch per sample of a chunk: 3 half angles, 3 sines,
+#: 3 cosines and the 9 matrix coefficients.
+SCRATCH_PER_SAMPLE = 18
+#: samples per chunk the callers size their scratch for (18 · 8 · 256 B = 36 KB: the
+#: passes of a chunk stay in the L1 / L2 cache)
+CHUNK = 256
+#: plan slots: the order's signs (e, σx, σy, σz), then flags and limits
+PLAN_E, PLAN_GX, PLAN_GY, PLAN_GZ = 0, 1, 2, 3
+PLAN_INVERSE = 4  # 1.0: world → body with the conjugate quaternion
+PLAN_MOUNT = 5  # 1.0: 9 coefficients per sensor of its mounting matrix follow the header
+PLAN_GRAVITY = 6  # subtracted from the output z component (acceleration units)
+PLAN_ACCEL_LIMIT = 7  # a reading beyond ± this is invalid (capped at VALUE_CAP)
+PLAN_ANGLE_LIMIT = 8  # an angle beyond ± this (radians) is invalid (capped at VALUE_CAP)
+PLAN_HEADER = 9
+#: the largest magnitude any input may have: bounds every output, so checking the inputs
+#: alone guarantees a finite result (no accelerometer reads 1e300 of anything)
+VALUE_CAP = 1e300
+_NO_REDUCTION = 0.785  # |half angle| below π/4: the reduction is the identity
 
 
-@nb.njit(cache=True, inline="always", fastmath=_FM)
-def _rotate_sample(q1, q2, q3, q4, accel, s, mount, inverse, use_mount, gravity, limit, out):
-    """Rotate every sensor of sample ``s`` by the unit quaternion ``q``; True if any was bad.
+def make_plan(signs: tuple[float, float, float, float], sensors: int,
+              mount: np.ndarray | None = None, inverse: bool = False, gravity: float = 0.0,
+              accel_limit: float = np.inf, angle_limit: float = np.inf) -> np.ndarray:
+    """The ``plan`` array of the block kernels (see ``PLAN_*``).
 
-    A sensor with a reading beyond ``±limit`` or an output that is not finite gets NaN on
-    all three axes; the other sensors are untouched.
+    ``signs`` are the order's ``(e, σx, σy, σz)`` (``quatd.rotation.ORDERS``); ``mount`` is
+    (K, 4) scalar-first unit quaternions (sensor → table axes) or None.  Limits are capped
+    at ``VALUE_CAP``; pass ``np.inf`` for "no limit".
     """
-    nan = np.nan
-    m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(q1, q2, q3, q4, inverse)
-    sample_bad = False
-    for m in range(accel.shape[1]):
-        if use_mount:
-            r1, r2, r3, r4 = qmul(q1, q2, q3, q4, mount[m, 0], mount[m, 1], mount[m, 2],
-                                  mount[m, 3])
-            m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(
-                r1, r2, r3, r4, inverse
-            )
-        v1 = np.float64(accel[s, m, 0])
-        v2 = np.float64(accel[s, m, 1])
-        v3 = np.float64(accel[s, m, 2])
-        o1 = m00 * v1 + m01 * v2 + m02 * v3
-        o2 = m10 * v1 + m11 * v2 + m12 * v3
-        o3 = m20 * v1 + m21 * v2 + m22 * v3 - gravity
-        in_range = abs(v1) <= limit and abs(v2) <= limit and abs(v3) <= limit
-        if in_range and np.isfinite(o1 + o2 + o3):
+    plan = np.zeros(PLAN_HEADER + (9 * sensors if mount is not None else 0))
+    plan[:4] = signs
+    plan[PLAN_INVERSE] = float(bool(inverse))
+    plan[PLAN_GRAVITY] = gravity
+    plan[PLAN_ACCEL_LIMIT] = min(float(accel_limit), VALUE_CAP)
+    plan[PLAN_ANGLE_LIMIT] = min(float(angle_limit), VALUE_CAP)
+    if mount is not None:
+        plan[PLAN_MOUNT] = 1.0
+        for m in range(sensors):
+            # the inverse applies the mounting rotation last, transposed
+            plan[PLAN_HEADER + 9 * m:PLAN_HEADER + 9 * m + 9] = rotation_matrix(
+                mount[m, 0], mount[m, 1], mount[m, 2], mount[m, 3], bool(inverse))
+    return plan
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _sincos_chunk(angles, start, count, cap, ws):  # pragma: no cover - compiled
+    """Passes 1 and 2: ``ws[0:3C]`` half angles, ``[3C:6C]`` sines, ``[6C:9C]`` cosines,
+    one run of C per axis (x, y, z)."""
+    small = True
+    big = False
+    for a in range(3):
+        h = ws[a * cap:a * cap + count]
+        for t in range(count):
+            x = 0.5 * np.float64(angles[start + t, a])
+            h[t] = x
+            small = small & (abs(x) <= _NO_REDUCTION)
+            big = big | (abs(x) > _REDUCE_LIMIT)
+    for a in range(3):
+        h = ws[a * cap:a * cap + count]
+        sn = ws[(3 + a) * cap:(3 + a) * cap + count]
+        cs = ws[(6 + a) * cap:(6 + a) * cap + count]
+        if small:  # the common case: sincos_poly with q = 0, bit for bit
+            for t in range(count):
+                r = h[t]
+                z = r * r
+                sn[t] = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (
+                    _S5 + z * _S6)))))
+                cs[t] = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (
+                    _C4 + z * (_C5 + z * _C6)))))
+        else:
+            for t in range(count):
+                s, c = sincos_poly(h[t])
+                sn[t] = s
+                cs[t] = c
+        if big:
+            for t in range(count):
+                if abs(h[t]) > _REDUCE_LIMIT:
+                    s, c = sincos(h[t])
+                    sn[t] = s
+                    cs[t] = c
+
+
+@nb.njit(cache=True, inline="always")
+def _coefficient_runs(count, cap, ws):
+    """The nine coefficient runs ``ws[(9 + i)·C:][:count]``, i = 0..8 row-major (separate
+    slices: LLVM vectorises the loops that fill them only when each has its own base)."""
+    return (ws[9 * cap:9 * cap + count], ws[10 * cap:10 * cap + count],
+            ws[11 * cap:11 * cap + count], ws[12 * cap:12 * cap + count],
+            ws[13 * cap:13 * cap + count], ws[14 * cap:14 * cap + count],
+            ws[15 * cap:15 * cap + count], ws[16 * cap:16 * cap + count],
+            ws[17 * cap:17 * cap + count])
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _matrices_from_euler(count, cap, ws, plan):  # pragma: no cover - compiled
+    """Pass 3 from the sines and cosines of pass 2: coefficients into ``ws[9C:18C]`` (of
+    the conjugate quaternion, i.e. the transpose, for the inverse)."""
+    e, gx, gy, gz = plan[PLAN_E], plan[PLAN_GX], plan[PLAN_GY], plan[PLAN_GZ]
+    conj = -1.0 if plan[PLAN_INVERSE] != 0.0 else 1.0
+    sx, sy, sz = ws[3 * cap:3 * cap + count], ws[4 * cap:4 * cap + count], ws[
+        5 * cap:5 * cap + count]
+    cx, cy, cz = ws[6 * cap:6 * cap + count], ws[7 * cap:7 * cap + count], ws[
+        8 * cap:8 * cap + count]
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(count, cap, ws)
+    for t in range(count):
+        w, x, y, z = compose(sx[t], cx[t], sy[t], cy[t], sz[t], cz[t], e, gx, gy, gz)
+        x, y, z = conj * x, conj * y, conj * z
+        c0[t], c1[t], c2[t], c3[t], c4[t], c5[t], c6[t], c7[t], c8[t] = rotation_matrix(
+            w, x, y, z, False)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _matrices_from_quat(quat, start, count, cap, ws, plan):  # pragma: no cover - compiled
+    """Pass 3 for attitude given as unit quaternions ``quat`` (N, 4), scalar-first."""
+    conj = -1.0 if plan[PLAN_INVERSE] != 0.0 else 1.0
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(count, cap, ws)
+    for t in range(count):
+        s = start + t
+        c0[t], c1[t], c2[t], c3[t], c4[t], c5[t], c6[t], c7[t], c8[t] = rotation_matrix(
+            quat[s, 0], conj * quat[s, 1], conj * quat[s, 2], conj * quat[s, 3], False)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _rotate_chunk(accel, out, start, count, cap, ws, plan):  # pragma: no cover - compiled
+    """Pass 4: ``out = M · (A_m · v) - g ẑ`` (inverse: ``A_mᵀ · (Mᵀ · v) - g ẑ``)."""
+    c = ws[9 * cap:18 * cap]
+    grav = plan[PLAN_GRAVITY]
+    inverse = plan[PLAN_INVERSE] != 0.0
+    mount_first = plan[PLAN_MOUNT] != 0.0 and not inverse
+    mount_last = plan[PLAN_MOUNT] != 0.0 and inverse
+    for t in range(count):
+        s = start + t
+        m00, m01, m02 = c[t], c[cap + t], c[2 * cap + t]
+        m10, m11, m12 = c[3 * cap + t], c[4 * cap + t], c[5 * cap + t]
+        m20, m21, m22 = c[6 * cap + t], c[7 * cap + t], c[8 * cap + t]
+        for m in range(accel.shape[1]):
+            v1 = np.float64(accel[s, m, 0])
+            v2 = np.float64(accel[s, m, 1])
+            v3 = np.float64(accel[s, m, 2])
+            if mount_first:
+                a = plan[PLAN_HEADER + 9 * m:PLAN_HEADER + 9 * m + 9]
+                v1, v2, v3 = (a[0] * v1 + a[1] * v2 + a[2] * v3,
+                              a[3] * v1 + a[4] * v2 + a[5] * v3,
+                              a[6] * v1 + a[7] * v2 + a[8] * v3)
+            o1 = m00 * v1 + m01 * v2 + m02 * v3
+            o2 = m10 * v1 + m11 * v2 + m12 * v3
+            o3 = m20 * v1 + m21 * v2 + m22 * v3
+            if mount_last:
+                a = plan[PLAN_HEADER + 9 * m:PLAN_HEADER + 9 * m + 9]
+                o1, o2, o3 = (a[0] * o1 + a[1] * o2 + a[2] * o3,
+                              a[3] * o1 + a[4] * o2 + a[5] * o3,
+                              a[6] * o1 + a[7] * o2 + a[8] * o3)
             out[s, m, 0] = o1
             out[s, m, 1] = o2
-            out[s, m, 2] = o3
-        else:
-            out[s, m, 0] = nan
-            out[s, m, 1] = nan
-            out[s, m, 2] = nan
-            sample_bad = True
-    return sample_bad
+            out[s, m, 2] = o3 - grav
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _within(values, lo, hi, limit):  # pragma: no cover - compiled
+    """True if every element of the flat ``values[lo:hi]`` is within ``±limit`` (NaN is
+    not)."""
+    ok = True
+    run = values[lo:hi]
+    for i in range(run.shape[0]):
+        ok = ok & (abs(run[i]) <= limit)
+    return ok
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _flag_chunk(attitude, accel, out, status, start, count, att_limit,
+                acc_limit):  # pragma: no cover - compiled
+    """Blank (NaN) and flag the sensors of a chunk that failed the flat check: a sensor
+    with a reading beyond ``acc_limit``, or every sensor of a sample whose attitude row
+    has a value beyond ``att_limit``.  Returns the number of samples flagged."""
+    bad = 0
+    for s in range(start, start + count):
+        att_bad = False
+        for j in range(attitude.shape[1]):
+            att_bad = att_bad or not abs(attitude[s, j]) <= att_limit
+        flagged = False
+        for m in range(accel.shape[1]):
+            if (att_bad or not (abs(accel[s, m, 0]) <= acc_limit
+                                and abs(accel[s, m, 1]) <= acc_limit
+                                and abs(accel[s, m, 2]) <= acc_limit)):
+                out[s, m, 0] = np.nan
+                out[s, m, 1] = np.nan
+                out[s, m, 2] = np.nan
+                flagged = True
+        if flagged:
+            status[s] |= INVALID_BIT
+            bad += 1
+    return bad
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _check_chunk(attitude, accel, out, status, start, count, att_limit,
+                 acc_limit):  # pragma: no cover - compiled
+    """The flat check of pass 4, then ``_flag_chunk`` only if it failed."""
+    w = attitude.shape[1]
+    k3 = 3 * accel.shape[1]
+    ok = _within(attitude.reshape(attitude.size), w * start, w * (start + count),
+                 att_limit)
+    ok = ok & _within(accel.reshape(accel.size), k3 * start, k3 * (start + count),
+                      acc_limit)
+    if ok:
+        return 0
+    return _flag_chunk(attitude, accel, out, status, start, count, att_limit, acc_limit)
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def correct_block(
-    angles, accel, mount, e, gx, gy, gz, inverse, use_mount, gravity, out, status, n, scratch,
-    accel_limit, angle_limit,
-):  # pragma: no cover - compiled
+def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no cover - compiled
     """Rotate ``accel[:n]`` (N, K, 3) with the attitude ``angles[:n]`` (N, 3) into ``out``.
 
-    ``(e, gx, gy, gz)`` are the order's signs (``quatd.rotation.ORDERS``).  Forward
-    (``inverse=False``): ``out[s, m] = R(q_s · mount_m) · accel[s, m]`` where ``R(q)`` is
-    the article's Eq. 13 / 15 matrix of the unit quaternion ``q_s`` of sample ``s``;
-    ``gravity`` is then subtracted from the z component (pass 0.0 to disable; the public API
-    always does).  Inverse: ``out = R((q_s · mount_m)*) · accel`` (world → sensor).
+    Forward (``plan[PLAN_INVERSE] == 0``): ``out[s, m] = R(q_s · mount_m) · accel[s, m]``,
+    with ``R(q)`` the article's Eq. 13 / 15 matrix of the unit quaternion ``q_s`` of
+    sample ``s`` (computed as ``R(q_s) · R(mount_m)``); then ``plan[PLAN_GRAVITY]`` is
+    subtracted from the z component (the public API passes 0).  Inverse:
+    ``out = R((q_s · mount_m)*) · accel`` (world → sensor).  ``plan`` is ``make_plan``'s.
 
-    ``mount`` is (K, 4) scalar-first unit quaternions taking sensor axes to table axes; it is
-    read only when ``use_mount``.  ``scratch`` is a flat float64 work array of
+    All arrays C-contiguous; ``scratch`` is a flat float64 work array of
     ``SCRATCH_PER_SAMPLE · C`` elements, C >= 1: the block is processed in chunks of C
     samples, so nothing is allocated here.
 
-    Input validation: a sensor whose reading is NaN, Inf or beyond ``±accel_limit``, or whose
-    sample has an angle that is not finite or beyond ``±angle_limit`` (radians), gets NaN on
+    Input validation: a sensor whose reading is NaN, Inf or beyond the accel limit, or whose
+    sample has an angle that is not finite or beyond the angle limit (radians), gets NaN on
     all three axes and ``INVALID_BIT`` is ORed into ``status[s]``; no other sample or sensor
-    is affected.  (Pass ``np.inf`` for no limit.)  Returns the number of invalid samples.
+    is affected.  Returns the number of invalid samples.
     """
     cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
-    sins = scratch[: 3 * cap]
-    coss = scratch[3 * cap : 6 * cap]
+    acc_limit = plan[PLAN_ACCEL_LIMIT]
+    ang_limit = plan[PLAN_ANGLE_LIMIT]
     bad = 0
     start = 0
     while start < n:
         count = min(cap, n - start)
-        _half_sincos(angles, start, count, scratch)
-        for t in range(count):
-            s = start + t
-            q1, q2, q3, q4 = compose(sins[3 * t], coss[3 * t], sins[3 * t + 1],
-                                     coss[3 * t + 1], sins[3 * t + 2], coss[3 * t + 2],
-                                     e, gx, gy, gz)
-            if (abs(angles[s, 0]) > angle_limit or abs(angles[s, 1]) > angle_limit
-                    or abs(angles[s, 2]) > angle_limit):
-                q1 = np.nan  # propagates to every sensor's output, which is then flagged
-            if _rotate_sample(q1, q2, q3, q4, accel, s, mount, inverse, use_mount, gravity,
-                              accel_limit, out):
-                status[s] |= INVALID_BIT
-                bad += 1
+        _sincos_chunk(angles, start, count, cap, scratch)
+        _matrices_from_euler(count, cap, scratch, plan)
+        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
+        bad += _check_chunk(angles, accel, out, status, start, count, ang_limit, acc_limit)
         start += count
     return bad
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
-def correct_block_quat(
-    quat, accel, mount, inverse, use_mount, gravity, out, status, n, accel_limit
-):  # pragma: no cover - compiled
+def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: no cover
     """``correct_block`` for attitude given as unit quaternions ``quat`` (N, 4), scalar-first.
 
     Used where the attitude was slerp-interpolated (time join; angle limits were applied
-    when the attitude readings arrived).  Same outputs, validation and return value as
-    ``correct_block``.
+    when the attitude readings arrived, so only non-finite quaternions are invalid here).
+    Same outputs, validation and return value as ``correct_block``.
     """
+    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
     bad = 0
-    for s in range(n):
-        if _rotate_sample(quat[s, 0], quat[s, 1], quat[s, 2], quat[s, 3], accel, s, mount,
-                          inverse, use_mount, gravity, accel_limit, out):
-            status[s] |= INVALID_BIT
-            bad += 1
+    start = 0
+    while start < n:
+        count = min(cap, n - start)
+        _matrices_from_quat(quat, start, count, cap, scratch, plan)
+        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
+        bad += _check_chunk(quat, accel, out, status, start, count, VALUE_CAP,
+                            plan[PLAN_ACCEL_LIMIT])
+        start += count
     return bad
 
 

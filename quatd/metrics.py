@@ -40,7 +40,9 @@ class Histogram:
     """Latency histogram in log-spaced bins: 8 per octave from 100 ns to ~1.7 s.
 
     ``add`` is O(1) and allocation-free; percentiles are read from the bin counts (each
-    reported value is its bin's upper edge, so within +9 % of the true value).
+    reported value is its bin's upper edge, so within +9 % of the true value).  The counts
+    are a Python list: ``add`` runs twice per block on the hot path, and a list element
+    costs a tenth of a NumPy element to increment.
     """
 
     PER_OCTAVE = 8
@@ -48,14 +50,14 @@ class Histogram:
     BINS = 8 * 24
 
     def __init__(self) -> None:
-        self.counts = np.zeros(self.BINS, dtype=np.int64)
+        self.counts = [0] * self.BINS
         self.edges_ns = self.LOW_NS * 2.0 ** ((np.arange(self.BINS) + 1) / self.PER_OCTAVE)
         self.total = 0
         self.max_ns = 0
 
     def add(self, ns: float) -> None:
         idx = 0 if ns <= self.LOW_NS else int(math.log2(ns / self.LOW_NS) * self.PER_OCTAVE)
-        self.counts[min(idx, self.BINS - 1)] += 1
+        self.counts[idx if idx < self.BINS else self.BINS - 1] += 1
         self.total += 1
         if ns > self.max_ns:
             self.max_ns = int(ns)

@@ -53,24 +53,39 @@ ORDERS["body"] = ORDERS["xyz"]
 ORDERS["world"] = ORDERS["zyx"]
 
 _FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
-_NO_MOUNT = np.array([[1.0, 0.0, 0.0, 0.0]])
-#: samples per kernel chunk (sizes the kernel's scratch).
-_CHUNK = 512
-_tls = threading.local()
 
 
-def _work_buffers(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-thread reusable kernel scratch and a throw-away status array of >= n rows.
+class _ThreadBuffers(threading.local):
+    """Per-thread kernel scratch and a throw-away status array for callers that pass none
+    (the kernel runs without the GIL: never shared between threads)."""
 
-    The kernel runs without the GIL, so buffers are per thread, never shared.
-    """
-    scratch = getattr(_tls, "scratch", None)
-    if scratch is None:
-        scratch = _tls.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * _CHUNK)
-        _tls.status = np.zeros(_CHUNK, dtype=np.uint16)
-    if _tls.status.shape[0] < n:
-        _tls.status = np.zeros(n, dtype=np.uint16)
-    return scratch, _tls.status
+    def __init__(self) -> None:
+        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * kernel.CHUNK)
+        self.status = np.zeros(kernel.CHUNK, dtype=np.uint16)
+
+    def status_for(self, n: int) -> np.ndarray:
+        if self.status.shape[0] < n:
+            self.status = np.zeros(n, dtype=np.uint16)
+        return self.status
+
+
+_tls = _ThreadBuffers()
+
+#: (order, inverse) → the kernel plan without mounting rotation (never written once made;
+#: left writeable because numba compiles read-only arrays as another signature)
+_PLANS: dict[tuple[str, bool], np.ndarray] = {}
+
+
+def _plan(order: str, inverse: bool, mount: object | None, sensors: int) -> np.ndarray:
+    """The kernel plan for a call; ``ValueError`` for a bad order or mount."""
+    if mount is not None:
+        return kernel.make_plan(parse_order(order), sensors, normalize_mount(mount, sensors),
+                                inverse=inverse)
+    plan = _PLANS.get((order, inverse)) if type(order) is str else None
+    if plan is None:
+        plan = _PLANS[(order, inverse)] = kernel.make_plan(parse_order(order), sensors,
+                                                           None, inverse=inverse)
+    return plan
 
 
 def parse_order(order: str) -> tuple[float, float, float, float]:
@@ -167,44 +182,53 @@ def correct(
 
     Returns the corrected vectors with the dtype of ``vectors``.
     """
-    e, gx, gy, gz = parse_order(order)
-    v = _float_array("vectors", vectors)
-    a = _float_array("angles", angles)
-    if v.ndim == 2 and v.shape[1] == 3:
-        v3 = v[:, None, :]
-    elif v.ndim == 3 and v.shape[2] == 3:
-        v3 = v
-    else:
-        raise ValueError(f"vectors: expected shape (N, 3) or (N, K, 3), got {v.shape}")
-    n, nsens = v3.shape[0], v3.shape[1]
+    inverse = inverse is True or bool(inverse)
+    plan = _PLANS.get((order, inverse)) if type(order) is str else None
+    if plan is None:  # also checks the order before anything else
+        plan = _plan(order, inverse, None, 1)
+    v = vectors if type(vectors) is np.ndarray else np.asarray(vectors)
+    a = angles if type(angles) is np.ndarray else np.asarray(angles)
+    if v.dtype.char not in "fd":
+        raise ValueError(f"vectors: expected dtype float32 or float64, got {v.dtype}")
+    if a.dtype.char not in "fd":
+        raise ValueError(f"angles: expected dtype float32 or float64, got {a.dtype}")
+    shape = v.shape
+    nd = len(shape)
+    if not (nd in (2, 3) and shape[-1] == 3):
+        raise ValueError(f"vectors: expected shape (N, 3) or (N, K, 3), got {shape}")
+    n = shape[0]
     if a.shape != (n, 3):
         raise ValueError(f"angles: expected shape ({n}, 3) to match vectors, got {a.shape}")
+    if mount is not None:
+        plan = _plan(order, inverse, mount, 1 if nd == 2 else shape[1])
     if out is None:
-        res = np.empty(v.shape, dtype=v.dtype)
+        res = np.empty(shape, dtype=v.dtype)
+    elif type(out) is not np.ndarray or out.shape != shape or (
+            out.dtype is not v.dtype and out.dtype != v.dtype):
+        raise ValueError(
+            f"out: expected an ndarray of shape {shape} and dtype {v.dtype}, got "
+            f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}"
+        )
     else:
-        if not isinstance(out, np.ndarray) or out.shape != v.shape or out.dtype != v.dtype:
-            raise ValueError(
-                f"out: expected an ndarray of shape {v.shape} and dtype {v.dtype}, got "
-                f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}"
-            )
         res = out
-    scratch, st = _work_buffers(n)
-    if status is not None:
-        if (not isinstance(status, np.ndarray) or status.shape != (n,)
-                or status.dtype != np.uint16 or not status.flags.c_contiguous):
-            raise ValueError(f"status: expected a contiguous uint16 array of shape ({n},)")
-        st = status
-    if mount is None:
-        m, use_mount = _NO_MOUNT, False
+    buffers = _tls
+    if status is None:
+        st = buffers.status if buffers.status.shape[0] >= n else buffers.status_for(n)
+    elif (type(status) is not np.ndarray or status.shape != (n,)
+          or status.dtype != np.uint16 or not status.flags.c_contiguous):
+        raise ValueError(f"status: expected a contiguous uint16 array of shape ({n},)")
     else:
-        m, use_mount = normalize_mount(mount, nsens), True
-    target = res if res.flags.c_contiguous else np.empty(v.shape, dtype=v.dtype)
-    kernel.correct_block(
-        np.ascontiguousarray(a), np.ascontiguousarray(v3), m, e, gx, gy, gz,
-        bool(inverse), use_mount, 0.0, target.reshape(n, nsens, 3), st, n,
-        scratch, np.inf, np.inf,
-    )
-    if target is not res:
+        st = status
+    contiguous = res.flags.c_contiguous
+    target = res if contiguous else np.empty(shape, dtype=v.dtype)
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    if nd == 2:
+        v, target = v.reshape(n, 1, 3), target.reshape(n, 1, 3)
+    if not v.flags.c_contiguous:
+        v = np.ascontiguousarray(v)
+    kernel.correct_block(a, v, target, st, n, plan, buffers.scratch)
+    if not contiguous:
         np.copyto(res, target)
     return res
 
@@ -216,13 +240,11 @@ def warmup() -> None:
     array, and ``euler_to_quaternion`` for both float dtypes.  Idempotent and cheap after the
     first call of a process (the on-disk cache makes the first call ~0.2 s).
     """
-    m = np.array([[1.0, 0.0, 0.0, 0.0]])
     st = np.zeros(1, dtype=np.uint16)
+    plan = kernel.make_plan(ORDERS["body"], 1)
     for adt in _FLOATS:
         a = np.zeros((1, 3), dtype=adt)
         kernel.quat_from_euler(a, *ORDERS["body"], np.empty((1, 4), dtype=adt))
         for vdt in _FLOATS:
             v = np.zeros((1, 1, 3), dtype=vdt)
-            kernel.correct_block(a, v, m, *ORDERS["body"], False, False, 0.0,
-                                 np.empty_like(v), st, 1,
-                                 np.empty(kernel.SCRATCH_PER_SAMPLE), np.inf, np.inf)
+            kernel.correct_block(a, v, np.empty_like(v), st, 1, plan, _tls.scratch)

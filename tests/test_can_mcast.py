@@ -9,6 +9,7 @@ import socket
 import time
 
 import can
+import numpy as np
 import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 from hypothesis import given, settings
@@ -45,6 +46,23 @@ def test_packed_image_is_python_cans_pack_message(msg, other):
                                     bitrate_switch=msg.bitrate_switch, data=payload))
     assert bytes(w.packed(payload)) == want
     w.sock.close()
+
+
+@settings(max_examples=100, deadline=None)
+@given(frames, st.integers(1, 9), st.data())
+def test_datagram_images_are_python_cans_pack_message(msg, n, data):
+    """Payload rows written through the strided view give, datagram by datagram, exactly
+    python-can's packing of the frame with that payload."""
+    images = can_mcast.datagram_images(msg, n)
+    payloads = [data.draw(st.binary(min_size=len(msg.data), max_size=len(msg.data)))
+                for _ in range(n)]
+    for f, p in enumerate(payloads):
+        images.payloads[f, :] = np.frombuffer(p, np.uint8)
+    for f, p in enumerate(payloads):
+        want = pack_message(can.Message(arbitration_id=msg.arbitration_id,
+                                        is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
+                                        bitrate_switch=msg.bitrate_switch, data=p))
+        assert bytes(images.datagrams[f]) == want
 
 
 def _recv_all(recv, n: int, timeout: float = 5.0) -> list:

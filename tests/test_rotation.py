@@ -259,3 +259,63 @@ def test_warmup_is_idempotent():
     quatd.warmup()
     quatd.warmup()
     assert len(kernel.correct_block.signatures) >= 4
+
+
+# --- the chunked kernel ------------------------------------------------------------------
+
+
+def test_many_chunks_match_scipy():
+    """Blocks longer than one kernel chunk (the hypothesis tests stay within one)."""
+    rng = np.random.default_rng(11)
+    n = 2 * kernel.CHUNK + 17
+    ang = rng.uniform(-4.0, 4.0, size=(n, 3))
+    v = rng.normal(size=(n, 3, 3))
+    for order in ("body", "world", "yxz"):
+        for inverse in (False, True):
+            got = quatd.correct(v, ang, order=order, inverse=inverse)
+            ref = scipy_apply(order, ang, v, inverse=inverse)
+            assert np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(v)), (order, inverse)
+
+
+def test_small_angle_chunks_are_bit_identical_to_the_reduced_path():
+    """A chunk whose half angles all lie within ±0.785 rad skips the range reduction; the
+    result must equal, bit for bit, what the reducing polynomial gives the same samples
+    when one large angle in the chunk forces it."""
+    rng = np.random.default_rng(12)
+    ang = rng.uniform(-1.56, 1.56, size=(50, 3))  # half angles within ±0.78
+    v = rng.normal(size=(50, 4, 3))
+    small = quatd.correct(v, ang)
+    mixed_ang = ang.copy()
+    mixed_ang[20, 2] = 3.0  # yaw beyond π/2: this chunk takes the general path
+    mixed = quatd.correct(v, mixed_ang)
+    keep = np.arange(50) != 20
+    np.testing.assert_array_equal(mixed[keep], small[keep])
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 1e301])
+def test_a_bad_value_leaves_every_other_sample_bit_identical(bad):
+    rng = np.random.default_rng(13)
+    n = kernel.CHUNK + 40
+    ang = rng.uniform(-0.5, 0.5, size=(n, 3))
+    v = rng.normal(size=(n, 4, 3))
+    clean = quatd.correct(v, ang)
+    v[kernel.CHUNK + 3, 1, 2] = bad
+    ang[5, 0] = bad
+    status = np.zeros(n, dtype=np.uint16)
+    got = quatd.correct(v, ang, status=status)
+    assert np.flatnonzero(status).tolist() == [5, kernel.CHUNK + 3]
+    assert np.all(np.isnan(got[5])) and np.all(np.isnan(got[kernel.CHUNK + 3, 1]))
+    got[5] = clean[5]
+    got[kernel.CHUNK + 3, 1] = clean[kernel.CHUNK + 3, 1]
+    np.testing.assert_array_equal(got, clean)
+
+
+def test_values_beyond_the_cap_are_invalid_below_it_rotated():
+    """Inputs are bounded by ``kernel.VALUE_CAP`` so a finite input always gives a finite
+    output; beyond it a reading is invalid even with no configured limit."""
+    ang = np.zeros((2, 3))
+    v = np.array([[[1e299, 0.0, 0.0]], [[1e301, 0.0, 0.0]]])
+    status = np.zeros(2, dtype=np.uint16)
+    got = quatd.correct(v, ang, status=status)
+    assert got[0, 0, 0] == 1e299 and np.all(np.isnan(got[1]))
+    assert status.tolist() == [0, int(quatd.Status.INVALID_INPUT)]
