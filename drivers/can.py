@@ -345,6 +345,11 @@ class CanSource(Source):
         self._rx_bus: object = None
         self._rx = self._recv_message
         most = options.burst * max(lay.samples for lay in self.layouts)
+        #: samples per frame when every input frame carries whole samples (else 0): a read
+        #: then stops at the frame that completes the block
+        self.whole_per_frame = (self.layouts[0].samples if all(
+            lay.whole and lay.samples == self.layouts[0].samples for lay in self.layouts)
+            else 0)
         self.bulk_seq = np.zeros(most, dtype=np.int64)
         self.bulk_t = np.zeros(most)
 
@@ -393,8 +398,11 @@ class CanSource(Source):
         frames = 0
         wait = timeout
         recv = self._receiver(bus)
+        most = self.options.burst
+        if self.whole_per_frame:
+            most = min(most, -(-into.wanted() // self.whole_per_frame))
         try:
-            while frames < self.options.burst:
+            while frames < most:
                 msg = recv(wait)
                 if msg is None:
                     break
@@ -510,6 +518,14 @@ class FrameEncoder:
         self.clipped += cc.encode(lay.values, nframes, lay.sigs, lay.length, self.bits,
                                   lay.payloads)
 
+    def encode_block(self, lay: Layout, block: Block, world: np.ndarray, mod: int,
+                     nframes: int) -> None:
+        """A block's world vectors (``world``: (N, 3K) view), counters and status →
+        ``lay.payloads[:nframes]`` (``cc.stage_and_encode``)."""
+        self.clipped += cc.stage_and_encode(world, block.seq, block.status, block.n, mod,
+                                            nframes, lay.values, lay.sigs, lay.length,
+                                            self.bits, lay.payloads)
+
 
 class CanSink(Sink):
     """Encode corrected blocks into DBC-defined frames and send them (never blocking).
@@ -575,10 +591,10 @@ class CanSink(Sink):
 
     def open(self) -> None:
         cc.warm()
-        b = Block(1, self.k, self.table.dtype)  # compile stage_block for this block's types
+        b = Block(1, self.k, self.table.dtype)  # compile for this block's types and payloads
+        b.n = 1
         for lay in self.layouts:
-            cc.stage_block(b.world.reshape(1, -1), b.seq, b.status, 1, self.mod, 1, lay.values)
-            self.encoder.encode(lay, 1)  # payloads may be a strided view: its own signature
+            self.encoder.encode_block(lay, b, b.world.reshape(1, -1), self.mod, 1)
         self.handle.open()
 
     def send(self, block: Block) -> None:
@@ -593,9 +609,7 @@ class CanSink(Sink):
         sent = 0
         for lay in self.layouts:
             nframes = -(-n // lay.samples)
-            cc.stage_block(world, block.seq, block.status, n, self.mod,
-                           nframes * lay.samples, lay.values)
-            self.encoder.encode(lay, nframes)
+            self.encoder.encode_block(lay, block, world, self.mod, nframes)
             fast = writers[lay.name]
             views = self.views[lay.name]
             packed = self.datagrams.get(lay.name) if fast is not None else None

@@ -235,6 +235,16 @@ def stage_block(world, seq, status, n, mod, rows, values):  # pragma: no cover -
         values[r, k3 + 5] = status[s]
 
 
+@nb.njit(cache=True, nogil=True)
+def stage_and_encode(world, seq, status, n, mod, nframes, values, sigs, nbytes, bits,
+                     payloads):  # pragma: no cover - compiled
+    """``stage_block`` then ``encode`` of ``nframes`` frames in one call (the CAN sink's
+    per-block work: one dispatch instead of two).  Returns ``encode``'s clipped count."""
+    per = values.shape[0] // payloads.shape[0]
+    stage_block(world, seq, status, n, mod, nframes * per, values)
+    return encode(values, nframes, sigs, nbytes, bits, payloads)
+
+
 def warm() -> None:
     """Compile decode / encode for the signatures the CAN driver uses."""
     sigs = np.zeros(1, dtype=SIG_DTYPE)

@@ -127,6 +127,11 @@ class _Base:
         s = self.scale
         return r * s, p * s, y * s
 
+    def wanted(self) -> int:
+        """Samples still missing from the current block (see ``Readings.wanted``)."""
+        b = self.block
+        return b.size - b.n
+
     def _commit(self) -> None:
         b = self.block
         b.n += 1

@@ -15,9 +15,6 @@ import numpy as np
 from quatd import kernel
 from quatd.block import Block
 from quatd.rotation import normalize_mount, parse_order
-from quatd.status import Status
-
-_PASS = np.uint16(Status.PASSTHROUGH)
 
 
 class Corrector:
@@ -30,7 +27,7 @@ class Corrector:
         self.mount = normalize_mount(mount, sensors) if mount is not None else None
         self.plan = kernel.make_plan(parse_order(order), sensors, self.mount,
                                      gravity=float(gravity), accel_limit=accel_limit,
-                                     angle_limit=angle_limit)
+                                     angle_limit=angle_limit, passthrough=True)
         self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(block_size, kernel.CHUNK))
 
     def __call__(self, block: Block) -> int:
@@ -38,7 +35,6 @@ class Corrector:
         kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
         bad = kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
                    block.status, block.n, self.plan, self.scratch)
-        kernel.passthrough_rows(block.status, _PASS, block.accel, block.world, block.n)
         return bad
 
     def warm(self, block: Block) -> None:

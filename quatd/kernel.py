@@ -22,6 +22,9 @@ import numpy as np
 #: Status bit the block kernel ORs into a sample whose input was NaN or Inf.
 #: Kept equal to ``quatd.status.Status.INVALID_INPUT`` (asserted in the tests).
 INVALID_BIT = np.uint16(1 << 4)
+#: Status bit of a sample to publish uncorrected (``quatd.status.Status.PASSTHROUGH``,
+#: asserted in the tests); honoured only with the plan's ``PLAN_PASSTHROUGH`` flag.
+PASSTHROUGH_BIT = np.uint16(1 << 5)
 
 # --- sincos ------------------------------------------------------------------------------
 # Cody–Waite reduction by π/2 (fdlibm's 33-bit splits, so q·P1 and q·P2 are exact for
@@ -211,7 +214,8 @@ PLAN_MOUNT = 5  # 1.0: 9 coefficients per sensor of its mounting matrix follow t
 PLAN_GRAVITY = 6  # subtracted from the output z component (acceleration units)
 PLAN_ACCEL_LIMIT = 7  # a reading beyond ± this is invalid (capped at VALUE_CAP)
 PLAN_ANGLE_LIMIT = 8  # an angle beyond ± this (radians) is invalid (capped at VALUE_CAP)
-PLAN_HEADER = 9
+PLAN_PASSTHROUGH = 9  # 1.0: rows with PASSTHROUGH_BIT in their status get the raw input
+PLAN_HEADER = 10
 #: the largest magnitude any input may have: bounds every output, so checking the inputs
 #: alone guarantees a finite result (no accelerometer reads 1e300 of anything)
 VALUE_CAP = 1e300
@@ -220,7 +224,8 @@ _NO_REDUCTION = 0.785  # |half angle| below π/4: the reduction is the identity
 
 def make_plan(signs: tuple[float, float, float, float], sensors: int,
               mount: np.ndarray | None = None, inverse: bool = False, gravity: float = 0.0,
-              accel_limit: float = np.inf, angle_limit: float = np.inf) -> np.ndarray:
+              accel_limit: float = np.inf, angle_limit: float = np.inf,
+              passthrough: bool = False) -> np.ndarray:
     """The ``plan`` array of the block kernels (see ``PLAN_*``).
 
     ``signs`` are the order's ``(e, σx, σy, σz)`` (``quatd.rotation.ORDERS``); ``mount`` is
@@ -233,6 +238,7 @@ def make_plan(signs: tuple[float, float, float, float], sensors: int,
     plan[PLAN_GRAVITY] = gravity
     plan[PLAN_ACCEL_LIMIT] = min(float(accel_limit), VALUE_CAP)
     plan[PLAN_ANGLE_LIMIT] = min(float(angle_limit), VALUE_CAP)
+    plan[PLAN_PASSTHROUGH] = float(bool(passthrough))
     if mount is not None:
         plan[PLAN_MOUNT] = 1.0
         for m in range(sensors):
@@ -407,61 +413,6 @@ def _check_chunk(attitude, accel, out, status, start, count, att_limit,
     return _flag_chunk(attitude, accel, out, status, start, count, att_limit, acc_limit)
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no cover - compiled
-    """Rotate ``accel[:n]`` (N, K, 3) with the attitude ``angles[:n]`` (N, 3) into ``out``.
-
-    Forward (``plan[PLAN_INVERSE] == 0``): ``out[s, m] = R(q_s · mount_m) · accel[s, m]``,
-    with ``R(q)`` the article's Eq. 13 / 15 matrix of the unit quaternion ``q_s`` of
-    sample ``s`` (computed as ``R(q_s) · R(mount_m)``); then ``plan[PLAN_GRAVITY]`` is
-    subtracted from the z component (the public API passes 0).  Inverse:
-    ``out = R((q_s · mount_m)*) · accel`` (world → sensor).  ``plan`` is ``make_plan``'s.
-
-    All arrays C-contiguous; ``scratch`` is a flat float64 work array of
-    ``SCRATCH_PER_SAMPLE · C`` elements, C >= 1: the block is processed in chunks of C
-    samples, so nothing is allocated here.
-
-    Input validation: a sensor whose reading is NaN, Inf or beyond the accel limit, or whose
-    sample has an angle that is not finite or beyond the angle limit (radians), gets NaN on
-    all three axes and ``INVALID_BIT`` is ORed into ``status[s]``; no other sample or sensor
-    is affected.  Returns the number of invalid samples.
-    """
-    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
-    acc_limit = plan[PLAN_ACCEL_LIMIT]
-    ang_limit = plan[PLAN_ANGLE_LIMIT]
-    bad = 0
-    start = 0
-    while start < n:
-        count = min(cap, n - start)
-        _sincos_chunk(angles, start, count, cap, scratch)
-        _matrices_from_euler(count, cap, scratch, plan)
-        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
-        bad += _check_chunk(angles, accel, out, status, start, count, ang_limit, acc_limit)
-        start += count
-    return bad
-
-
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
-def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: no cover
-    """``correct_block`` for attitude given as unit quaternions ``quat`` (N, 4), scalar-first.
-
-    Used where the attitude was slerp-interpolated (time join; angle limits were applied
-    when the attitude readings arrived, so only non-finite quaternions are invalid here).
-    Same outputs, validation and return value as ``correct_block``.
-    """
-    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
-    bad = 0
-    start = 0
-    while start < n:
-        count = min(cap, n - start)
-        _matrices_from_quat(quat, start, count, cap, scratch, plan)
-        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
-        bad += _check_chunk(quat, accel, out, status, start, count, VALUE_CAP,
-                            plan[PLAN_ACCEL_LIMIT])
-        start += count
-    return bad
-
-
 @nb.njit(cache=True, nogil=True)
 def passthrough_rows(status, bit, accel, out, n):  # pragma: no cover - compiled
     """Copy ``accel`` to ``out`` for the rows of ``status[:n]`` that have ``bit`` set.
@@ -488,3 +439,63 @@ def passthrough_rows(status, bit, accel, out, n):  # pragma: no cover - compiled
                     status[s] |= INVALID_BIT
     return copied
 
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no cover - compiled
+    """Rotate ``accel[:n]`` (N, K, 3) with the attitude ``angles[:n]`` (N, 3) into ``out``.
+
+    Forward (``plan[PLAN_INVERSE] == 0``): ``out[s, m] = R(q_s · mount_m) · accel[s, m]``,
+    with ``R(q)`` the article's Eq. 13 / 15 matrix of the unit quaternion ``q_s`` of
+    sample ``s`` (computed as ``R(q_s) · R(mount_m)``); then ``plan[PLAN_GRAVITY]`` is
+    subtracted from the z component (the public API passes 0).  Inverse:
+    ``out = R((q_s · mount_m)*) · accel`` (world → sensor).  ``plan`` is ``make_plan``'s.
+
+    All arrays C-contiguous; ``scratch`` is a flat float64 work array of
+    ``SCRATCH_PER_SAMPLE · C`` elements, C >= 1: the block is processed in chunks of C
+    samples, so nothing is allocated here.
+
+    Input validation: a sensor whose reading is NaN, Inf or beyond the accel limit, or whose
+    sample has an angle that is not finite or beyond the angle limit (radians), gets NaN on
+    all three axes and ``INVALID_BIT`` is ORed into ``status[s]``; no other sample or sensor
+    is affected.  With the plan's ``PLAN_PASSTHROUGH`` flag, rows whose status has
+    ``PASSTHROUGH_BIT`` get the raw input instead (``passthrough_rows``).  Returns the
+    number of invalid samples.
+    """
+    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
+    acc_limit = plan[PLAN_ACCEL_LIMIT]
+    ang_limit = plan[PLAN_ANGLE_LIMIT]
+    bad = 0
+    start = 0
+    while start < n:
+        count = min(cap, n - start)
+        _sincos_chunk(angles, start, count, cap, scratch)
+        _matrices_from_euler(count, cap, scratch, plan)
+        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
+        bad += _check_chunk(angles, accel, out, status, start, count, ang_limit, acc_limit)
+        start += count
+    if plan[PLAN_PASSTHROUGH] != 0.0:
+        passthrough_rows(status, PASSTHROUGH_BIT, accel, out, n)
+    return bad
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: no cover
+    """``correct_block`` for attitude given as unit quaternions ``quat`` (N, 4), scalar-first.
+
+    Used where the attitude was slerp-interpolated (time join; angle limits were applied
+    when the attitude readings arrived, so only non-finite quaternions are invalid here).
+    Same outputs, validation and return value as ``correct_block``.
+    """
+    cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
+    bad = 0
+    start = 0
+    while start < n:
+        count = min(cap, n - start)
+        _matrices_from_quat(quat, start, count, cap, scratch, plan)
+        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
+        bad += _check_chunk(quat, accel, out, status, start, count, VALUE_CAP,
+                            plan[PLAN_ACCEL_LIMIT])
+        start += count
+    if plan[PLAN_PASSTHROUGH] != 0.0:
+        passthrough_rows(status, PASSTHROUGH_BIT, accel, out, n)
+    return bad

@@ -52,6 +52,12 @@ class Readings(Protocol):
     def samples(self, seq: np.ndarray, t: np.ndarray, accel: np.ndarray, angles: np.ndarray,
                 recv_ns: int = 0) -> None: ...
 
+    def wanted(self) -> int:
+        """Samples still missing from the block being filled (>= 1): a source whose frames
+        each carry whole samples may stop reading there and let the block be published
+        before it looks for more (the rest is read on the next wake, at once)."""
+        ...
+
 
 class Source(abc.ABC):
     """A transport that produces readings.  Subclasses implement ``read``."""

@@ -402,6 +402,9 @@ def test_frames_read_together_keep_their_sample_times(time_source):
         def samples(self, seq, t, accel, angles, recv_ns=0):
             got.append((seq.copy(), t.copy(), accel[:, 0, 0].copy()))
 
+        def wanted(self):
+            return 64
+
     try:
         assert src.read(Into(), 1.0) == 5  # the virtual bus holds all five: one read
     finally:
@@ -409,8 +412,44 @@ def test_frames_read_together_keep_their_sample_times(time_source):
         tx.shutdown()
     (seq, t, x), = got
     np.testing.assert_array_equal(seq, np.arange(5))
+    assert src.whole_per_frame == 1
     np.testing.assert_array_equal(x, np.arange(5.0))
     if time_source == "counter":
         np.testing.assert_allclose(t, np.arange(5) / cfg.table.sample_rate_hz)
     else:  # the virtual bus stamps each frame when it is sent
         assert np.all(np.diff(t) >= 0) and abs(t[0] - time.time()) < 60
+
+
+def test_a_read_stops_at_the_frame_that_completes_the_block():
+    """With whole-sample frames a read takes no more frames than the block still wants, so
+    the block is published before the socket is asked for more; the rest come next read."""
+    from drivers.can import CanSource
+
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    cfg, opts = validate(shipped("can_fd.toml", {"interface": "virtual", "channel": channel}),
+                         base_dir=CONFIG)
+    src = CanSource(opts[("source", 0)], cfg.table)
+    src.open()
+    tx = can.Bus(interface="virtual", channel=channel)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    for s in range(5):
+        sender.sample(s, 0.0, np.full((4, 3), float(s)), 0.0, 0.0, 0.0)
+    got: list[int] = []
+
+    class Into:
+        def samples(self, seq, t, accel, angles, recv_ns=0):
+            got.extend(int(s) for s in seq)
+
+        def sample(self, seq, t, values, roll, pitch, yaw, recv_ns=0):
+            got.append(seq)
+
+        def wanted(self):
+            return 3
+
+    try:
+        assert src.read(Into(), 1.0) == 3
+        assert src.read(Into(), 1.0) == 2
+    finally:
+        src.close()
+        tx.shutdown()
+    assert got == [0, 1, 2, 3, 4]

@@ -196,6 +196,32 @@ def test_inverted_sensor_mount():
 
 def test_invalid_bit_is_the_status_bit():
     assert int(kernel.INVALID_BIT) == int(quatd.Status.INVALID_INPUT)
+    assert int(kernel.PASSTHROUGH_BIT) == int(quatd.Status.PASSTHROUGH)
+
+
+def test_passthrough_rows_only_with_the_plan_flag():
+    """The corrector's plan publishes PASSTHROUGH rows raw; the public API's never does."""
+    rng = np.random.default_rng(3)
+    ang = rng.uniform(-1, 1, size=(6, 3))
+    v = rng.normal(size=(6, 2, 3))
+    v[4, 1, 0] = np.nan
+    for flag in (False, True):
+        status = np.zeros(6, dtype=np.uint16)
+        status[[1, 4]] = quatd.Status.PASSTHROUGH
+        plan = kernel.make_plan(quatd.ORDERS["body"], 2, passthrough=flag)
+        out = np.empty_like(v)
+        kernel.correct_block(ang, v, out, status, 6, plan,
+                             np.empty(kernel.SCRATCH_PER_SAMPLE * 4))
+        rotated = scipy_apply("body", ang, v)
+        raw = v.copy()
+        raw[4, 1] = np.nan  # a bad reading blanks its sensor, raw or rotated
+        rotated[4, 1] = np.nan
+        raw_rows = [1, 4] if flag else []
+        for s in range(6):
+            want = raw[s] if s in raw_rows else rotated[s]
+            np.testing.assert_allclose(out[s], want, atol=1e-12, equal_nan=True)
+        assert bool(status[4] & quatd.Status.INVALID_INPUT)
+    assert np.all(np.isnan(out[4, 1])) and np.all(np.isfinite(out[4, 0]))
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
