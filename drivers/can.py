@@ -344,6 +344,9 @@ class CanSource(Source):
                                 kernel_filter=options.kernel_filter)
         self._rx_bus: object = None
         self._rx = self._recv_message
+        self._fast: can_mcast.FastReader | None = None
+        #: frames taken by the current read: (layout, row in its payloads, receive time)
+        self._arrived: list[tuple[Layout, int, float]] = []
         most = options.burst * max(lay.samples for lay in self.layouts)
         #: samples per frame when every input frame carries whole samples (else 0): a read
         #: then stops at the frame that completes the block
@@ -359,6 +362,7 @@ class CanSource(Source):
         if bus is not self._rx_bus:
             fast = can_mcast.reader(bus, self.counters) if self.options.fast_path else None
             self._rx = fast.recv if fast is not None else self._recv_message
+            self._fast = fast
             self._rx_bus = bus
         return self._rx
 
@@ -385,16 +389,14 @@ class CanSource(Source):
         return fd if isinstance(fd, int) and fd >= 0 else None
 
     def read(self, into: Readings, timeout: float) -> int:
-        """Drain up to ``burst`` frames, decode them per message in one call each, then
-        push their samples in arrival order."""
+        """Drain up to ``burst`` frames (no more than the block still wants when every frame
+        carries whole samples), decode them per message in one call each, then push their
+        samples in arrival order."""
         bus = self.handle.get()
         if bus is None:
             time.sleep(min(timeout, self.handle.wait_s()))
             return 0
-        arrived: list[tuple[Layout, int, float]] = []
-        fill = self.fill
-        for name in fill:
-            fill[name] = 0
+        self._begin()
         frames = 0
         wait = timeout
         recv = self._receiver(bus)
@@ -408,17 +410,57 @@ class CanSource(Source):
                     break
                 wait = 0.0
                 frames += 1
-                lay = self._classify(msg)
-                if lay is not None:
-                    i = fill[lay.name]
-                    L = lay.length
-                    data = msg.data
-                    lay.flat[i * L:(i + 1) * L] = data if len(data) == L else (
-                        memoryview(data)[:L])
-                    fill[lay.name] = i + 1
-                    arrived.append((lay, i, msg.timestamp))
+                self._take(msg)
         except can.CanError as exc:
             self.handle.failed(exc)
+        self._finish(into)
+        return frames
+
+    def read_batch(self, into: Readings, frames: int, gap_s: float) -> int | None:
+        """Block in the kernel until ``frames`` frames have arrived or none has for
+        ``gap_s`` s, then handle them like ``read``; None where this bus cannot (not
+        udp_multicast, fast path off, no ``recvmmsg``): the pipeline then waits in
+        ``select``.  See ``Source.read_batch``."""
+        bus = self.handle.get()
+        if bus is None:
+            return None
+        self._receiver(bus)
+        if self._fast is None:
+            return None
+        try:
+            got = self._fast.recv_many(min(frames, self.options.burst), gap_s)
+        except can.CanError as exc:
+            self.handle.failed(exc)
+            return 0
+        if got is None:
+            return None
+        self._begin()
+        for msg in got:
+            self._take(msg)
+        self._finish(into)
+        return len(got)
+
+    def _begin(self) -> None:
+        self._arrived.clear()
+        fill = self.fill
+        for name in fill:
+            fill[name] = 0
+
+    def _take(self, msg: can_mcast.Frame) -> None:
+        """Classify one frame and copy its payload into its layout's next row."""
+        lay = self._classify(msg)
+        if lay is not None:
+            i = self.fill[lay.name]
+            L = lay.length
+            data = msg.data
+            lay.flat[i * L:(i + 1) * L] = data if len(data) == L else memoryview(data)[:L]
+            self.fill[lay.name] = i + 1
+            self._arrived.append((lay, i, msg.timestamp))
+
+    def _finish(self, into: Readings) -> None:
+        """Decode what ``_take`` collected, one call per message, and push the samples."""
+        fill = self.fill
+        arrived = self._arrived
         for lay in self.layouts:
             if fill[lay.name]:
                 cc.decode(lay.payloads, fill[lay.name], lay.length, lay.sigs, self.bits,
@@ -430,7 +472,6 @@ class CanSource(Source):
         else:
             for lay, i, stamp in arrived:
                 self._push(lay, i, stamp, rn, into)
-        return frames
 
     def _push_bulk(self, arrived: list[tuple[Layout, int, float]], rn: int,
                    into: Readings) -> None:

@@ -7,7 +7,8 @@ together about half of quatd's CPU time at 4096 frames/s.  This module keeps pyt
 opening, joining the group and closing the socket, and does the per-frame work itself:
 
 * ``FastReader``: non-blocking ``recvmsg`` (a ``select`` only when the socket is empty),
-  ``msgpack.unpackb`` and the four fields quatd uses.  A datagram that is not a CAN frame
+  ``msgpack.unpackb`` and the four fields quatd uses; ``recv_many`` takes several frames
+  in one blocking ``recvmmsg`` (``quatd.mmsg``).  A datagram that is not a CAN frame
   is counted (``malformed``) and skipped; python-can would raise and the bus be reopened.
 * ``FastWriter``: the frame is packed once by python-can's own ``pack_message``; per send
   only the payload bytes of that packed image change before ``sendto``.
@@ -36,10 +37,14 @@ import msgpack
 import numpy as np
 from can.interfaces.udp_multicast.utils import pack_message
 
+from quatd import mmsg
+
 log = logging.getLogger("quatd.can")
 
 #: python-can's udp_multicast datagrams are far below this
 MAX_DATAGRAM = 4096
+#: most datagrams one ``recv_many`` returns
+BATCH = 64
 _TS = struct.Struct("@ll")  # struct timespec (SO_TIMESTAMPNS) or timeval (SO_TIMESTAMP)
 SO_TIMESTAMP, SO_TIMESTAMPNS = 29, 35  # Linux; python-can enables one of them
 
@@ -78,6 +83,7 @@ class FastReader:
         self.anc = socket.CMSG_SPACE(_TS.size)
         #: where ``malformed`` (datagrams that were not a python-can frame) is counted
         self.counters = {} if counters is None else counters
+        self._batch: mmsg.BatchReceiver | None = None  # made on first use
 
     def recv(self, timeout: float) -> Frame | None:
         """The next frame, waiting at most ``timeout`` s; None if there is none.
@@ -104,6 +110,29 @@ class FastReader:
             frame = self._parse(data, anc)
             if frame is not None:
                 return frame
+
+    def recv_many(self, n: int, gap_s: float) -> list[Frame] | None:
+        """Up to ``n`` frames, blocking in the kernel until ``n`` datagrams have arrived or
+        none has for ``gap_s`` s (``quatd.mmsg``); None where ``recvmmsg`` is unavailable.
+
+        Needs the socket in blocking mode (python-can leaves a bus it never sends on so);
+        a non-blocking one returns what is queued.  Raises ``can.CanOperationError`` if the
+        socket fails.
+        """
+        if self._batch is None:
+            if not mmsg.BatchReceiver.available:
+                return None
+            self._batch = mmsg.BatchReceiver(self.sock, BATCH, MAX_DATAGRAM, self.anc)
+        try:
+            got = self._batch.recv(n, gap_s)
+        except OSError as exc:
+            raise can.CanOperationError(f"udp_multicast receive failed: {exc}") from exc
+        frames = []
+        for data, anc in got:
+            frame = self._parse(data, anc)
+            if frame is not None:
+                frames.append(frame)
+        return frames
 
     def _parse(self, data: bytes, anc: list) -> Frame | None:
         try:

@@ -7,15 +7,20 @@ counted and logged, never fatal.  Waiting is done in ``select`` or in the source
 blocking reads with a timeout: the loop never spins.
 
 Wake-up coalescing (``daemon.coalesce_wakeups``): nothing can be published before a block
-is full, so while one fills from paced input (the previous block's readings arrived spread
-over its duration, as from a controller sending each sample as it is taken) the loop sleeps
-until a margin (``COALESCE_MARGIN`` periods, at least ``COALESCE_MARGIN_MIN_S``) before the
-block's last sample is due, reads what arrived meanwhile in one go, and waits in ``select``
-for the rest.  A block's latency is set by the arrival of its last reading, which is still
-met in ``select``; the wake-ups per block drop from one per frame to about two.  Input in
-bursts (a whole block at once) is never slept on: its blocks are not paced.  A block whose
-last reading was already waiting when a sleep ended (the sleep overshot) turns coalescing
-off for the next block, which re-anchors the schedule on a reading met in ``select``.
+is full.  A source that can (``Source.read_batch``: CAN over udp_multicast, with
+``recvmmsg``) is asked to read all but the block's last frame in one call that waits in
+the kernel (no Python-level wake per frame; the wait ends at ``BATCH_GAP_PERIODS`` periods
+of silence) and the last frame is met in ``select``: two wakes per block, and no timed
+sleep that could overrun an early frame.  Otherwise, while a block fills from paced input
+(the previous block's readings arrived spread over its duration, as from a controller
+sending each sample as it is taken) the loop sleeps until a margin (``COALESCE_MARGIN``
+periods, at least ``COALESCE_MARGIN_MIN_S``) before the block's last sample is due, reads
+what arrived meanwhile in one go, and waits in ``select`` for the rest.  A block's latency
+is set by the arrival of its last reading, which is still met in ``select``; the wake-ups
+per block drop from one per frame to about three.  Input in bursts (a whole block at once)
+is never slept on: its blocks are not paced.  A block whose last reading was already
+waiting when a sleep ended (the sleep overshot) turns coalescing off for the next block,
+which re-anchors the schedule on a reading met in ``select``.
 """
 
 from __future__ import annotations
@@ -46,6 +51,13 @@ COALESCE_MARGIN = 2.0
 COALESCE_MARGIN_MIN_S = 400e-6
 #: shortest coalescing sleep worth a system call, s
 COALESCE_MIN_S = 300e-6
+#: a batch read (``Source.read_batch``) ends after this many sample periods without a
+#: frame (at least ``BATCH_GAP_MIN_S``)
+BATCH_GAP_PERIODS = 3.0
+BATCH_GAP_MIN_S = 1e-3
+#: the longest a batch read may keep the loop from its other descriptors (the control
+#: socket): frames × gap
+BATCH_MAX_S = 0.05
 
 
 class Pipeline:
@@ -81,6 +93,7 @@ class Pipeline:
         self._last_end_ns = 0  # arrival (read) of the previous block's last reading
         self._slept = False  # this step began with a coalescing sleep
         self._block_slept = False  # a coalescing sleep happened while this block filled
+        self._batch_gap_s = max(BATCH_GAP_PERIODS / t.sample_rate_hz, BATCH_GAP_MIN_S)
 
     @classmethod
     def from_config(cls, cfg: Config, options: dict[tuple[str, int], BaseModel]) -> Pipeline:
@@ -174,12 +187,13 @@ class Pipeline:
         ones are then polled without waiting.
         """
         self._sync_sources()
-        hold = self.coalesce_sleep_s()
+        frames = self._batch_read()
+        hold = 0.0 if frames is not None else self.coalesce_sleep_s()
+        frames = frames or 0
         self._slept = hold > 0
         if hold:
             self._block_slept = True
             time.sleep(min(hold, timeout))
-        frames = 0
         wait = 0.0 if self._unselectable else timeout
         if self._selector.get_map():
             for key, _ in self._selector.select(wait):
@@ -197,6 +211,17 @@ class Pipeline:
             self.flush()
             self._last_input = now
         return frames
+
+    def _batch_read(self) -> int | None:
+        """Coalescing by batch read: while a block fills from the only source, let all but
+        its last frame arrive in one blocking kernel call (``Source.read_batch``); the last
+        one is then met in ``select``.  None when not used now (see the module doc)."""
+        if not self._coalesce or len(self.sources) != 1 or self._unselectable:
+            return None
+        want = self.assembler.wanted() - 1
+        if want < 2 or want * self._batch_gap_s > BATCH_MAX_S:
+            return None
+        return self.sources[0].read_batch(self.assembler, want, self._batch_gap_s)
 
     def _sync_sources(self) -> None:
         """(Re-)register source descriptors: a source may close and reopen its transport

@@ -87,6 +87,17 @@ class Source(abc.ABC):
         ``self.counters``, never raised.
         """
 
+    def read_batch(self, into: Readings, frames: int, gap_s: float) -> int | None:
+        """Optional: block until ``frames`` frames have arrived, or none has for ``gap_s``
+        s, then push them like ``read``; returns the frames handled.
+
+        The wait must happen in the kernel (no per-frame Python wake-up: that is the
+        point) and end at ``gap_s`` of silence.  The pipeline calls it, while a block
+        fills, for all but the frame that completes the block.  None (the default): not
+        supported, the pipeline waits in ``select``.
+        """
+        return None
+
     @property
     def finished(self) -> bool:
         """True when a finite source (a simulator run, a file) has nothing more to give."""

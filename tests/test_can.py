@@ -453,3 +453,56 @@ def test_a_read_stops_at_the_frame_that_completes_the_block():
         src.close()
         tx.shutdown()
     assert got == [0, 1, 2, 3, 4]
+
+
+def _paced_can_run(coalesce: bool, port: int, n: int = 256, rate: float = 1024.0):
+    """Send ``n`` CAN FD samples paced at ``rate`` over udp_multicast to an in-process
+    pipeline; returns (steps that handled frames, output seq)."""
+    import threading
+
+    bus = {"interface": "udp_multicast", "channel": "239.74.163.15", "port": port, "fd": True}
+    data = shipped("can_fd.toml", bus, sample_rate_hz=rate)
+    data["sink"] = [{"driver": "memory"}]
+    data["daemon"] = {"coalesce_wakeups": coalesce}
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    tx = can.Bus(**bus)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+
+    def send() -> None:
+        t0 = time.perf_counter()
+        for s in range(n):
+            while (wait := t0 + s / rate - time.perf_counter()) > 0:
+                time.sleep(wait)
+            sender.sample(s, s / rate, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+
+    th = threading.Thread(target=send)
+    wakes = 0
+    try:
+        th.start()
+        deadline = time.monotonic() + 20
+        while p.counters.samples_out < n and time.monotonic() < deadline:
+            wakes += p.step(0.05) > 0
+        th.join()
+    finally:
+        p.close()
+        tx.shutdown()
+    return wakes, p.sinks[0].arrays()["seq"]
+
+
+@pytest.mark.skipif(not __import__("quatd.mmsg").mmsg.BatchReceiver.available,
+                    reason="no recvmmsg")
+def test_batch_reads_take_a_block_in_two_wakes_and_lose_nothing(multicast_on_loopback):
+    """With coalescing, all but a block's last frame arrive in one kernel wait
+    (``read_batch``) and the last one in the same step's ``select``: one step per block
+    instead of one per frame (the sleep-based coalescing that is used without batch reads
+    takes about 3)."""
+    port = 44950 + os.getpid() % 40
+    wakes_on, seq_on = _paced_can_run(True, port)
+    wakes_off, seq_off = _paced_can_run(False, port + 50)
+    np.testing.assert_array_equal(seq_on, np.arange(256))
+    np.testing.assert_array_equal(seq_off, np.arange(256))
+    blocks = 256 // 8
+    assert wakes_off >= 6 * blocks
+    assert wakes_on <= 1.5 * blocks, (wakes_on, wakes_off)

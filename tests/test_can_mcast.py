@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import can_mcast
+from quatd import mmsg
 
 GROUP = "239.74.163.11"
 
@@ -159,3 +160,68 @@ def test_parse_never_raises(data):
     rx = can_mcast.FastReader(socket.socket(socket.AF_INET, socket.SOCK_DGRAM), True)
     assert rx._parse(data, []) is None
     rx.sock.close()
+
+
+@pytest.mark.skipif(not mmsg.BatchReceiver.available, reason="no recvmmsg")
+def test_recv_many_reads_what_python_can_sends_and_counts_what_is_not_a_frame(
+        multicast_on_loopback):
+    """One blocking recvmmsg: the same frames (and kernel receive times) as one recv each;
+    a non-frame inside the batch is counted and skipped; fewer frames than asked end the
+    wait after the gap."""
+    port = _port() + 2
+    a, b = _bus(port), _bus(port)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    counters: dict[str, int] = {}
+    try:
+        rx = can_mcast.reader(b, counters)
+        sent = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, is_fd=True,
+                            bitrate_switch=True, data=os.urandom(64)) for i in range(6)]
+        for i, m in enumerate(sent):
+            a.send(m)
+            if i == 2:
+                raw.sendto(b"\xc1 not a frame", (GROUP, port))
+        time.sleep(0.2)
+        read_at = time.time()
+        got = rx.recv_many(6 + 1, 0.5)
+        assert [(f.arbitration_id, f.data) for f in got] == [
+            (m.arbitration_id, bytes(m.data)) for m in sent]
+        assert counters["malformed"] == 1
+        assert all(read_at - 5 < f.timestamp < read_at - 0.15 for f in got)
+        a.send(sent[0])
+        t0 = time.monotonic()
+        got = rx.recv_many(4, 0.05)  # one frame, then 50 ms of silence
+        assert [f.arbitration_id for f in got] == [0x100]
+        assert time.monotonic() - t0 < 2.0
+        t0 = time.monotonic()
+        assert rx.recv_many(4, 0.05) == []
+        assert 0.04 < time.monotonic() - t0 < 2.0
+    finally:
+        raw.close()
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.skipif(not mmsg.BatchReceiver.available, reason="no recvmmsg")
+def test_batch_receiver_gives_what_recvmsg_gives():
+    """Data and ancillary items as ``socket.recvmsg`` lists them (SO_TIMESTAMPNS here)."""
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.setsockopt(socket.SOL_SOCKET, can_mcast.SO_TIMESTAMPNS, 1)
+        dest = rx.getsockname()
+        space = socket.CMSG_SPACE(16)
+        payloads = [os.urandom(n) for n in (1, 100, 1500, 3)]
+        for p in payloads:
+            tx.sendto(p, dest)
+        want = [rx.recvmsg(4096, space) for _ in range(2)]  # the first two the usual way
+        batch = mmsg.BatchReceiver(rx, 8, 4096, space)
+        got = batch.recv(8, 0.05)
+        assert [d for d, _ in got] == payloads[2:]
+        assert [w[0] for w in want] == payloads[:2]
+        for (_, anc), (_, wanc, _, _) in zip(got, want, strict=False):
+            assert [(lv, k, len(c)) for lv, k, c in anc] == [
+                (lv, k, len(c)) for lv, k, c in wanc]
+    finally:
+        rx.close()
+        tx.close()
