@@ -132,6 +132,18 @@ def _extract(payload, nbytes, order, pos, length):  # pragma: no cover - compile
 
 @nb.njit(cache=True)
 def _insert(payload, nbytes, order, pos, length, raw):  # pragma: no cover - compiled
+    if (pos | length) & 7 == 0:  # byte-aligned whole bytes (payload zeroed): store them
+        nb_ = length >> 3
+        if order == INTEL:
+            first = pos >> 3
+            for i in range(nb_):
+                payload[first + i] = np.uint8((raw >> np.uint64(8 * i)) & np.uint64(0xFF))
+        else:
+            first = nbytes - 1 - ((pos + length - 1) >> 3)
+            for i in range(nb_):
+                payload[first + i] = np.uint8(
+                    (raw >> np.uint64(8 * (nb_ - 1 - i))) & np.uint64(0xFF))
+        return
     first, last = _window(nbytes, order, pos, length)
     for i in range(first, last + 1):
         base, lo, m = _span(i, nbytes, order, pos, length)

@@ -45,6 +45,10 @@ log = logging.getLogger("quatd.can")
 MAX_DATAGRAM = 4096
 #: most datagrams one ``recv_many`` returns
 BATCH = 64
+#: most datagram layouts a reader remembers (one per frame id and length in use)
+MAX_TEMPLATES = 32
+_TS_KEY = b"\xa9timestamp\xcb"  # "timestamp": float 64
+_DATA_KEY = b"\xa4data\xc4"  # "data": bin 8
 _TS = struct.Struct("@ll")  # struct timespec (SO_TIMESTAMPNS) or timeval (SO_TIMESTAMP)
 SO_TIMESTAMP, SO_TIMESTAMPNS = 29, 35  # Linux; python-can enables one of them
 
@@ -84,6 +88,8 @@ class FastReader:
         #: where ``malformed`` (datagrams that were not a python-can frame) is counted
         self.counters = {} if counters is None else counters
         self._batch: mmsg.BatchReceiver | None = None  # made on first use
+        #: datagram length → layouts of frames already unpacked (``_Template``)
+        self._templates: dict[int, list[_Template]] = {}
 
     def recv(self, timeout: float) -> Frame | None:
         """The next frame, waiting at most ``timeout`` s; None if there is none.
@@ -135,6 +141,17 @@ class FastReader:
         return frames
 
     def _parse(self, data: bytes, anc: list) -> Frame | None:
+        ts = 0.0
+        want = SO_TIMESTAMPNS if self.nanoseconds else SO_TIMESTAMP
+        for level, kind, cdata in anc:
+            if level == socket.SOL_SOCKET and kind == want and len(cdata) >= _TS.size:
+                sec, frac = _TS.unpack_from(cdata)
+                ts = sec + frac * (1e-9 if self.nanoseconds else 1e-6)
+        ts = ts or time.time()
+        for t in self._templates.get(len(data), ()):
+            if (data[t.ts_end:t.payload_at] == t.middle and data[:t.ts_at] == t.head
+                    and data[t.payload_end:] == t.tail):
+                return Frame(t.fid, t.ext, t.err, data[t.payload_at:t.payload_end], ts)
         try:
             d = msgpack.unpackb(data, raw=False)
             fid = d["arbitration_id"]
@@ -150,13 +167,49 @@ class FastReader:
                 log.warning("can: udp_multicast datagram of %d bytes is not a CAN frame "
                             "(%s: %s; %d so far)", len(data), type(exc).__name__, exc, n)
             return None
-        ts = 0.0
-        want = SO_TIMESTAMPNS if self.nanoseconds else SO_TIMESTAMP
-        for level, kind, cdata in anc:
-            if level == socket.SOL_SOCKET and kind == want and len(cdata) >= _TS.size:
-                sec, frac = _TS.unpack_from(cdata)
-                ts = sec + frac * (1e-9 if self.nanoseconds else 1e-6)
-        return Frame(fid, ext, err, payload, ts or time.time())
+        self._learn(data, fid, ext, err, len(payload))
+        return Frame(fid, ext, err, payload, ts)
+
+    def _learn(self, data: bytes, fid: int, ext: bool, err: bool, length: int) -> None:
+        """Remember the layout of a datagram that parsed, so the next ones of its kind are
+        recognised by comparing bytes (see ``_Template``)."""
+        if sum(len(v) for v in self._templates.values()) >= MAX_TEMPLATES:
+            return
+        ts_at = data.find(_TS_KEY)
+        marker = _DATA_KEY + bytes([length]) if length < 256 else b""
+        at = data.find(marker) if marker else -1
+        if ts_at < 0 or at < 0 or data.find(marker, at + 1) >= 0 or data.find(
+                _TS_KEY, ts_at + 1) >= 0:
+            return
+        ts_at += len(_TS_KEY)
+        ts_end = ts_at + 8
+        payload_at = at + len(marker)
+        if not ts_end <= at:  # python-can packs the timestamp before the data
+            return
+        t = _Template(fid, ext, err, ts_at, ts_end, payload_at, payload_at + length,
+                      data[:ts_at], data[ts_end:payload_at], data[payload_at + length:])
+        self._templates.setdefault(len(data), []).append(t)
+
+
+class _Template(NamedTuple):
+    """A parsed datagram's bytes outside its timestamp value and its payload.
+
+    A datagram of the same length whose other bytes are all equal is the same msgpack map
+    with another float64 timestamp (never used: the kernel's receive time is) and other
+    payload bytes of the same length, so its frame is this one's with that payload; no
+    need to unpack it.  Anything else is unpacked (and may become a template itself).
+    """
+
+    fid: int
+    ext: bool
+    err: bool
+    ts_at: int
+    ts_end: int
+    payload_at: int
+    payload_end: int
+    head: bytes
+    middle: bytes
+    tail: bytes
 
 
 def _payload_offset(image: bytes | bytearray, length: int) -> int:

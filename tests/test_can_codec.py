@@ -21,16 +21,19 @@ def sawtooth_start(pos_be: int, length: int, nbytes: int) -> int:
 
 
 @st.composite
-def layouts(draw):
-    """A message of 8, 32 or 64 bytes holding non-overlapping random signals."""
+def layouts(draw, aligned: bool = False):
+    """A message of 8, 32 or 64 bytes holding non-overlapping random signals (whole bytes
+    at byte boundaries with ``aligned``: the codec's direct byte path)."""
     nbytes = draw(st.sampled_from([8, 32, 64]))
     used = np.zeros(8 * nbytes, dtype=bool)
     sigs = []
     for n in range(draw(st.integers(1, 8))):
         kind = draw(st.sampled_from(["uint", "int", "f32", "f64"]))
-        length = {"f32": 32, "f64": 64}.get(kind) or draw(st.integers(1, 64))
+        length = {"f32": 32, "f64": 64}.get(kind) or (
+            8 * draw(st.integers(1, 8)) if aligned else draw(st.integers(1, 64)))
         order = draw(st.sampled_from(ORDERS))
-        pos = draw(st.integers(0, 8 * nbytes - length))
+        pos = (8 * draw(st.integers(0, nbytes - length // 8)) if aligned
+               else draw(st.integers(0, 8 * nbytes - length)))
         bits = np.arange(pos, pos + length)
         if order == "big_endian":  # frame-as-big-endian-integer numbering → byte*8 + bit
             bits = (nbytes - 1 - bits // 8) * 8 + bits % 8
@@ -66,7 +69,7 @@ def compiled(nbytes, sigs):
 
 
 @settings(max_examples=150, deadline=None)
-@given(layouts(), st.binary(min_size=64, max_size=64))
+@given(st.booleans().flatmap(layouts), st.binary(min_size=64, max_size=64))
 def test_decode_equals_cantools(layout, payload):
     nbytes, sigs = layout
     msg, table = compiled(nbytes, sigs)
@@ -102,7 +105,7 @@ def test_batch_decode_equals_frame_by_frame(layout, payloads):
 
 
 @settings(max_examples=150, deadline=None)
-@given(layouts(), st.data())
+@given(st.booleans().flatmap(layouts), st.data())
 def test_encode_equals_cantools(layout, data):
     nbytes, sigs = layout
     msg, table = compiled(nbytes, sigs)

@@ -225,3 +225,37 @@ def test_batch_receiver_gives_what_recvmsg_gives():
     finally:
         rx.close()
         tx.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(frames, st.binary(min_size=64, max_size=64), st.integers(0, 0x7FF),
+       st.floats(0, 2e9))
+def test_known_layouts_parse_like_msgpack(msg, other, fid2, stamp):
+    """After one frame of a kind was unpacked, the next ones of that kind are recognised
+    by their bytes; every result must equal a full unpack, for the same kind with another
+    payload and time, for another id of the same length, and for a corrupted copy."""
+    rx = can_mcast.FastReader(socket.socket(socket.AF_INET, socket.SOCK_DGRAM), True)
+    payload = other[:len(msg.data)]
+    variants = [
+        msg,
+        can.Message(timestamp=stamp, arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
+                    bitrate_switch=msg.bitrate_switch, data=payload),
+        can.Message(timestamp=stamp, arbitration_id=fid2, is_extended_id=False,
+                    is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch, data=payload),
+    ]
+    for m in variants:
+        got = rx._parse(pack_message(m), [])
+        assert (got.arbitration_id, got.is_extended_id, got.is_error_frame, got.data) == (
+            m.arbitration_id, m.is_extended_id, m.is_error_frame, bytes(m.data))
+    assert rx._templates, "python-can's layout was not learned"
+    fresh = can_mcast.FastReader(rx.sock, True)  # knows no layout: always unpacks
+    good = pack_message(variants[1])
+    for at in (1, len(good) // 2, len(good) - 1):  # key, middle, last byte
+        bad = bytearray(good)
+        bad[at] ^= 0x5A
+        want, got = fresh._parse(bytes(bad), []), rx._parse(bytes(bad), [])
+        assert (want is None) == (got is None)
+        if want is not None:
+            assert want[:4] == got[:4]
+    rx.sock.close()
