@@ -52,7 +52,8 @@ ORDERS: dict[str, tuple[float, float, float, float]] = {
 ORDERS["body"] = ORDERS["xyz"]
 ORDERS["world"] = ORDERS["zyx"]
 
-_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+_F32, _F64 = np.dtype(np.float32), np.dtype(np.float64)
+_FLOATS = (_F32, _F64)
 
 
 class _ThreadBuffers(threading.local):
@@ -188,10 +189,12 @@ def correct(
         plan = _plan(order, inverse, None, 1)
     v = vectors if type(vectors) is np.ndarray else np.asarray(vectors)
     a = angles if type(angles) is np.ndarray else np.asarray(angles)
-    if v.dtype.char not in "fd":
-        raise ValueError(f"vectors: expected dtype float32 or float64, got {v.dtype}")
-    if a.dtype.char not in "fd":
-        raise ValueError(f"angles: expected dtype float32 or float64, got {a.dtype}")
+    vd = v.dtype
+    if vd is not _F64 and vd is not _F32 and vd.char not in "fd":  # identity: the fast test
+        raise ValueError(f"vectors: expected dtype float32 or float64, got {vd}")
+    ad = a.dtype
+    if ad is not _F64 and ad is not _F32 and ad.char not in "fd":
+        raise ValueError(f"angles: expected dtype float32 or float64, got {ad}")
     shape = v.shape
     nd = len(shape)
     if not (nd in (2, 3) and shape[-1] == 3):
@@ -202,25 +205,27 @@ def correct(
     if mount is not None:
         plan = _plan(order, inverse, mount, 1 if nd == 2 else shape[1])
     if out is None:
-        res = np.empty(shape, dtype=v.dtype)
+        res = np.empty(shape, dtype=vd)
     elif type(out) is not np.ndarray or out.shape != shape or (
-            out.dtype is not v.dtype and out.dtype != v.dtype):
+            out.dtype is not vd and out.dtype != vd):
         raise ValueError(
-            f"out: expected an ndarray of shape {shape} and dtype {v.dtype}, got "
+            f"out: expected an ndarray of shape {shape} and dtype {vd}, got "
             f"{getattr(out, 'shape', type(out).__name__)} {getattr(out, 'dtype', '')}"
         )
     else:
         res = out
     buffers = _tls
     if status is None:
-        st = buffers.status if buffers.status.shape[0] >= n else buffers.status_for(n)
+        st = buffers.status
+        if st.shape[0] < n:
+            st = buffers.status_for(n)
     elif (type(status) is not np.ndarray or status.shape != (n,)
           or status.dtype != np.uint16 or not status.flags.c_contiguous):
         raise ValueError(f"status: expected a contiguous uint16 array of shape ({n},)")
     else:
         st = status
     contiguous = res.flags.c_contiguous
-    target = res if contiguous else np.empty(shape, dtype=v.dtype)
+    target = res if contiguous else np.empty(shape, dtype=vd)
     if not a.flags.c_contiguous:
         a = np.ascontiguousarray(a)
     if nd == 2:
