@@ -57,7 +57,7 @@ BATCH_GAP_PERIODS = 3.0
 BATCH_GAP_MIN_S = 1e-3
 #: the longest a batch read may keep the loop from its other descriptors (the control
 #: socket): frames × gap
-BATCH_MAX_S = 0.05
+BATCH_MAX_S = 0.1
 
 
 class Pipeline:
