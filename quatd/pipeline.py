@@ -58,6 +58,9 @@ BATCH_GAP_MIN_S = 1e-3
 #: the longest a batch read may keep the loop from its other descriptors (the control
 #: socket): frames × gap
 BATCH_MAX_S = 0.1
+#: most frames per batch read: handling a batch must end before the next frame is due,
+#: or the block's last frame would wait for it (a long block takes several batches)
+BATCH_FRAMES = 8
 
 
 class Pipeline:
@@ -218,7 +221,7 @@ class Pipeline:
         one is then met in ``select``.  None when not used now (see the module doc)."""
         if not self._coalesce or len(self.sources) != 1 or self._unselectable:
             return None
-        want = self.assembler.wanted() - 1
+        want = min(self.assembler.wanted() - 1, BATCH_FRAMES)
         if want < 2 or want * self._batch_gap_s > BATCH_MAX_S:
             return None
         return self.sources[0].read_batch(self.assembler, want, self._batch_gap_s)

@@ -506,3 +506,36 @@ def test_batch_reads_take_a_block_in_two_wakes_and_lose_nothing(multicast_on_loo
     blocks = 256 // 8
     assert wakes_off >= 6 * blocks
     assert wakes_on <= 1.5 * blocks, (wakes_on, wakes_off)
+
+
+def test_a_stream_stopping_mid_block_ends_the_batch_read_and_the_block_is_flushed(
+        multicast_on_loopback):
+    """The batch read waits in the kernel only until 3 periods (>= 1 ms) pass without a
+    frame: a controller that stops mid-block leaves the loop free, and the partial block is
+    delivered after ``idle_flush_s`` as without batching."""
+    port = 44900 + os.getpid() % 40
+    bus = {"interface": "udp_multicast", "channel": "239.74.163.16", "port": port, "fd": True}
+    data = shipped("can_fd.toml", bus)
+    data["sink"] = [{"driver": "memory"}]
+    data["daemon"] = {"idle_flush_s": 0.1}
+    cfg, opts = validate(data, base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    tx = can.Bus(**bus)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    try:
+        for s in range(5):
+            sender.sample(s, s / 4096, np.zeros((4, 3)), 0.0, 0.0, 0.0)
+        t0 = time.monotonic()
+        steps = []
+        while p.counters.blocks < 1 and time.monotonic() - t0 < 5:  # delivered, not held
+            s0 = time.monotonic()
+            p.step(0.02)
+            steps.append(time.monotonic() - s0)
+        took = time.monotonic() - t0
+    finally:
+        p.close()
+        tx.shutdown()
+    np.testing.assert_array_equal(p.sinks[0].arrays()["seq"], np.arange(5))
+    assert 0.1 <= took < 1.0
+    assert max(steps) < 0.2  # no step held the loop much beyond its own timeout
