@@ -143,19 +143,6 @@ def quat_from_euler(angles, e, gx, gy, gz, out):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, inline="always")
-def qmul(
-    a1: float, b1: float, c1: float, d1: float, a2: float, b2: float, c2: float, d2: float
-) -> tuple[float, float, float, float]:
-    """Hamilton product of two scalar-first quaternions (article Eq. 3)."""
-    return (
-        a1 * a2 - b1 * b2 - c1 * c2 - d1 * d2,
-        a1 * b2 + b1 * a2 + c1 * d2 - d1 * c2,
-        a1 * c2 - b1 * d2 + c1 * a2 + d1 * b2,
-        a1 * d2 + b1 * c2 - c1 * b2 + d1 * a2,
-    )
-
-
-@nb.njit(cache=True, inline="always")
 def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool):
     """The nine coefficients of the article's Eq. 13 (Eq. 15 has the same form in p1..p4).
 
@@ -461,6 +448,8 @@ def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no c
     ``PASSTHROUGH_BIT`` get the raw input instead (``passthrough_rows``).  Returns the
     number of invalid samples.
     """
+    if plan[PLAN_MOUNT] != 0.0 and plan.shape[0] < PLAN_HEADER + 9 * accel.shape[1]:
+        raise ValueError("plan: fewer mounting matrices than sensors")
     cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
     acc_limit = plan[PLAN_ACCEL_LIMIT]
     ang_limit = plan[PLAN_ANGLE_LIMIT]
@@ -486,6 +475,8 @@ def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: n
     when the attitude readings arrived, so only non-finite quaternions are invalid here).
     Same outputs, validation and return value as ``correct_block``.
     """
+    if plan[PLAN_MOUNT] != 0.0 and plan.shape[0] < PLAN_HEADER + 9 * accel.shape[1]:
+        raise ValueError("plan: fewer mounting matrices than sensors")
     cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
     bad = 0
     start = 0

@@ -345,3 +345,13 @@ def test_values_beyond_the_cap_are_invalid_below_it_rotated():
     got = quatd.correct(v, ang, status=status)
     assert got[0, 0, 0] == 1e299 and np.all(np.isnan(got[1]))
     assert status.tolist() == [0, int(quatd.Status.INVALID_INPUT)]
+
+
+def test_a_plan_with_too_few_mounting_matrices_is_refused():
+    """The kernel reads one mounting matrix per sensor: never past the plan's end."""
+    plan = kernel.make_plan(quatd.ORDERS["body"], 1, np.array([[1.0, 0.0, 0.0, 0.0]]))
+    v = np.zeros((2, 3, 3))
+    with pytest.raises(ValueError, match="mounting"):
+        kernel.correct_block(np.zeros((2, 3)), v, np.empty_like(v),
+                             np.zeros(2, dtype=np.uint16), 2, plan,
+                             np.empty(kernel.SCRATCH_PER_SAMPLE * 4))
