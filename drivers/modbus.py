@@ -11,12 +11,18 @@ Register maps (``[source.registers]`` / ``[sink.registers]``)::
     counter_address = 0        # uint32 (same word order): samples written so far
     data_address = 2           # ring: first slot; latest: the values
     slots = 64                 # ring only
+    write_ahead = 8            # ring source only: samples the writer may put in the ring
+                               # before it advances the counter (a block published at once)
 
 A source slot (or the latest block) holds, in ``dtype``: ``accel 0..K-1 (x, y, z)`` then
 ``roll, pitch, yaw``.  A sink slot holds two uint16 registers, ``tag`` (the sample number
 mod 65536) and ``status`` (the ``quatd.status`` bits; both byte-swapped for BADC/DCBA),
 then ``world 0..K-1 (x, y, z)`` in ``dtype``.  Sample n of a ring lives in slot
-``n % slots``; the writer fills the slot, then advances the counter.  An output slot whose
+``n % slots``; the writer fills the slot, then advances the counter.  A controller that
+fills several slots (a block) before advancing its counter is rewriting slots that still
+look valid, so a source never trusts the ``write_ahead`` oldest slots the counter covers
+(set it to the most samples the controller writes per counter update; 8 by default).
+An output slot whose
 sample never reached quatd (a gap) is written with status ``0xFFFF`` (``NO_SAMPLE``) and
 NaN (0 for integer types), never left stale.  A reader accepts slot ``n % slots`` as
 sample n only if its tag is ``n % 65536``: a write that lands late (a timed-out request
@@ -68,6 +74,9 @@ class RegisterMap(Strict):
     counter_address: int = Field(0, ge=0, le=65533)
     data_address: int = Field(2, ge=0, le=65535)
     slots: int = Field(64, ge=2, le=4096)
+    #: ring source: most samples the writer fills before it advances the counter; the
+    #: slots those may overwrite are never trusted (quatd's own sink writes tagged slots)
+    write_ahead: int = Field(8, ge=1, le=4095)
 
     @model_validator(mode="after")
     def _scale(self) -> RegisterMap:
@@ -448,6 +457,14 @@ class ModbusSource(Source):
     class Config(ModbusConfig):
         pass
 
+    @classmethod
+    def check(cls, options: ModbusConfig, table: TableConfig) -> list[str]:
+        regs = options.registers
+        if regs.layout == "ring" and regs.write_ahead >= regs.slots:
+            return [f"registers.write_ahead: must be below slots ({regs.slots}) so some "
+                    f"slot is always safe to read, got {regs.write_ahead}"]
+        return []
+
     def __init__(self, options: ModbusConfig, table: TableConfig) -> None:
         super().__init__(options, table)
         self.k = table.sensors
@@ -511,10 +528,14 @@ class ModbusSource(Source):
         new = c - self.next
         if new <= 0:
             return 0
-        if new > r.slots - 1:  # overwritten before we read them
-            self.count("missed_slots", new - (r.slots - 1))
-            self.next = c - (r.slots - 1)
-            new = r.slots - 1
+        # the writer may be filling samples c .. c + W - 1 (W = write_ahead) before it
+        # advances the counter: their slots, those of samples up to c + W - 1 - slots, are
+        # not to be trusted
+        w = r.write_ahead
+        if new > r.slots - w:  # overwritten (or being overwritten) before we read them
+            self.count("missed_slots", new - (r.slots - w))
+            self.next = c - (r.slots - w)
+            new = r.slots - w
         values = self._read_slots(self.next, new)
         if values is None:
             return 0
@@ -523,8 +544,8 @@ class ModbusSource(Source):
         c2 = self._read_counter()
         if c2 is None:
             return 0
-        if c2 - r.slots >= self.next:
-            lost = min(new, c2 - r.slots - self.next + 1)
+        if c2 + w - 1 - r.slots >= self.next:
+            lost = min(new, c2 + w - 1 - r.slots - self.next + 1)
             self.count("missed_slots", lost)
             values = values[lost:]
             self.next += lost

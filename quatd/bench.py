@@ -348,6 +348,8 @@ class ModbusTransport:
         self.ctl.open()
         text = (CONFIG_DIR / "modbus_tcp.toml").read_text()
         text = text.replace("slots = 64", f"slots = {slots}")
+        # this controller publishes a block of samples, then its counter
+        text = text.replace("write_ahead = 8", f"write_ahead = {st.block}")
         text = text.replace("counter_address = 4000", f"counter_address = {at}")
         text = text.replace("data_address = 4002", f"data_address = {at + 2}")
         text = text.replace("port = 5020", f"port = {self.ctl.port}")

@@ -414,3 +414,71 @@ def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
     assert ctl.stale_slots == 1
     assert np.all(status == 0)
     np.testing.assert_allclose(world[:, 0, 0], seq + 0.1, atol=1e-5)
+
+
+def test_a_source_never_reads_slots_a_block_writer_is_filling():
+    """A controller that writes a block of samples before advancing its counter is
+    rewriting slots that still look valid.  With ``write_ahead`` covering that block the
+    source treats them as lost; the samples it returns are always the ones the slots held
+    (the bug the overloaded Modbus bench found: slots 64 samples newer than their counter
+    said, 0.0124 g off)."""
+    from drivers.modbus import Counter, ModbusSource
+    from drivers.modbus_sim import RegisterMap
+
+    ring = RegisterMap(counter_address=0, data_address=2, slots=16)
+    ctl = ModbusController(1, 100.0, inputs=ring)
+    ctl.open()
+    got: dict[int, float] = {}
+
+    class Into:
+        def samples(self, seq, t, accel, angles, recv_ns=0):
+            got.update({int(s): float(accel[i, 0, 0]) for i, s in enumerate(seq)})
+
+    def push(first: int, n: int, counter: bool = True) -> None:
+        seq = np.arange(first, first + n)
+        body = np.zeros((n, 1, 3))
+        body[:, 0, 0] = seq  # each sample's x is its own number
+        if counter:
+            ctl.push(seq, body, np.zeros((n, 3)))
+        else:  # the data of a block whose counter update has not happened yet
+            real = ctl.io.write
+            ctl.io.write = lambda a, regs: True if a == ring.counter_address else real(a, regs)
+            try:
+                ctl.push(seq, body, np.zeros((n, 3)))
+            finally:
+                ctl.io.write = real
+            ctl.written = first
+
+    try:
+        for write_ahead, expect_missing in ((4, set(range(16, 20))), (1, {16})):
+            got.clear()
+            ctl.io.write(ring.counter_address, Counter(ring).encode(0))
+            cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0},
+                                  "source": [{"driver": "modbus", "port": ctl.port,
+                                              "registers": regmap(ring,
+                                                                  write_ahead=write_ahead)}],
+                                  "sink": [{"driver": "memory"}]})
+            src = ModbusSource(opts[("source", 0)], cfg.table)
+            src.open()
+            push(0, 16)
+            src._poll_ring(Into())  # the first poll only learns where the writer is
+            push(16, 16)  # counter 32: samples 16..31 wait, a full ring behind
+            push(32, 4, counter=False)  # the writer is filling the slots of 16..19
+            src._poll_ring(Into())
+            src.close()
+            wrong = {s: v for s, v in got.items() if v != s}
+            if write_ahead == 4:
+                assert wrong == {}, wrong
+                assert set(range(16, 32)) - set(got) == expect_missing
+            else:  # a source told the writer fills one slot at a time is fooled
+                assert set(wrong) == {17, 18, 19}
+    finally:
+        ctl.close()
+
+
+def test_write_ahead_must_leave_a_safe_slot():
+    with pytest.raises(ConfigError, match="write_ahead"):
+        validate({"table": {"sensors": 1, "block_size": 4},
+                  "source": [{"driver": "modbus", "registers": {"slots": 8,
+                                                                "write_ahead": 8}}],
+                  "sink": [{"driver": "memory"}]})
