@@ -23,9 +23,8 @@ class Corrector:
     def __init__(self, order: str, sensors: int, block_size: int,
                  mount: np.ndarray | None = None, gravity: float = 0.0,
                  accel_limit: float = np.inf, angle_limit: float = np.inf) -> None:
-        self.use_mount = mount is not None
-        self.mount = normalize_mount(mount, sensors) if mount is not None else None
-        self.plan = kernel.make_plan(parse_order(order), sensors, self.mount,
+        self.plan = kernel.make_plan(parse_order(order), sensors,
+                                     None if mount is None else normalize_mount(mount, sensors),
                                      gravity=float(gravity), accel_limit=accel_limit,
                                      angle_limit=angle_limit, passthrough=True)
         self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(block_size, kernel.CHUNK))
