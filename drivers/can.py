@@ -353,6 +353,9 @@ class CanSource(Source):
         self.whole_per_frame = (self.layouts[0].samples if all(
             lay.whole and lay.samples == self.layouts[0].samples for lay in self.layouts)
             else 0)
+        #: the time rule of samples a read writes straight into the block (``_read_one``):
+        #: "counter" or "receive"; None (a timestamp signal) leaves it to the assembler
+        self.direct_time = None if options.time_source == "signal" else options.time_source
         self.bulk_seq = np.zeros(most, dtype=np.int64)
         self.bulk_t = np.zeros(most)
 
@@ -397,12 +400,14 @@ class CanSource(Source):
             time.sleep(min(timeout, self.handle.wait_s()))
             return 0
         self._begin()
-        frames = 0
-        wait = timeout
         recv = self._receiver(bus)
         most = self.options.burst
         if self.whole_per_frame:
             most = min(most, -(-into.wanted() // self.whole_per_frame))
+            if most == 1 and self.whole_per_frame == 1:
+                return self._read_one(recv, timeout, into)
+        frames = 0
+        wait = timeout
         try:
             while frames < most:
                 msg = recv(wait)
@@ -440,6 +445,39 @@ class CanSource(Source):
         self._finish(into)
         return len(got)
 
+    def _read_one(self, recv: Any, timeout: float, into: Readings) -> int:
+        """The frame that completes the block.  The usual case — the next sample in
+        sequence — is decoded straight into the block's last row in one compiled call
+        (``cc.decode_sample``) and handed over; anything else takes the general path."""
+        try:
+            msg = recv(timeout)
+        except can.CanError as exc:
+            self.handle.failed(exc)
+            return 0
+        if msg is None:
+            return 0
+        lay = self._classify(msg)
+        if lay is None:
+            return 1
+        self._begin()
+        self._store(lay, msg)
+        direct = into.in_order() if self.direct_time else None
+        if direct is not None:
+            seq, block = direct
+            u = self.unwrap
+            mod = u.mod
+            # the unwrapper must map this sample's raw counter to seq (it does, in order)
+            if u.last is not None and u.base + u.last + 1 == seq and cc.decode_sample(
+                    lay.payloads, lay.length, lay.sigs, self.bits, lay.values, self.col_seq,
+                    float(seq % mod), self.table.angle_scale, block.n, block.accel,
+                    block.angles):
+                into.commit_in_order(seq, seq * self.period if self.direct_time == "counter"
+                                     else msg.timestamp, time.monotonic_ns())
+                u(seq % mod)
+                return 1
+        self._finish(into)
+        return 1
+
     def _begin(self) -> None:
         self._arrived.clear()
         fill = self.fill
@@ -450,12 +488,15 @@ class CanSource(Source):
         """Classify one frame and copy its payload into its layout's next row."""
         lay = self._classify(msg)
         if lay is not None:
-            i = self.fill[lay.name]
-            L = lay.length
-            data = msg.data
-            lay.flat[i * L:(i + 1) * L] = data if len(data) == L else memoryview(data)[:L]
-            self.fill[lay.name] = i + 1
-            self._arrived.append((lay, i, msg.timestamp))
+            self._store(lay, msg)
+
+    def _store(self, lay: Layout, msg: can_mcast.Frame) -> None:
+        i = self.fill[lay.name]
+        L = lay.length
+        data = msg.data
+        lay.flat[i * L:(i + 1) * L] = data if len(data) == L else memoryview(data)[:L]
+        self.fill[lay.name] = i + 1
+        self._arrived.append((lay, i, msg.timestamp))
 
     def _finish(self, into: Readings) -> None:
         """Decode what ``_take`` collected, one call per message, and push the samples."""

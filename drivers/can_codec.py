@@ -152,22 +152,36 @@ def _insert(payload, nbytes, order, pos, length, raw):  # pragma: no cover - com
         payload[i] = np.uint8(keep | (chunk << np.uint64(lo - base)))
 
 
+@nb.njit(cache=True, inline="always")
+def _aligned_intel(pos, length):
+    """The signal is whole bytes at a byte boundary, little-endian: stored as plain bytes."""
+    return (pos | length) & 7 == 0
+
+
 @nb.njit(cache=True, nogil=True)
 def decode(payloads, nframes, nbytes, sigs, bits, out):  # pragma: no cover - compiled
     """Decode ``nframes`` frames (rows of ``payloads``, uint8) of one message in one call.
 
     Signal ``s`` of frame ``f`` goes to ``out[f · M + s.row, s.col]`` where M is the number
     of samples packed per frame (``out.shape[0] // payloads.shape[0]``).  ``bits`` is a
-    uint64 scratch array of 1 element (its views reinterpret float bits).
+    uint64 scratch array of 1 element (its views reinterpret float bits).  A signal with
+    scale 1 and offset 0 is taken as it is (cantools' identity conversion: -0.0 stays -0.0).
     """
     f64 = bits.view(np.float64)
-    f32 = bits.view(np.uint32).view(np.float32)
+    u32 = bits.view(np.uint32)
+    f32 = u32.view(np.float32)
     per = out.shape[0] // payloads.shape[0]
     for f in range(nframes):
         payload = payloads[f]
         for n in range(sigs.shape[0]):
             s = sigs[n]
-            raw = _extract(payload, nbytes, s.order, s.pos, s.length)
+            if s.order == INTEL and _aligned_intel(s.pos, s.length):
+                first = s.pos >> 3
+                raw = np.uint64(0)
+                for i in range((s.length >> 3) - 1, -1, -1):
+                    raw = (raw << np.uint64(8)) | np.uint64(payload[first + i])
+            else:
+                raw = _extract(payload, nbytes, s.order, s.pos, s.length)
             if s.kind == KIND_UINT:
                 v = np.float64(raw)
             elif s.kind == KIND_INT:
@@ -176,12 +190,35 @@ def decode(payloads, nframes, nbytes, sigs, bits, out):  # pragma: no cover - co
                 else:
                     v = np.float64(np.int64(raw))
             elif s.kind == KIND_F32:
-                bits[0] = raw  # little-endian host: the low 32 bits come first
+                u32[0] = np.uint32(raw)  # same-width store and load: no forwarding stall
                 v = np.float64(f32[0])
             else:
                 bits[0] = raw
                 v = f64[0]
-            out[f * per + s.row, s.col] = v * s.scale + s.offset
+            if s.scale != 1.0 or s.offset != 0.0:
+                v = v * s.scale + s.offset
+            out[f * per + s.row, s.col] = v
+
+
+@nb.njit(cache=True, nogil=True)
+def decode_sample(payloads, nbytes, sigs, bits, values, seq_col, expect, scale, row, accel,
+                  angles):  # pragma: no cover - compiled
+    """Decode frame 0 of ``payloads`` (a layout carrying one whole sample: value columns
+    3K accelerations, roll, pitch, yaw, then the counter at ``seq_col``) and, if its raw
+    counter equals ``expect``, write the sample into block row ``row``: ``accel[row]``
+    (K, 3) as decoded, ``angles[row]`` times ``scale`` (radians).  True when written; the
+    decoded values stay in ``values[0]`` either way."""
+    decode(payloads, 1, nbytes, sigs, bits, values)
+    v = values[0]
+    if v[seq_col] != expect:
+        return False
+    k = accel.shape[1]
+    for m in range(k):
+        for a in range(3):
+            accel[row, m, a] = v[3 * m + a]
+    for a in range(3):
+        angles[row, a] = v[3 * k + a] * scale
+    return True
 
 
 @nb.njit(cache=True, nogil=True)
@@ -193,7 +230,8 @@ def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover -
     returns the number of values that saturated or were NaN.
     """
     f64 = bits.view(np.float64)
-    f32 = bits.view(np.uint32).view(np.float32)
+    u32 = bits.view(np.uint32)
+    f32 = u32.view(np.float32)
     per = values.shape[0] // payloads.shape[0]
     clipped = 0
     for f in range(nframes):
@@ -201,11 +239,12 @@ def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover -
         payload[:] = 0
         for n in range(sigs.shape[0]):
             s = sigs[n]
-            x = (values[f * per + s.row, s.col] - s.offset) / s.scale
+            x = values[f * per + s.row, s.col]
+            if s.scale != 1.0 or s.offset != 0.0:  # (x - 0) / 1 is x: skip the division
+                x = (x - s.offset) / s.scale
             if s.kind == KIND_F32:
-                bits[0] = np.uint64(0)
-                f32[0] = np.float32(x)
-                raw = bits[0]
+                f32[0] = np.float32(x)  # same-width store and load: no forwarding stall
+                raw = np.uint64(u32[0])
             elif s.kind == KIND_F64:
                 f64[0] = x
                 raw = bits[0]
@@ -225,7 +264,12 @@ def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover -
                 raw = np.uint64(r) if s.kind == KIND_UINT else np.uint64(np.int64(r))
                 if s.length < 64:
                     raw &= (np.uint64(1) << np.uint64(s.length)) - np.uint64(1)
-            _insert(payload, nbytes, s.order, s.pos, s.length, raw)
+            if s.order == INTEL and _aligned_intel(s.pos, s.length):
+                first = s.pos >> 3
+                for i in range(s.length >> 3):
+                    payload[first + i] = np.uint8((raw >> np.uint64(8 * i)) & np.uint64(0xFF))
+            else:
+                _insert(payload, nbytes, s.order, s.pos, s.length, raw)
     return clipped
 
 

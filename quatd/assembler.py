@@ -132,6 +132,10 @@ class _Base:
         b = self.block
         return b.size - b.n
 
+    def in_order(self) -> tuple[int, Block] | None:
+        """None: this join takes no sample written by its source (see ``Readings.in_order``)."""
+        return None
+
     def _commit(self) -> None:
         b = self.block
         b.n += 1
@@ -305,17 +309,29 @@ class SeqAssembler(_Base):
             return
         b = self.block
         r = b.n
-        b.seq[r] = seq
-        b.t[r] = t
-        b.recv_ns[r] = recv_ns or time.monotonic_ns()
         b.accel[r] = values
         sc = self.scale
-        held = (roll * sc, pitch * sc, yaw * sc)
-        b.angles[r] = held
+        b.angles[r] = (roll * sc, pitch * sc, yaw * sc)
+        self.commit_in_order(seq, t, recv_ns or time.monotonic_ns())
+
+    def in_order(self) -> tuple[int, Block] | None:
+        """(seq, block) while the next sample in sequence, with nothing pending, would go
+        straight into ``block`` row ``block.n`` (see ``Readings.in_order``)."""
+        s = self.next_seq
+        return (s, self.block) if s is not None and self.max_seq == s - 1 else None
+
+    def commit_in_order(self, seq: int, t: float, recv_ns: int) -> None:
+        """Sample ``seq`` (the one ``in_order`` named) is in block row ``block.n``: its
+        accelerations and angles (radians) are written; record it, publish a full block."""
+        b = self.block
+        r = b.n
+        b.seq[r] = seq
+        b.t[r] = t
+        b.recv_ns[r] = recv_ns
         if self.pending_gap:
             b.status[r] = _GAP
             self.pending_gap = False
-        self.held = held
+        self.held = tuple(b.angles[r].tolist())
         self.held_t = t
         self.next_seq = seq + 1
         self.max_seq = seq

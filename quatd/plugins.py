@@ -58,6 +58,18 @@ class Readings(Protocol):
         before it looks for more (the rest is read on the next wake, at once)."""
         ...
 
+    def in_order(self) -> tuple[int, Block] | None:
+        """``(seq, block)`` when the next sample in sequence, with nothing pending, may be
+        written by the source itself into ``block`` row ``block.n`` (accelerations (K, 3)
+        in the table's units, angles in radians) and then handed over with
+        ``commit_in_order(seq, t, recv_ns)``; None otherwise (use the methods above).  It
+        lets a source decode a frame straight into the block in one compiled call."""
+        ...
+
+    def commit_in_order(self, seq: int, t: float, recv_ns: int) -> None:
+        """Sample ``seq`` named by ``in_order`` has been written into the block's next row."""
+        ...
+
 
 class Source(abc.ABC):
     """A transport that produces readings.  Subclasses implement ``read``."""

@@ -17,11 +17,13 @@ import cantools
 import numpy as np
 import pytest
 
-from drivers import can_mcast
+from drivers import can_filter, can_mcast
 from drivers.can import CanReadingsSender
 from drivers.sim import SimSource
 from quatd.bench import can_fd_config
 from quatd.config import validate
+from quatd.control import query
+from quatd.netaddr import set_rcvbuf
 from quatd.pipeline import Pipeline
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -255,6 +257,9 @@ def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loop
     cfg, opts = validate(tomllib.loads(text))
     bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
     listener = can.Bus(**bus)
+    # the listener also gets every input frame and drains only every 64 samples: with the
+    # default receive buffer (~200 datagrams) a late drain here loses frames quatd sent
+    set_rcvbuf(can_filter.bus_socket(listener), 16 << 20)
     sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=can.Bus(**bus))
     proc = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
                              str(cfg_path)], cwd=ROOT, stderr=subprocess.PIPE, text=True)
@@ -269,12 +274,13 @@ def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loop
         got: dict[int, np.ndarray] = {}
         db = cantools.database.load_file(str(CONFIG / "table_fd.dbc"))
         deadline = time.monotonic() + 60
-        while not got and time.monotonic() < deadline:  # quatd is starting (JIT, bus)
-            time.sleep(0.2)
-            for m in _drain_bus(listener):
-                got |= world_frames(db, [m], 4)
-        assert proc.poll() is None
-        got.clear()
+        while proc.poll() is None and time.monotonic() < deadline:  # starting (JIT, bus)
+            try:  # its control socket answers once the loop runs
+                query(str(tmp_path / "c.sock"), timeout=1.0)
+                break
+            except OSError:
+                time.sleep(0.1)
+        assert proc.poll() is None and time.monotonic() < deadline
         t0 = time.perf_counter()
         for s in range(n):  # real time at 4096 Hz, in blocks of 8
             if s % 8 == 0:
@@ -535,3 +541,125 @@ def test_a_stream_stopping_mid_block_ends_the_batch_read_and_the_block_is_flushe
     np.testing.assert_array_equal(p.sinks[0].arrays()["seq"], np.arange(5))
     assert 0.1 <= took < 1.0
     assert max(steps) < 0.5  # no step held the loop much beyond its own timeout
+
+
+def _frame_script(seed: int, n: int = 400) -> list[tuple]:
+    """A stream as a controller on a bad day sends it: mostly the next sample in sequence,
+    with gaps, duplicates, swapped pairs, NaN readings, short frames, unknown ids and a
+    counter restart, across the 16-bit counter's wrap."""
+    rng = np.random.default_rng(seed)
+    script, s = [], 65_536 - 150
+    while len(script) < n:
+        r = rng.random()
+        values = rng.normal(size=(4, 3))
+        angles = rng.uniform(-0.4, 0.4, 3)
+        if r < 0.05:
+            s += int(rng.integers(1, 4))  # a gap
+        elif r < 0.10 and script:
+            script.append(script[-1])  # a duplicate
+            continue
+        elif r < 0.15:  # two samples swapped
+            script.append(("sample", s + 1, rng.normal(size=(4, 3)), angles))
+            script.append(("sample", s, values, angles))
+            s += 2
+            continue
+        elif r < 0.20:
+            values[rng.integers(4), rng.integers(3)] = np.nan
+        elif r < 0.23:
+            script.append(("short", s))
+            s += 1
+            continue
+        elif r < 0.25:
+            script.append(("unknown", s))
+            continue
+        if len(script) == 4 * n // 5:
+            s -= 5000  # the controller restarted its counter
+        script.append(("sample", s, values, angles))
+        s += 1
+    return script
+
+
+@pytest.mark.parametrize(("seed", "block"), [(1, 4), (2, 4), (3, 1)])
+def test_writing_in_order_samples_straight_into_the_block_changes_nothing(seed, block,
+                                                                          monkeypatch):
+    """The frame that completes a block is decoded straight into it when it is the next in
+    sequence (``cc.decode_sample``); for any stream the published blocks (every value, time
+    and status bit) and every counter equal those of the general path, frame for frame."""
+    from drivers import can_codec as cc
+
+    written = []
+    real = cc.decode_sample
+
+    def spy(*args):
+        ok = real(*args)
+        written.append(ok)
+        return ok
+
+    monkeypatch.setattr(cc, "decode_sample", spy)
+    script = _frame_script(seed)
+    runs = []
+    for direct in (True, False):
+        channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+        data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel},
+                       block_size=block)
+        data["sink"] = [{"driver": "memory"}]
+        cfg, opts = validate(data, base_dir=CONFIG)
+        p = Pipeline.from_config(cfg, opts)
+        p.open()
+        src = p.sources[0]
+        if not direct:
+            src.direct_time = None
+        tx = can.Bus(interface="virtual", channel=channel)
+        sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+        lay = sender.layouts[0]
+        try:
+            for ev in script:
+                if ev[0] == "sample":
+                    _, s, values, angles = ev
+                    sender.sample(s, 0.0, values, *angles)
+                else:
+                    tx.send(can.Message(arbitration_id=lay.frame_id if ev[0] == "short"
+                                        else 0x7FE, is_extended_id=False, is_fd=True,
+                                        data=bytes(12)))
+                p.step(0.0)
+        finally:
+            p.close()
+            tx.shutdown()
+        runs.append((p.sinks[0].arrays(), p.counters.as_dict(), dict(src.counters)))
+    (fast, fast_counts, fast_src), (slow, slow_counts, slow_src) = runs
+    for key in ("seq", "t", "world", "accel", "status"):
+        np.testing.assert_array_equal(fast[key], slow[key], err_msg=key)
+    assert fast_counts == slow_counts and fast_src == slow_src
+    assert len(fast["seq"]) > 300 and fast_counts["gaps"] and fast_counts["duplicates"]
+    assert fast_counts["invalid"] and fast_src["wrong_length"] and fast_src["unknown"]
+    assert sum(written) > 20 and not all(written)  # the direct path ran, and declined
+
+
+def test_decode_sample_writes_the_row_only_for_the_expected_counter():
+    """``cc.decode_sample`` decodes like ``cc.decode`` and writes accelerations and scaled
+    angles into the block row only when the frame carries the expected counter."""
+    from drivers import can_codec as cc
+    from drivers.can import compile_layouts
+    from quatd.block import Block
+
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    _, opts = validate(shipped("can_fd.toml", {"interface": "virtual", "channel": channel}),
+                         base_dir=CONFIG)
+    lay = compile_layouts(opts[("source", 0)], 4, "in")[0][0]
+    rng = np.random.default_rng(5)
+    lay.values[0, :15] = rng.normal(size=15)
+    lay.values[0, 15] = 77  # the counter
+    bits = np.zeros(1, np.uint64)
+    cc.encode(lay.values, 1, lay.sigs, lay.length, bits, lay.payloads)
+    want = np.zeros_like(lay.values)
+    cc.decode(lay.payloads, 1, lay.length, lay.sigs, bits, want)
+    b = Block(4, 4, "float32")
+    assert not cc.decode_sample(lay.payloads, lay.length, lay.sigs, bits, lay.values, 15,
+                                78.0, 2.0, 2, b.accel, b.angles)
+    assert not b.accel.any() and not b.angles.any()
+    np.testing.assert_array_equal(lay.values[0], want[0])
+    assert cc.decode_sample(lay.payloads, lay.length, lay.sigs, bits, lay.values, 15, 77.0,
+                            2.0, 2, b.accel, b.angles)
+    np.testing.assert_array_equal(b.accel[2], want[0, :12].reshape(4, 3).astype(np.float32))
+    np.testing.assert_array_equal(b.angles[2], want[0, 12:15] * 2.0)
+    assert not b.accel[[0, 1, 3]].any() and not b.angles[[0, 1, 3]].any()

@@ -149,3 +149,22 @@ def test_signal_that_does_not_fit_is_refused():
     msg = db.get_message_by_name("MSG")
     with pytest.raises(KeyError):
         cc.compile_signals(msg, [cc.SignalRef("NOPE", 0, 0)])
+
+
+@pytest.mark.parametrize("kind", ["f32", "f64"])
+@pytest.mark.parametrize("order", ORDERS)
+def test_unscaled_floats_keep_their_sign_of_zero_like_cantools(kind, order):
+    """Scale 1 and offset 0 is cantools' identity conversion: -0.0 decodes as -0.0 (scaling
+    it, -0.0 · 1 + 0 would give +0.0) and encodes back to the same bytes."""
+    length = 32 if kind == "f32" else 64
+    start = 0 if order == "little_endian" else sawtooth_start(0, length, 8)
+    msg, table = compiled(8, [("A", kind, length, order, start, 1.0, 0.0)])
+    data = msg.encode({"A": -0.0}, scaling=True, padding=False, strict=False)
+    want = msg.decode(data, decode_choices=False)["A"]
+    out = np.zeros((1, 1))
+    cc.decode(np.frombuffer(data, np.uint8).reshape(1, -1), 1, 8, table,
+              np.zeros(1, np.uint64), out)
+    assert out[0, 0] == 0.0 and np.signbit(out[0, 0]) and np.signbit(want)
+    buf = np.zeros((1, 8), dtype=np.uint8)
+    cc.encode(out, 1, table, 8, np.zeros(1, np.uint64), buf)
+    assert buf.tobytes() == data
