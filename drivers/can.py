@@ -356,6 +356,7 @@ class CanSource(Source):
         #: the time rule of samples a read writes straight into the block (``_read_one``):
         #: "counter" or "receive"; None (a timestamp signal) leaves it to the assembler
         self.direct_time = None if options.time_source == "signal" else options.time_source
+        self.angle_scale = table.angle_scale
         self.bulk_seq = np.zeros(most, dtype=np.int64)
         self.bulk_t = np.zeros(most)
 
@@ -459,22 +460,24 @@ class CanSource(Source):
         lay = self._classify(msg)
         if lay is None:
             return 1
-        self._begin()
-        self._store(lay, msg)
         direct = into.in_order() if self.direct_time else None
         if direct is not None:
             seq, block = direct
             u = self.unwrap
             mod = u.mod
+            L = lay.length
+            data = msg.data
+            lay.flat[:L] = data if len(data) == L else memoryview(data)[:L]
             # the unwrapper must map this sample's raw counter to seq (it does, in order)
             if u.last is not None and u.base + u.last + 1 == seq and cc.decode_sample(
-                    lay.payloads, lay.length, lay.sigs, self.bits, lay.values, self.col_seq,
-                    float(seq % mod), self.table.angle_scale, block.n, block.accel,
-                    block.angles):
+                    lay.payloads, L, lay.sigs, self.bits, lay.values, self.col_seq,
+                    float(seq % mod), self.angle_scale, block.n, block.accel, block.angles):
                 into.commit_in_order(seq, seq * self.period if self.direct_time == "counter"
                                      else msg.timestamp, time.monotonic_ns())
                 u(seq % mod)
                 return 1
+        self._begin()
+        self._store(lay, msg)
         self._finish(into)
         return 1
 
@@ -662,6 +665,8 @@ class CanSink(Sink):
                       for lay in self.layouts}
         self._tx_bus: object = None
         self._tx: dict[str, can_mcast.FastWriter | None] = {}
+        self._world_of: np.ndarray | None = None
+        self._world = np.zeros((0, 3 * self.k))
 
     def _writers(self, bus: can.BusABC) -> dict[str, can_mcast.FastWriter | None]:
         """Per output message, the udp_multicast fast path's writer (None: ``bus.send``)."""
@@ -685,7 +690,10 @@ class CanSink(Sink):
         if bus is None:
             self.count("dropped_blocks")
             return
-        world = block.world.reshape(block.size, 3 * self.k)
+        if block.world is not self._world_of:  # (N, 3K) view, made once per block buffer
+            self._world = block.world.reshape(block.size, 3 * self.k)
+            self._world_of = block.world
+        world = self._world
         before = self.encoder.clipped
         writers = self._writers(bus)
         sent = 0
