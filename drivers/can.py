@@ -375,8 +375,17 @@ class CanSource(Source):
         return None if msg is None else can_mcast.from_message(msg)
 
     def open(self) -> None:
+        """Open the bus and load every compiled call of the read path for this table's
+        types (the first block must not wait for Numba to load or compile them)."""
         cc.warm()
+        b = Block(1, self.k, self.table.dtype)
+        for lay in self.layouts:
+            cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
+            # an impossible counter: decodes, writes nothing
+            cc.decode_sample(lay.payloads, lay.length, lay.sigs, self.bits, lay.values,
+                             self.col_seq, -1.0, 1.0, 0, b.accel, b.angles)
         self.handle.open()
+        self._receiver(self.handle.bus)
 
     @property
     def generation(self) -> int:  # type: ignore[override]
@@ -683,6 +692,7 @@ class CanSink(Sink):
         for lay in self.layouts:
             self.encoder.encode_block(lay, b, b.world.reshape(1, -1), self.mod, 1)
         self.handle.open()
+        self._writers(self.handle.bus)
 
     def send(self, block: Block) -> None:
         bus = self.handle.get()

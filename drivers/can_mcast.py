@@ -87,7 +87,9 @@ class FastReader:
         self.anc = socket.CMSG_SPACE(_TS.size)
         #: where ``malformed`` (datagrams that were not a python-can frame) is counted
         self.counters = {} if counters is None else counters
-        self._batch: mmsg.BatchReceiver | None = None  # made on first use
+        #: the batch receiver (``recv_many``), made now: not while a block waits
+        self._batch = (mmsg.BatchReceiver(sock, BATCH, MAX_DATAGRAM, self.anc)
+                       if mmsg.BatchReceiver.available else None)
         #: datagram length → layouts of frames already unpacked (``_Template``)
         self._templates: dict[int, list[_Template]] = {}
 
@@ -126,9 +128,7 @@ class FastReader:
         socket fails.
         """
         if self._batch is None:
-            if not mmsg.BatchReceiver.available:
-                return None
-            self._batch = mmsg.BatchReceiver(self.sock, BATCH, MAX_DATAGRAM, self.anc)
+            return None
         try:
             got = self._batch.recv(n, gap_s)
         except OSError as exc:

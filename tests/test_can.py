@@ -663,3 +663,52 @@ def test_decode_sample_writes_the_row_only_for_the_expected_counter():
     np.testing.assert_array_equal(b.accel[2], want[0, :12].reshape(4, 3).astype(np.float32))
     np.testing.assert_array_equal(b.angles[2], want[0, 12:15] * 2.0)
     assert not b.accel[[0, 1, 3]].any() and not b.angles[[0, 1, 3]].any()
+
+
+_NO_JIT_AFTER_OPEN = """
+import sys, uuid
+import can, numpy as np
+from numba.core.dispatcher import Dispatcher
+from drivers import can_codec
+from drivers.can import CanReadingsSender
+from quatd import kernel
+from quatd.config import validate
+from quatd.pipeline import Pipeline
+from tests.test_can import CONFIG, shipped
+
+def signatures():
+    return {f"{m.__name__}.{name}": len(fn.signatures) for m in (kernel, can_codec)
+            for name, fn in vars(m).items() if isinstance(fn, Dispatcher)}
+
+channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel}, block_size=4,
+               dtype=sys.argv[1])
+cfg, opts = validate(data, base_dir=CONFIG)
+p = Pipeline.from_config(cfg, opts)
+p.open()
+before = signatures()
+tx = can.Bus(interface="virtual", channel=channel)
+sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+for s in [*range(9), 8, *range(11, 20)]:  # a duplicate of 8, then 9 and 10 missing
+    sender.sample(s, 0.0, np.full((4, 3), 0.1), 0.1, 0.0, 0.0)
+    p.step(0.0)
+p.close()
+tx.shutdown()
+c = p.counters
+assert c.blocks >= 4 and c.duplicates >= 1 and c.gaps == 2, c
+late = {k: v - before[k] for k, v in signatures().items() if v != before[k]}
+print(late)
+"""
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_no_sample_waits_for_numba_after_open(dtype):
+    """Opening the pipeline loads every compiled call the CAN data path makes for its types
+    (the direct path, the general path, correction and encoding): streaming afterwards —
+    in order, with a duplicate and a gap — loads or compiles nothing (the first block once
+    waited 8 ms for ``decode_sample`` to load from the cache).  In a fresh interpreter, so
+    that no other test has loaded them first."""
+    out = subprocess.run([sys.executable, "-c", _NO_JIT_AFTER_OPEN, dtype], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "{}", out.stdout
