@@ -18,6 +18,9 @@ on the hot path: each layout is compiled once (``drivers.can_codec``).  On udp_m
 frames themselves are read and written on the bus's socket in python-can's wire format
 (``drivers.can_mcast``, ``fast_path = true`` by default), without the select and validated
 ``can.Message`` python-can spends per frame; every other interface goes through python-can.
+The frame that completes a block, when it is simply the next sample in sequence, is decoded
+straight into the block's last row in one compiled call (``cc.decode_sample``); anything
+else goes through the assembler.
 
 Robustness: unknown IDs are ignored and counted (``unknown``; IDs of the DBC that are not
 inputs, such as our own output echoed back by udp_multicast, go to ``other_dbc``) — with
