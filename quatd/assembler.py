@@ -335,6 +335,9 @@ class SeqAssembler(_Base):
         self.held_t = t
         self.next_seq = seq + 1
         self.max_seq = seq
+        idx = seq & self.rmask  # published: a repeat of it is a duplicate, not late
+        self.tag[idx] = seq
+        self.done[idx] = True
         self.c.samples_in += 1
         self._commit()
 
@@ -345,11 +348,11 @@ class SeqAssembler(_Base):
         n = len(t)
         if n == 0:
             return
-        s0 = int(seq[0])
+        numbers = seq.tolist()  # Python ints: cheaper than NumPy for a block's few checks
+        s0 = numbers[0]
         contiguous = (self.next_seq is None or (s0 == self.next_seq
                                                 and self.max_seq == s0 - 1))
-        if not contiguous or int(seq[-1]) - s0 != n - 1 or not bool(
-                np.all(np.diff(seq) == 1)):
+        if not contiguous or numbers != list(range(s0, s0 + n)):
             super().samples(seq, t, accel, angles, recv_ns)
             return
         rn = recv_ns or time.monotonic_ns()
@@ -379,6 +382,10 @@ class SeqAssembler(_Base):
         self.held_t = float(t[n - 1])
         self.next_seq = s0 + n
         self.max_seq = s0 + n - 1
+        tag, done, mask = self.tag, self.done, self.rmask
+        for s in range(max(s0, s0 + n - self.ring), s0 + n):  # published (see above)
+            tag[s & mask] = s
+            done[s & mask] = True
 
     # -- output ---------------------------------------------------------------------------
 

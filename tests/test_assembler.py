@@ -292,3 +292,35 @@ def test_time_backwards_and_gaps():
     assert c.time_backwards == 1
     assert c.gaps == 2 and c.gap_events == 1
     assert b.n == 4 and b.status[2] & S.GAP_BEFORE
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.lists(st.integers(0, 12), min_size=1, max_size=9), min_size=1,
+                max_size=6))
+def test_bulk_intake_equals_one_sample_at_a_time(batches):
+    """``samples`` (bulk: consecutive runs are copied straight into blocks) publishes exactly
+    what the same samples given one by one publish: for runs that are consecutive, permuted
+    with matching ends, repeated or with gaps."""
+    outs = []
+    for bulk in (True, False):
+        a, b, c, emitted = _seq_asm(window=2)
+        for seqs in batches:
+            seq = np.array(seqs, dtype=np.int64)
+            t = seq / 1e3
+            accel = np.repeat(seq[:, None, None] * 1.0, 2, axis=1).repeat(3, axis=2)
+            angles = np.stack([seq * 0.01, seq * 0.0, seq * 0.0], axis=1)
+            if bulk:
+                a.samples(seq, t, accel, angles)
+            else:
+                for r in range(len(seq)):
+                    a.sample(int(seq[r]), float(t[r]), accel[r], *angles[r].tolist())
+        a.flush()
+        partial = (b.seq[:b.n].copy(), b.status[:b.n].copy(), b.accel[:b.n].copy(),
+                   b.angles[:b.n].copy())
+        outs.append(([*emitted, partial], c.as_dict()))
+    (fast, fc), (slow, sc) = outs
+    assert fc == sc
+    assert len(fast) == len(slow)
+    for x, y in zip(fast, slow, strict=True):
+        for u, v in zip(x, y, strict=True):
+            np.testing.assert_array_equal(u, v)
