@@ -412,13 +412,13 @@ class CanSource(Source):
         if bus is None:
             time.sleep(min(timeout, self.handle.wait_s()))
             return 0
-        self._begin()
         recv = self._receiver(bus)
         most = self.options.burst
         if self.whole_per_frame:
             most = min(most, -(-into.wanted() // self.whole_per_frame))
             if most == 1 and self.whole_per_frame == 1:
                 return self._read_one(recv, timeout, into)
+        self._begin()
         frames = 0
         wait = timeout
         try:
