@@ -380,7 +380,6 @@ class CanSource(Source):
     def open(self) -> None:
         """Open the bus and load every compiled call of the read path for this table's
         types (the first block must not wait for Numba to load or compile them)."""
-        cc.warm()
         b = Block(1, self.k, self.table.dtype)
         for lay in self.layouts:
             cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
@@ -677,8 +676,8 @@ class CanSink(Sink):
                       for lay in self.layouts}
         self._tx_bus: object = None
         self._tx: dict[str, can_mcast.FastWriter | None] = {}
-        self._world_of: np.ndarray | None = None
-        self._world = np.zeros((0, 3 * self.k))
+        #: the block's world vectors as (N, 3K), a view made once per block buffer
+        self._world: np.ndarray | None = None
 
     def _writers(self, bus: can.BusABC) -> dict[str, can_mcast.FastWriter | None]:
         """Per output message, the udp_multicast fast path's writer (None: ``bus.send``)."""
@@ -689,7 +688,6 @@ class CanSink(Sink):
         return self._tx
 
     def open(self) -> None:
-        cc.warm()
         b = Block(1, self.k, self.table.dtype)  # compile for this block's types and payloads
         b.n = 1
         for lay in self.layouts:
@@ -703,10 +701,9 @@ class CanSink(Sink):
         if bus is None:
             self.count("dropped_blocks")
             return
-        if block.world is not self._world_of:  # (N, 3K) view, made once per block buffer
-            self._world = block.world.reshape(block.size, 3 * self.k)
-            self._world_of = block.world
         world = self._world
+        if world is None or world.base is not block.world:
+            world = self._world = block.world.reshape(block.size, 3 * self.k)
         before = self.encoder.clipped
         writers = self._writers(bus)
         sent = 0

@@ -182,7 +182,7 @@ class CanTransport:
         self.unwrap = SeqUnwrapper(16)
         from drivers import can_codec as cc
 
-        cc.warm()  # compile before streaming: a late first send would make a burst
+        # compile before streaming: a late first send would make a burst
         for lay in (*self.sender.layouts, self.out_layout):
             self.sender.encoder.encode(lay, 1)
             cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)

@@ -686,9 +686,10 @@ data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel}, bloc
 cfg, opts = validate(data, base_dir=CONFIG)
 p = Pipeline.from_config(cfg, opts)
 p.open()
-before = signatures()
 tx = can.Bus(interface="virtual", channel=channel)
 sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+sender.encoder.encode(sender.layouts[0], 1)  # the test's controller encodes: not quatd
+before = signatures()
 for s in [*range(9), 8, *range(11, 20)]:  # a duplicate of 8, then 9 and 10 missing
     sender.sample(s, 0.0, np.full((4, 3), 0.1), 0.1, 0.0, 0.0)
     p.step(0.0)
