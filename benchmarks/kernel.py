@@ -5,10 +5,12 @@ All peers run in the same process, on the same data, in the same run:
 * ``quatd``: the public ``quatd.correct`` (Numba, Eq. 9 + 13);
 * ``scipy``: ``Rotation.from_euler("XYZ", angles).apply(v)`` per sensor (the oracle);
 * ``numpy``: Eq. 9 + 13 written as whole-array NumPy expressions;
-* ``copy``: one ``np.copyto`` of a buffer as large as the inputs plus the output (the floor).
+* ``copy``: one ``np.copyto`` of a buffer as large as the inputs plus the output, filled with
+  real values (the floor).
 
 Then per-call latency for blocks of N = 1, 8, 64, 256, 1024 samples (K = 4, float64) through
-the public API and through the block kernel the pipeline calls.
+the public API and through the block kernel as the pipeline calls it (bound to its block's
+types, ``quatd.compiled``).
 
     python benchmarks/kernel.py [--quick] [--json PATH]
 """
@@ -25,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import quatd
-from quatd import kernel
+from quatd import compiled, kernel
 
 
 def numpy_correct(v: np.ndarray, ang: np.ndarray) -> np.ndarray:
@@ -71,7 +73,10 @@ def throughput(n: int, k: int, dtype: type, repeats: int) -> dict:
     ang = rng.uniform(-0.35, 0.35, size=(n, 3)).astype(dtype)
     v = rng.normal(size=(n, k, 3)).astype(dtype)
     out = np.empty_like(v)
-    src = np.empty(ang.size + 2 * v.size, dtype=dtype)
+    # The floor's source holds the inputs and an output's worth of real values: an
+    # untouched np.empty buffer is mapped to the kernel's zero page, so copying it reads one
+    # cached page and measured 7.3 instead of 18.4 ns per sample here (N = 1e6, K = 4, f64).
+    src = np.concatenate([ang.ravel(), v.ravel(), v.ravel()])
     dst = np.empty_like(src)
     quatd.correct(v, ang, out=out)
     t_quatd = best_of(lambda: quatd.correct(v, ang, out=out), repeats)
@@ -100,8 +105,11 @@ def latency(n: int, k: int, calls: int) -> dict:
     def api() -> None:
         quatd.correct(v, ang, out=out)
 
+    # what the pipeline's corrector calls: the kernel bound to its block's types
+    bound = compiled.bind(kernel.correct_block, ang, v, out, status, n, plan, scratch)
+
     def block() -> None:
-        kernel.correct_block(ang, v, out, status, n, plan, scratch)
+        bound(ang, v, out, status, n, plan, scratch)
 
     res = {}
     for name, fn in (("api", api), ("block_kernel", block)):

@@ -49,6 +49,7 @@ from pydantic import Field, ValidationInfo, field_validator
 
 from drivers import can_codec as cc
 from drivers import can_filter, can_mcast
+from quatd import compiled
 from quatd.assembler import SeqUnwrapper
 from quatd.block import Block
 from quatd.config import Strict, TableConfig
@@ -360,6 +361,10 @@ class CanSource(Source):
         #: "counter" or "receive"; None (a timestamp signal) leaves it to the assembler
         self.direct_time = None if options.time_source == "signal" else options.time_source
         self.angle_scale = table.angle_scale
+        #: per message, ``cc.decode`` / ``cc.decode_sample`` bound to its layout's types at
+        #: open (``quatd.compiled``: no per-call type dispatch)
+        self._decode: dict[str, Any] = {}
+        self._decode_sample: dict[str, Any] = {}
         self.bulk_seq = np.zeros(most, dtype=np.int64)
         self.bulk_t = np.zeros(most)
 
@@ -380,12 +385,16 @@ class CanSource(Source):
     def open(self) -> None:
         """Open the bus and load every compiled call of the read path for this table's
         types (the first block must not wait for Numba to load or compile them)."""
-        b = Block(1, self.k, self.table.dtype)
+        b = Block(1, self.k, self.table.dtype)  # the types of the pipeline's block
         for lay in self.layouts:
-            cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
-            # an impossible counter: decodes, writes nothing
-            cc.decode_sample(lay.payloads, lay.length, lay.sigs, self.bits, lay.values,
-                             self.col_seq, -1.0, 1.0, 0, b.accel, b.angles)
+            # every call below passes these same layout arrays and a block of these types
+            self._decode[lay.name] = compiled.bind(cc.decode, lay.payloads, 1, lay.length,
+                                                   lay.sigs, self.bits, lay.values)
+            self._decode_sample[lay.name] = ds = compiled.bind(
+                cc.decode_sample, lay.payloads, lay.length, lay.sigs, self.bits, lay.values,
+                self.col_seq, -1.0, 1.0, 0, b.accel, b.angles)
+            ds(lay.payloads, lay.length, lay.sigs, self.bits, lay.values, self.col_seq, -1.0,
+               1.0, 0, b.accel, b.angles)  # an impossible counter: decodes, writes nothing
         self.handle.open()
         self._receiver(self.handle.bus)
 
@@ -480,7 +489,8 @@ class CanSource(Source):
             data = msg.data
             lay.flat[:L] = data if len(data) == L else memoryview(data)[:L]
             # the unwrapper must map this sample's raw counter to seq (it does, in order)
-            if u.last is not None and u.base + u.last + 1 == seq and cc.decode_sample(
+            decode_into = self._decode_sample.get(lay.name, cc.decode_sample)
+            if u.last is not None and u.base + u.last + 1 == seq and decode_into(
                     lay.payloads, L, lay.sigs, self.bits, lay.values, self.col_seq,
                     float(seq % mod), self.angle_scale, block.n, block.accel, block.angles):
                 into.commit_in_order(seq, seq * self.period if self.direct_time == "counter"
@@ -518,8 +528,9 @@ class CanSource(Source):
         arrived = self._arrived
         for lay in self.layouts:
             if fill[lay.name]:
-                cc.decode(lay.payloads, fill[lay.name], lay.length, lay.sigs, self.bits,
-                          lay.values)
+                self._decode.get(lay.name, cc.decode)(lay.payloads, fill[lay.name],
+                                                      lay.length, lay.sigs, self.bits,
+                                                      lay.values)
         rn = time.monotonic_ns()
         if len(arrived) > 1 and fill[arrived[0][0].name] == len(arrived) and (
                 arrived[0][0].whole):
@@ -608,19 +619,28 @@ class FrameEncoder:
         self.mod = 1 << seq_bits
         self.bits = np.zeros(1, dtype=np.uint64)
         self.clipped = 0
+        #: per message, ``cc.stage_and_encode`` bound by ``prepare`` (``quatd.compiled``)
+        self._stage_encode: dict[str, Any] = {}
 
     def encode(self, lay: Layout, nframes: int) -> None:
         """``lay.values`` rows → ``lay.payloads[:nframes]``."""
         self.clipped += cc.encode(lay.values, nframes, lay.sigs, lay.length, self.bits,
                                   lay.payloads)
 
+    def prepare(self, lay: Layout, block: Block, world: np.ndarray, mod: int) -> None:
+        """Load ``cc.stage_and_encode`` for ``lay`` and blocks of ``block``'s types: every
+        later ``encode_block`` of ``lay`` must pass a block and world view of these types."""
+        self._stage_encode[lay.name] = compiled.bind(
+            cc.stage_and_encode, world, block.seq, block.status, block.n, mod, 1,
+            lay.values, lay.sigs, lay.length, self.bits, lay.payloads)
+
     def encode_block(self, lay: Layout, block: Block, world: np.ndarray, mod: int,
                      nframes: int) -> None:
         """A block's world vectors (``world``: (N, 3K) view), counters and status →
         ``lay.payloads[:nframes]`` (``cc.stage_and_encode``)."""
-        self.clipped += cc.stage_and_encode(world, block.seq, block.status, block.n, mod,
-                                            nframes, lay.values, lay.sigs, lay.length,
-                                            self.bits, lay.payloads)
+        fn = self._stage_encode.get(lay.name) or cc.stage_and_encode
+        self.clipped += fn(world, block.seq, block.status, block.n, mod, nframes, lay.values,
+                           lay.sigs, lay.length, self.bits, lay.payloads)
 
 
 class CanSink(Sink):
@@ -691,6 +711,7 @@ class CanSink(Sink):
         b = Block(1, self.k, self.table.dtype)  # compile for this block's types and payloads
         b.n = 1
         for lay in self.layouts:
+            self.encoder.prepare(lay, b, b.world.reshape(1, -1), self.mod)
             self.encoder.encode_block(lay, b, b.world.reshape(1, -1), self.mod, 1)
         self.handle.open()
         self._writers(self.handle.bus)

@@ -331,15 +331,29 @@ class SeqAssembler(_Base):
         if self.pending_gap:
             b.status[r] = _GAP
             self.pending_gap = False
-        self.held = tuple(b.angles[r].tolist())
+        held = b.angles[r].tolist()  # before the block is published and reset
+        if r + 1 < b.size:
+            self._record_in_order(seq, t, held)
+            b.n = r + 1
+            return
+        b.n = r + 1
+        try:  # the block's last sample: publish first, book-keeping after (off the latency)
+            self.on_full()
+        finally:
+            self._record_in_order(seq, t, held)
+
+    def _record_in_order(self, seq: int, t: float, held: list[float]) -> None:
+        """The assembler's state after in-order sample ``seq`` went into the block."""
+        self.held = (held[0], held[1], held[2])
         self.held_t = t
         self.next_seq = seq + 1
         self.max_seq = seq
         idx = seq & self.rmask  # published: a repeat of it is a duplicate, not late
         self.tag[idx] = seq
         self.done[idx] = True
-        self.c.samples_in += 1
-        self._commit()
+        c = self.c
+        c.samples_in += 1
+        c.samples_out += 1
 
     def samples(self, seq: np.ndarray, t: np.ndarray, accel: np.ndarray, angles: np.ndarray,
                 recv_ns: int = 0) -> None:

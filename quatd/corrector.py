@@ -10,9 +10,11 @@ body-frame input instead (no rotation, no gravity removal).  Readings beyond ``a
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
-from quatd import kernel
+from quatd import compiled, kernel
 from quatd.block import Block
 from quatd.rotation import normalize_mount, parse_order
 
@@ -28,18 +30,28 @@ class Corrector:
                                      gravity=float(gravity), accel_limit=accel_limit,
                                      angle_limit=angle_limit, passthrough=True)
         self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(block_size, kernel.CHUNK))
+        #: the block ``warm`` was given and its kernel, bound to its types (``quatd.compiled``)
+        self._block: Block | None = None
+        self._kernel: Callable[..., int] | None = None
 
     def __call__(self, block: Block) -> int:
         """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
-        kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
-        bad = kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
-                   block.status, block.n, self.plan, self.scratch)
-        return bad
+        kern = self._kernel if block is self._block else None
+        if kern is None:
+            kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
+        return kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
+                    block.status, block.n, self.plan, self.scratch)
 
     def warm(self, block: Block) -> None:
-        """Compile the exact signatures this block will use (call before reporting ready)."""
+        """Load the kernel for this block's types and bind it to them (call before reporting
+        ready): later calls with this block skip Numba's per-call type dispatch."""
+        kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
         n, block.n = block.n, 1
         try:
+            self._kernel = compiled.bind(kern, block.quat if block.use_quat else block.angles,
+                                         block.accel, block.world, block.status, block.n,
+                                         self.plan, self.scratch)
+            self._block = block
             self(block)
         finally:
             block.n = n

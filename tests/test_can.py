@@ -635,6 +635,57 @@ def test_writing_in_order_samples_straight_into_the_block_changes_nothing(seed, 
     assert sum(written) > 20 and not all(written)  # the direct path ran, and declined
 
 
+def test_bound_kernels_are_only_called_with_the_types_they_were_bound_to(monkeypatch):
+    """``quatd.compiled.bind`` skips Numba's type dispatch, and the entry point it returns
+    does not refuse an array of the wrong dimensions or layout.  Run CAN in → quatd → CAN
+    out through a bad-day stream with a ``bind`` that checks every call's argument types
+    against the bound signature: the CAN source, sink and corrector must never pass others."""
+    from quatd import compiled
+
+    real_bind = compiled.bind
+    calls: dict[str, int] = {}
+    wrong: list[str] = []  # recorded, not raised: the pipeline counts a sink's exceptions
+
+    def checking_bind(fn, *args):
+        entry = real_bind(fn, *args)
+        bound = compiled.signature(args)
+        name = getattr(fn, "__name__", repr(fn))
+
+        def checked(*call_args):
+            got = compiled.signature(call_args)
+            if got != bound:
+                wrong.append(f"{name}: bound to {bound}, called with {got}")
+            calls[name] = calls.get(name, 0) + 1
+            return entry(*call_args)
+        return checked
+
+    monkeypatch.setattr(compiled, "bind", checking_bind)
+    channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
+    cfg, opts = validate(shipped("can_fd.toml", {"interface": "virtual", "channel": channel},
+                                 block_size=4), base_dir=CONFIG)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    tx = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+    lay = sender.layouts[0]
+    try:
+        for ev in _frame_script(4):
+            if ev[0] == "sample":
+                sender.sample(ev[1], 0.0, ev[2], *ev[3])
+            else:
+                tx.send(can.Message(arbitration_id=lay.frame_id if ev[0] == "short" else 0x7FE,
+                                    is_extended_id=False, is_fd=True, data=bytes(12)))
+            p.step(0.0)
+    finally:
+        p.close()
+        tx.shutdown()
+    assert not wrong, wrong[:3]
+    assert p.counters.blocks > 50 and p.sinks[0].counters["frames"] > 200
+    assert p.counters.sink_errors == 0
+    for name in ("decode", "decode_sample", "stage_and_encode", "correct_block"):
+        assert calls.get(name, 0) > 20, (name, calls)
+
+
 def test_decode_sample_writes_the_row_only_for_the_expected_counter():
     """``cc.decode_sample`` decodes like ``cc.decode`` and writes accelerations and scaled
     angles into the block row only when the frame carries the expected counter."""

@@ -355,3 +355,27 @@ def test_a_plan_with_too_few_mounting_matrices_is_refused():
         kernel.correct_block(np.zeros((2, 3)), v, np.empty_like(v),
                              np.zeros(2, dtype=np.uint16), 2, plan,
                              np.empty(kernel.SCRATCH_PER_SAMPLE * 4))
+
+
+def test_bound_block_kernel_equals_the_dispatcher():
+    """``quatd.compiled.bind`` returns the very compiled code the dispatcher runs: the same
+    outputs, status bits and count for a block with a NaN; a plain function is returned as
+    it is."""
+    from quatd import compiled
+
+    rng = np.random.default_rng(3)
+    ang = rng.uniform(-3, 3, (16, 3))
+    acc = rng.normal(size=(16, 4, 3))
+    acc[5, 2, 1] = np.nan
+    plan = kernel.make_plan(quatd.ORDERS["world"], 4)
+    scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * 16)
+    outs = []
+    for fn in (kernel.correct_block,
+               compiled.bind(kernel.correct_block, ang, acc, acc, np.zeros(16, np.uint16), 16,
+                             plan, scratch)):
+        out, st = np.empty_like(acc), np.zeros(16, np.uint16)
+        outs.append((fn(ang, acc, out, st, 16, plan, scratch), out, st))
+    assert outs[0][0] == outs[1][0] == 1
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+    np.testing.assert_array_equal(outs[0][2], outs[1][2])
+    assert compiled.bind(len, [1]) is len
