@@ -695,15 +695,22 @@ class CanSink(Sink):
         self.views = {lay.name: [memoryview(row) for row in lay.payloads]
                       for lay in self.layouts}
         self._tx_bus: object = None
-        self._tx: dict[str, can_mcast.FastWriter | None] = {}
+        #: per output message, for the bus ``_tx_bus``: its layout, the udp_multicast fast
+        #: path's writer (None: ``bus.send``) and its packed datagrams (None: not packed)
+        self._tx: list[tuple[Layout, can_mcast.FastWriter | None, list[memoryview] | None]] = []
         #: the block's world vectors as (N, 3K), a view made once per block buffer
         self._world: np.ndarray | None = None
 
-    def _writers(self, bus: can.BusABC) -> dict[str, can_mcast.FastWriter | None]:
-        """Per output message, the udp_multicast fast path's writer (None: ``bus.send``)."""
+    def _writers(self, bus: can.BusABC) -> list[
+            tuple[Layout, can_mcast.FastWriter | None, list[memoryview] | None]]:
+        """``_tx`` for ``bus`` (made again when the bus was reopened)."""
         if bus is not self._tx_bus:
-            self._tx = {name: can_mcast.writer(bus, msgs[0]) if self.options.fast_path
-                        else None for name, msgs in self.messages.items()}
+            tx = []
+            for lay in self.layouts:
+                fast = (can_mcast.writer(bus, self.messages[lay.name][0])
+                        if self.options.fast_path else None)
+                tx.append((lay, fast, self.datagrams.get(lay.name) if fast else None))
+            self._tx = tx
             self._tx_bus = bus
         return self._tx
 
@@ -717,8 +724,9 @@ class CanSink(Sink):
         self._writers(self.handle.bus)
 
     def send(self, block: Block) -> None:
-        bus = self.handle.get()
-        n = block.n
+        bus = self.handle.bus
+        if bus is None:
+            bus = self.handle.get()  # reopens once its backoff has passed
         if bus is None:
             self.count("dropped_blocks")
             return
@@ -726,23 +734,20 @@ class CanSink(Sink):
         if world is None or world.base is not block.world:
             world = self._world = block.world.reshape(block.size, 3 * self.k)
         before = self.encoder.clipped
-        writers = self._writers(bus)
+        n = block.n
         sent = 0
-        for lay in self.layouts:
+        for lay, fast, packed in self._writers(bus):
             nframes = -(-n // lay.samples)
             self.encoder.encode_block(lay, block, world, self.mod, nframes)
-            fast = writers[lay.name]
-            views = self.views[lay.name]
-            packed = self.datagrams.get(lay.name) if fast is not None else None
             for f in range(nframes):
                 try:
                     if packed is not None:
                         fast.send_datagram(packed[f])
                     elif fast is not None:
-                        fast.send(views[f])
+                        fast.send(self.views[lay.name][f])
                     else:
                         msg = self.messages[lay.name][f]
-                        msg.data = views[f].tobytes()
+                        msg.data = self.views[lay.name][f].tobytes()
                         bus.send(msg, timeout=0.0)
                 except can.CanError as exc:  # a full transmit queue, or the bus is gone
                     self.count("dropped")

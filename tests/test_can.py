@@ -363,7 +363,7 @@ def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loo
     try:
         sink.send(b)
         assert sink.counters["frames"] == 8
-        writer = next(iter(sink._tx.values()))
+        writer = sink._tx[0][1]
         assert writer is not None  # the fast path is on
         writer.sock.close()
         for _ in range(4):  # 32 refused frames in a row: the bus is treated as failed
