@@ -416,11 +416,13 @@ class CanSource(Source):
         """Drain up to ``burst`` frames (no more than the block still wants when every frame
         carries whole samples), decode them per message in one call each, then push their
         samples in arrival order."""
-        bus = self.handle.get()
+        bus = self.handle.bus
         if bus is None:
-            time.sleep(min(timeout, self.handle.wait_s()))
-            return 0
-        recv = self._receiver(bus)
+            bus = self.handle.get()  # reopens once its backoff has passed
+            if bus is None:
+                time.sleep(min(timeout, self.handle.wait_s()))
+                return 0
+        recv = self._rx if bus is self._rx_bus else self._receiver(bus)
         most = self.options.burst
         if self.whole_per_frame:
             most = min(most, -(-into.wanted() // self.whole_per_frame))
@@ -577,7 +579,8 @@ class CanSource(Source):
                 log.warning("can: %s frame 0x%X with %d bytes, expected %d (%d so far)",
                             lay.name, msg.arbitration_id, len(msg.data), lay.length, n)
             return None
-        self.count("frames")
+        c = self.counters
+        c["frames"] = c.get("frames", 0) + 1
         return lay
 
     def _push(self, lay: Layout, i: int, stamp: float, rn: int, into: Readings) -> None:
