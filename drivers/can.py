@@ -790,6 +790,13 @@ class CanReadingsSender:
                                                is_extended_id=lay.extended, is_fd=lay.fd,
                                                bitrate_switch=lay.fd, data=bytes(lay.length))
                          for lay in self.layouts}
+        #: per message, the udp_multicast fast path's writer (None: ``bus.send``)
+        self._fast = {name: can_mcast.writer(self.bus, msg)
+                      for name, msg in self.messages.items()}
+        #: wall-clock time (``time.time()``) just before the last frame went to the bus:
+        #: after its encoding, so a latency measured from it is the transport's and the
+        #: receiver's, not this sender's
+        self.sent_at = 0.0
 
     def sample(self, seq: int | None, t: float, values: np.ndarray, roll: float, pitch: float,
                yaw: float, recv_ns: int = 0) -> None:
@@ -804,9 +811,16 @@ class CanReadingsSender:
             j += 1
             if j == lay.samples:
                 self.encoder.encode(lay, 1)
-                msg = self.messages[lay.name]
-                msg.data = lay.payloads[0].tobytes()
-                self.bus.send(msg)
+                fast = self._fast[lay.name]
+                if fast is not None:
+                    datagram = fast.packed(memoryview(lay.payloads[0]))
+                    self.sent_at = time.time()
+                    fast.send_datagram(datagram)
+                else:
+                    msg = self.messages[lay.name]
+                    msg.data = lay.payloads[0].tobytes()
+                    self.sent_at = time.time()
+                    self.bus.send(msg)
                 self.sent += 1
                 j = 0
             self.pending[lay.name] = j

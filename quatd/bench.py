@@ -6,7 +6,9 @@ receives the corrected blocks back.  For each round it measures
 
 * latency per block: the *sending* of the block's last sample → the *receipt* of the last
   frame of its corrected block (kernel receive timestamps where the transport gives them),
-  so block fill time — the block size's cost, not quatd's — is excluded;
+  so block fill time — the block size's cost, not quatd's — is excluded.  The sending is
+  timed after this controller has encoded the frame or datagram, just before it goes to
+  the socket: the controller's own encoding is neither quatd's cost nor the relay's;
 * loss (samples sent − samples received back), error against the simulator's truth, and the
   distortion the uncorrected readings would have had;
 * CPU of the daemon process (``/proc/PID/stat``) over the streaming window.
@@ -42,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from quatd import compiled
 from quatd.assembler import SeqUnwrapper
 from quatd.config import validate
 
@@ -186,6 +189,15 @@ class CanTransport:
         for lay in (*self.sender.layouts, self.out_layout):
             self.sender.encoder.encode(lay, 1)
             cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
+        lay = self.out_layout
+        self.decode = compiled.bind(cc.decode, lay.payloads, 1, lay.length, lay.sigs,
+                                    self.bits, lay.values)
+        from drivers import can_mcast
+
+        rx_fast = can_mcast.reader(self.rx)
+        if rx_fast is None:
+            raise SystemExit("bench: the CAN controller needs python-can's udp_multicast")
+        self.rx_fast = rx_fast
 
     def daemon_cmd(self) -> list[str]:
         return [sys.executable, "-m", "quatd.cli", "run", "--config", str(self.config)]
@@ -200,31 +212,33 @@ class CanTransport:
         self.sender.pending = {k: 0 for k in self.sender.pending}
 
     def send(self, s: int, body: np.ndarray, angles: np.ndarray) -> float:
-        """Send sample ``s``; returns the wall-clock time of sending."""
-        t = time.time()
+        """Send sample ``s``; returns the wall-clock time of sending (after encoding)."""
         self.sender.sample(s, s / self.st.rate, body, float(angles[0]), float(angles[1]),
                            float(angles[2]))
-        return t
+        return self.sender.sent_at
 
     def poll(self, timeout: float, sink: list) -> None:
-        """Receive outputs for up to ``timeout`` s: (seq, wall time, world (K,3) | None)."""
-        msg = self.rx.recv(max(0.0, timeout))
+        """Receive outputs for up to ``timeout`` s: (seq, receive time, world (K,3) | None).
+
+        Read on the bus's socket (``drivers.can_mcast``, kernel receive timestamps), as the
+        daemon and the relay do: python-can's per-frame cost here made this controller fall
+        behind its schedule at 16384 Hz, which then showed up as the daemon's latency."""
+        recv = self.rx_fast.recv
+        msg = recv(max(0.0, timeout))
         k3 = 3 * self.st.sensors
         lay = self.out_layout
         while msg is not None:
             aid = msg.arbitration_id
             if aid == lay.frame_id:
                 lay.payloads[0, :] = np.frombuffer(msg.data, np.uint8, lay.length)
-                from drivers import can_codec as cc
-
-                cc.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
+                self.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
                 row = lay.values[0]
                 seq = self.unwrap(int(row[k3 + 3]))
                 sink.append((seq, msg.timestamp, row[:k3].reshape(-1, 3).copy()))
             elif aid == self.RELAY_ID:
                 seq = self.unwrap(int.from_bytes(msg.data[0:2], "little"))
                 sink.append((seq, msg.timestamp, None))
-            msg = self.rx.recv(0.0)
+            msg = recv(0.0)
 
     def close(self) -> None:
         self.rx.shutdown()
@@ -292,9 +306,10 @@ address = "{self.out_addr}"
         b.n = r + 1
         if b.n < b.size:
             return math.nan  # not on the wire yet
-        t = time.time()
+        data = self.encoder.encode(b)
+        t = time.time()  # after encoding: the latency is the transport's and the daemon's
         with contextlib.suppress(OSError):  # nobody bound yet: shows up as loss
-            self.tx.send(self.encoder.encode(b))
+            self.tx.send(data)
         b.index += 1
         b.n = 0
         return t
@@ -576,6 +591,16 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def late_summary(rounds: list[RoundResult]) -> dict:
+    """p50 / p99 / max of how late (µs) the controller sent the timed blocks' last samples
+    against its schedule, pooled over ``rounds``."""
+    late = np.concatenate([r.send_late_us for r in rounds]) if rounds else np.zeros(0)
+    if not len(late):
+        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+            "max": float(late.max())}
+
+
 def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
     q = [r for r in rounds if r.kind == "quatd"]
     rl = [r for r in rounds if r.kind == "relay"]
@@ -604,6 +629,9 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
         "cpu_percent": float(np.median([r.cpu_percent for r in q])) if q else math.nan,
         "relay_cpu_percent": float(np.median([r.cpu_percent for r in rl])) if rl else math.nan,
         "relay_samples_lost": sum(r.sent - r.received for r in rl),
+        # a controller that falls behind its schedule sends bursts: whatever then queues in
+        # the daemon is the bench's limit, not the daemon's (late = sent − scheduled, µs)
+        "controller_late_us": late_summary(q),
         "per_round": [r.summary() for r in rounds],
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                     "platform": sys.platform},
