@@ -37,7 +37,9 @@ import time
 from collections import deque
 from collections.abc import Callable
 
+import numba as nb
 import numpy as np
+from numba.core import types as nbt
 
 from quatd import kernel
 from quatd.block import Block
@@ -165,6 +167,42 @@ class _Base:
         for m in range(self.k):
             v = values[m]
             self.accel(seq, t, m, float(v[0]), float(v[1]), float(v[2]), rn)
+
+
+def _copy_rows_signatures() -> list:
+    """Every signature ``copy_rows`` is called with, compiled (or loaded from the cache) at
+    import: inputs of any layout, read-only or not (views of a datagram's bytes, of a
+    frame layout's values), float32 or float64 readings into a float32 or float64 block."""
+    def src(dt: nbt.Type, nd: int) -> nbt.Array:
+        return nbt.Array(dt, nd, "A", readonly=True)
+
+    sigs = []
+    for acc_in in (nbt.float32, nbt.float64):
+        for acc_out in (nbt.float32, nbt.float64):
+            sigs.append(nbt.void(src(nbt.int64, 1), src(nbt.float64, 1), src(acc_in, 3),
+                                 src(nbt.float64, 2), nbt.float64, nbt.int64, nbt.int64,
+                                 nbt.int64, nbt.int64[::1], nbt.float64[::1], nbt.int64[::1],
+                                 acc_out[:, :, ::1], nbt.float64[:, ::1], nbt.int64))
+    return sigs
+
+
+@nb.njit(_copy_rows_signatures(), cache=True, nogil=True)
+def copy_rows(seq, t, accel, angles, scale, recv_ns, src, count, b_seq, b_t, b_recv,
+              b_accel, b_angles, dst):  # pragma: no cover - compiled
+    """Rows ``src:src + count`` of complete samples into block rows ``dst:dst + count``:
+    counters, times, ``recv_ns``, accelerations as they are (converted to the block's
+    dtype) and angles times ``scale`` (table units → radians).  One compiled call instead
+    of five NumPy slice assignments (~2 µs each after the loop has slept)."""
+    for i in range(count):
+        s, d = src + i, dst + i
+        b_seq[d] = seq[s]
+        b_t[d] = t[s]
+        b_recv[d] = recv_ns
+        for m in range(accel.shape[1]):
+            for a in range(3):
+                b_accel[d, m, a] = accel[s, m, a]
+        for a in range(3):
+            b_angles[d, a] = angles[s, a] * scale
 
 
 class SeqAssembler(_Base):
@@ -375,12 +413,13 @@ class SeqAssembler(_Base):
         while done < n:
             r = b.n
             take = min(n - done, b.size - r)
-            sl = slice(done, done + take)
-            b.seq[r:r + take] = seq[sl]
-            b.t[r:r + take] = t[sl]
-            b.recv_ns[r:r + take] = rn
-            b.accel[r:r + take] = accel[sl]
-            np.multiply(angles[sl], self.scale, out=b.angles[r:r + take])
+            try:
+                copy_rows(seq, t, accel, angles, self.scale, rn, done, take, b.seq, b.t,
+                          b.recv_ns, b.accel, b.angles, r)
+            except TypeError:  # a plugin's arrays of other types: NumPy does the same
+                sl, to = slice(done, done + take), slice(r, r + take)
+                b.seq[to], b.t[to], b.recv_ns[to], b.accel[to] = seq[sl], t[sl], rn, accel[sl]
+                np.multiply(angles[sl], self.scale, out=b.angles[to])
             if self.pending_gap:
                 b.status[r] |= _GAP
                 self.pending_gap = False

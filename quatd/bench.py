@@ -495,6 +495,7 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
         time.sleep(0.2)
         cpu0, wall0 = cpu_seconds(proc.pid), time.monotonic()
         t0 = time.perf_counter()
+        start_wall = time.time() - (time.perf_counter() - t0)  # the schedule's start
         next_progress = t0 + 1.0
         i = 0
         while i < n:
@@ -538,7 +539,7 @@ def run_round(kind: str, st: Settings, tr, tmp: Path, truth: dict, on_progress=N
     last = np.arange(st.block - 1, n, st.block)  # each block's last sample
     lat = (recv_at[last] - sent_at[last]) * 1e6
     timed = np.isfinite(lat)
-    late = (sent_at[last] - sent_at[0] - last / st.rate) * 1e6
+    late = (sent_at[last] - start_wall - last / st.rate) * 1e6  # against the schedule
     res = RoundResult(kind, n, int(np.sum(np.isfinite(recv_at))), lat[timed], cpu,
                       world=world, latency_t=last[timed] / st.rate, send_late_us=late[timed])
     if world:

@@ -324,3 +324,38 @@ def test_bulk_intake_equals_one_sample_at_a_time(batches):
     for x, y in zip(fast, slow, strict=True):
         for u, v in zip(x, y, strict=True):
             np.testing.assert_array_equal(u, v)
+
+
+@pytest.mark.parametrize("kind", ["datagram views", "strided float32", "int32 counters"])
+def test_bulk_intake_takes_any_array_a_source_hands_it(kind):
+    """The bulk intake's compiled row copy takes read-only views of a datagram's bytes and
+    strided float32 views; arrays of other types (int32 counters from a plugin) go through
+    NumPy instead.  Each publishes exactly the samples given, angles scaled to radians."""
+    a, b, c, emitted = _seq_asm(k=2)
+    rng = np.random.default_rng(5)
+    seq = np.arange(100, 112)
+    t = seq / 1e3
+    accel = rng.normal(size=(12, 2, 3))
+    angles = rng.uniform(-1, 1, size=(12, 3))
+    given_accel, given_angles, given_seq = accel, angles, seq
+    if kind == "datagram views":
+        given_seq, t = (np.frombuffer(x.tobytes(), x.dtype) for x in (seq, t))
+        given_accel = np.frombuffer(accel.tobytes()).reshape(12, 2, 3)
+        given_angles = np.frombuffer(angles.tobytes()).reshape(12, 3)
+        assert not given_accel.flags.writeable
+    elif kind == "strided float32":
+        wide = np.zeros((12, 2, 6), np.float32)
+        wide[:, :, ::2] = accel
+        given_accel, accel = wide[:, :, ::2], accel.astype(np.float32).astype(np.float64)
+        given_angles = np.hstack([angles, angles])[:, :3]
+    else:
+        given_seq = seq.astype(np.int32)
+    a.samples(given_seq, t, given_accel, given_angles)
+    a.flush()
+    got_seq = np.concatenate([e[0] for e in emitted] + [b.seq[:b.n]])
+    got_acc = np.concatenate([e[2] for e in emitted] + [b.accel[:b.n]])
+    got_ang = np.concatenate([e[3] for e in emitted] + [b.angles[:b.n]])
+    np.testing.assert_array_equal(got_seq, seq)
+    np.testing.assert_array_equal(got_acc, accel)
+    np.testing.assert_array_equal(got_ang, angles * TableConfig(sensors=2).angle_scale)
+    assert c.samples_out == 12 and c.gaps == 0
