@@ -192,7 +192,14 @@ def copy_rows(seq, t, accel, angles, scale, recv_ns, src, count, b_seq, b_t, b_r
     """Rows ``src:src + count`` of complete samples into block rows ``dst:dst + count``:
     counters, times, ``recv_ns``, accelerations as they are (converted to the block's
     dtype) and angles times ``scale`` (table units → radians).  One compiled call instead
-    of five NumPy slice assignments (~2 µs each after the loop has slept)."""
+    of five NumPy slice assignments (~2 µs each after the loop has slept).  Shapes are
+    checked here (compiled code does not check indices): ``ValueError`` if they disagree."""
+    if (accel.shape[1] != b_accel.shape[1] or accel.shape[2] != 3 or angles.shape[1] != 3
+            or min(seq.shape[0], t.shape[0], accel.shape[0], angles.shape[0]) < src + count
+            or b_seq.shape[0] < dst + count or b_accel.shape[0] < dst + count
+            or b_angles.shape[0] < dst + count or b_t.shape[0] < dst + count
+            or b_recv.shape[0] < dst + count or src < 0 or dst < 0):
+        raise ValueError("copy_rows: the rows or shapes do not fit the block")
     for i in range(count):
         s, d = src + i, dst + i
         b_seq[d] = seq[s]

@@ -359,3 +359,14 @@ def test_bulk_intake_takes_any_array_a_source_hands_it(kind):
     np.testing.assert_array_equal(got_acc, accel)
     np.testing.assert_array_equal(got_ang, angles * TableConfig(sensors=2).angle_scale)
     assert c.samples_out == 12 and c.gaps == 0
+
+
+def test_bulk_intake_refuses_rows_that_do_not_fit_the_block():
+    """Compiled code does not check indices: readings with more sensors than the table's are
+    refused with ``ValueError`` (as NumPy's broadcasting refused them), never written past
+    the block's rows."""
+    a, b, _, _ = _seq_asm(k=2)
+    seq = np.arange(4)
+    with pytest.raises(ValueError):
+        a.samples(seq, seq / 1e3, np.zeros((4, 3, 3)), np.zeros((4, 3)))
+    assert b.n == 0
