@@ -712,7 +712,8 @@ class CanSink(Sink):
             for lay in self.layouts:
                 fast = (can_mcast.writer(bus, self.messages[lay.name][0])
                         if self.options.fast_path else None)
-                tx.append((lay, fast, self.datagrams.get(lay.name) if fast else None))
+                tx.append((lay, fast, self.datagrams.get(lay.name) if fast is not None
+                           else None))
             self._tx = tx
             self._tx_bus = bus
         return self._tx
