@@ -646,6 +646,11 @@ class FrameEncoder:
                            lay.sigs, lay.length, self.bits, lay.payloads)
 
 
+#: a CAN sink's output message on its current bus (``CanSink._tx``)
+_Tx = tuple[Layout, can_mcast.FastWriter | None, list[memoryview] | None, list[memoryview],
+            list[can.Message]]
+
+
 class CanSink(Sink):
     """Encode corrected blocks into DBC-defined frames and send them (never blocking).
 
@@ -699,21 +704,21 @@ class CanSink(Sink):
                       for lay in self.layouts}
         self._tx_bus: object = None
         #: per output message, for the bus ``_tx_bus``: its layout, the udp_multicast fast
-        #: path's writer (None: ``bus.send``) and its packed datagrams (None: not packed)
-        self._tx: list[tuple[Layout, can_mcast.FastWriter | None, list[memoryview] | None]] = []
+        #: path's writer (None: ``bus.send``), its packed datagrams (None: not packed), its
+        #: frames' payload views and its reusable Messages
+        self._tx: list[_Tx] = []
         #: the block's world vectors as (N, 3K), a view made once per block buffer
         self._world: np.ndarray | None = None
 
-    def _writers(self, bus: can.BusABC) -> list[
-            tuple[Layout, can_mcast.FastWriter | None, list[memoryview] | None]]:
+    def _writers(self, bus: can.BusABC) -> list[_Tx]:
         """``_tx`` for ``bus`` (made again when the bus was reopened)."""
         if bus is not self._tx_bus:
             tx = []
             for lay in self.layouts:
-                fast = (can_mcast.writer(bus, self.messages[lay.name][0])
-                        if self.options.fast_path else None)
-                tx.append((lay, fast, self.datagrams.get(lay.name) if fast is not None
-                           else None))
+                msgs = self.messages[lay.name]
+                fast = can_mcast.writer(bus, msgs[0]) if self.options.fast_path else None
+                packed = self.datagrams.get(lay.name) if fast is not None else None
+                tx.append((lay, fast, packed, self.views[lay.name], msgs))
             self._tx = tx
             self._tx_bus = bus
         return self._tx
@@ -740,7 +745,7 @@ class CanSink(Sink):
         before = self.encoder.clipped
         n = block.n
         sent = 0
-        for lay, fast, packed in self._writers(bus):
+        for lay, fast, packed, views, msgs in self._writers(bus):
             nframes = -(-n // lay.samples)
             self.encoder.encode_block(lay, block, world, self.mod, nframes)
             for f in range(nframes):
@@ -748,10 +753,10 @@ class CanSink(Sink):
                     if packed is not None:
                         fast.send_datagram(packed[f])
                     elif fast is not None:
-                        fast.send(self.views[lay.name][f])
+                        fast.send(views[f])
                     else:
-                        msg = self.messages[lay.name][f]
-                        msg.data = self.views[lay.name][f].tobytes()
+                        msg = msgs[f]
+                        msg.data = views[f].tobytes()
                         bus.send(msg, timeout=0.0)
                 except can.CanError as exc:  # a full transmit queue, or the bus is gone
                     self.count("dropped")
@@ -794,6 +799,8 @@ class CanReadingsSender:
         #: per message, the udp_multicast fast path's writer (None: ``bus.send``)
         self._fast = {name: can_mcast.writer(self.bus, msg)
                       for name, msg in self.messages.items()}
+        #: per message, a view of its encoded frame's payload (made once)
+        self._payload = {lay.name: memoryview(lay.payloads[0]) for lay in self.layouts}
         #: wall-clock time (``time.time()``) just before the last frame went to the bus:
         #: after its encoding, so a latency measured from it is the transport's and the
         #: receiver's, not this sender's
@@ -814,12 +821,12 @@ class CanReadingsSender:
                 self.encoder.encode(lay, 1)
                 fast = self._fast[lay.name]
                 if fast is not None:
-                    datagram = fast.packed(memoryview(lay.payloads[0]))
+                    datagram = fast.packed(self._payload[lay.name])
                     self.sent_at = time.time()
                     fast.send_datagram(datagram)
                 else:
                     msg = self.messages[lay.name]
-                    msg.data = lay.payloads[0].tobytes()
+                    msg.data = self._payload[lay.name].tobytes()
                     self.sent_at = time.time()
                     self.bus.send(msg)
                 self.sent += 1

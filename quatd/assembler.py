@@ -377,11 +377,10 @@ class SeqAssembler(_Base):
             b.status[r] = _GAP
             self.pending_gap = False
         held = b.angles[r].tolist()  # before the block is published and reset
-        if r + 1 < b.size:
-            self._record_in_order(seq, t, held)
-            b.n = r + 1
-            return
         b.n = r + 1
+        if b.n < b.size:
+            self._record_in_order(seq, t, held)
+            return
         try:  # the block's last sample: publish first, book-keeping after (off the latency)
             self.on_full()
         finally:

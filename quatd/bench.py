@@ -93,12 +93,9 @@ class RoundResult:
     send_late_us: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def summary(self) -> dict:
-        lat = self.latency_us
-        pct = (lambda q: float(np.percentile(lat, q))) if len(lat) else (lambda q: math.nan)
         return {"kind": self.kind, "samples_sent": self.sent, "samples_received": self.received,
-                "samples_lost": self.sent - self.received, "blocks_timed": len(lat),
-                "latency_us": {"p50": pct(50), "p99": pct(99), "p999": pct(99.9),
-                               "max": float(lat.max()) if len(lat) else math.nan},
+                "samples_lost": self.sent - self.received, "blocks_timed": len(self.latency_us),
+                "latency_us": pooled([self.latency_us]),
                 "cpu_percent": self.cpu_percent, "max_error": self.max_error}
 
 
@@ -592,26 +589,18 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def late_summary(rounds: list[RoundResult]) -> dict:
-    """p50 / p99 / max of how late (µs) the controller sent the timed blocks' last samples
-    against its schedule, pooled over ``rounds``."""
-    late = np.concatenate([r.send_late_us for r in rounds]) if rounds else np.zeros(0)
-    if not len(late):
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-            "max": float(late.max())}
+def pooled(arrays: list[np.ndarray]) -> dict:
+    """p50 / p99 / p99.9 / max of ``arrays`` concatenated (NaN for none)."""
+    v = np.concatenate(arrays) if arrays else np.zeros(0)
+    if not len(v):
+        return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
+            "p999": float(np.percentile(v, 99.9)), "max": float(v.max())}
 
 
 def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
     q = [r for r in rounds if r.kind == "quatd"]
     rl = [r for r in rounds if r.kind == "relay"]
-
-    def pooled(rs: list[RoundResult]) -> dict:
-        lat = np.concatenate([r.latency_us for r in rs]) if rs else np.zeros(0)
-        if not len(lat):
-            return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
-        return {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                "p999": float(np.percentile(lat, 99.9)), "max": float(lat.max())}
 
     def ratio(p: int) -> float:
         pairs = [np.percentile(a.latency_us, p) / np.percentile(b.latency_us, p)
@@ -623,7 +612,8 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
         "sensors": st.sensors, "seconds": st.seconds, "rounds": st.rounds,
         "samples_sent": sum(r.sent for r in q), "samples_received": sum(r.received for r in q),
         "samples_lost": sum(r.sent - r.received for r in q),
-        "latency_us": pooled(q), "relay_latency_us": pooled(rl),
+        "latency_us": pooled([r.latency_us for r in q]),
+        "relay_latency_us": pooled([r.latency_us for r in rl]),
         "latency_ratio_p50": ratio(50), "latency_ratio_p99": ratio(99),
         "max_error": float(np.nanmax([r.max_error for r in q])) if q else math.nan,
         "max_distortion": float(np.max(np.abs(truth["body"] - truth["world"]))),
@@ -632,7 +622,7 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
         "relay_samples_lost": sum(r.sent - r.received for r in rl),
         # a controller that falls behind its schedule sends bursts: whatever then queues in
         # the daemon is the bench's limit, not the daemon's (late = sent − scheduled, µs)
-        "controller_late_us": late_summary(q),
+        "controller_late_us": pooled([r.send_late_us for r in q]),
         "per_round": [r.summary() for r in rounds],
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0],
                     "platform": sys.platform},

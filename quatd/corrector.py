@@ -37,18 +37,17 @@ class Corrector:
     def __call__(self, block: Block) -> int:
         """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
         kern = self._kernel if block is self._block else None
-        if kern is None:
-            kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
-        return kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
-                    block.status, block.n, self.plan, self.scratch)
+        return (kern or _dispatcher(block))(block.quat if block.use_quat else block.angles,
+                                            block.accel, block.world, block.status, block.n,
+                                            self.plan, self.scratch)
 
     def warm(self, block: Block) -> None:
         """Load the kernel for this block's types and bind it to them (call before reporting
         ready): later calls with this block skip Numba's per-call type dispatch."""
-        kern = kernel.correct_block_quat if block.use_quat else kernel.correct_block
         n, block.n = block.n, 1
         try:
-            self._kernel = compiled.bind(kern, block.quat if block.use_quat else block.angles,
+            self._kernel = compiled.bind(_dispatcher(block),
+                                         block.quat if block.use_quat else block.angles,
                                          block.accel, block.world, block.status, block.n,
                                          self.plan, self.scratch)
             self._block = block
@@ -56,3 +55,8 @@ class Corrector:
         finally:
             block.n = n
             block.status[:] = 0
+
+
+def _dispatcher(block: Block) -> Callable[..., int]:
+    """The block kernel for ``block``'s attitude: quaternions (time join) or angles."""
+    return kernel.correct_block_quat if block.use_quat else kernel.correct_block
