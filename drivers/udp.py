@@ -1,6 +1,9 @@
 """UDP / Unix datagram transport: a block publisher (Sink) and a block reader (Source).
 
-One msgpack datagram per block, schema in ``quatd.wire``.  The sink never blocks: the socket
+One msgpack datagram per block, schema in ``quatd.wire``.  The source reads each datagram
+into one preallocated buffer and, in the usual case, straight into staging arrays in one
+compiled pass (``quatd.wire_reader``); whatever that pass does not take goes to
+``wire.decode``, which names what is wrong.  The sink never blocks: the socket
 is non-blocking and a full buffer (EAGAIN), an absent listener (ECONNREFUSED, a missing Unix
 socket) or any other send error is counted and the block is dropped for that destination.
 
@@ -22,6 +25,7 @@ import socket
 import time
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import AfterValidator, Field
 
 from quatd import wire
@@ -30,6 +34,7 @@ from quatd.config import Strict, TableConfig
 from quatd.netaddr import bind_datagram, parse_address
 from quatd.plugins import Readings, Sink, Source
 from quatd.rotation import canonical_order
+from quatd.wire_reader import BodyBlockReader
 
 log = logging.getLogger("quatd.udp")
 
@@ -164,6 +169,13 @@ class UdpSource(Source):
         self.addr = parse_address(options.address)
         self.sock: socket.socket | None = None
         self.to_table_units = 1.0 / table.angle_scale
+        #: the receive buffer (one datagram, and one byte more to tell a truncated one)
+        self._rx = bytearray(wire.MAX_DATAGRAM + 1)
+        self._rx_u8 = np.frombuffer(self._rx, dtype=np.uint8)
+        # every sample costs at least 42 bytes of counters, time, status and angles plus
+        # 12 bytes per sensor (float32): no datagram holds more samples than this
+        self.reader = BodyBlockReader(table.sensors, len(self._rx) // (42 + 12 * table.sensors)
+                                      + 1)
 
     def open(self) -> None:
         self.sock = bind_datagram(self.addr, self.options.rcvbuf, self.options.interface)
@@ -185,15 +197,23 @@ class UdpSource(Source):
 
     def read(self, into: Readings, timeout: float) -> int:
         frames = 0
+        sock, rx, read = self.sock, self._rx, self.reader.read
         for _ in range(self.options.burst):
             try:
-                data = self.sock.recv(wire.MAX_DATAGRAM + 1)
+                size = sock.recv_into(rx)
             except (BlockingIOError, InterruptedError):
                 break
             frames += 1
             self.count("datagrams")
-            try:
-                msg = wire.decode(data)
+            staged = read(self._rx_u8, size)  # the usual case, in one compiled pass
+            if staged is not None:
+                seq, t, data, angles = staged
+                if self.to_table_units != 1.0:
+                    np.multiply(angles, self.to_table_units, out=angles)
+                into.samples(seq, t, data, angles)
+                continue
+            try:  # anything else: msgpack, and the error that names what is wrong
+                msg = wire.decode(bytes(rx[:size]))
             except wire.WireError as exc:
                 self._bad("malformed", exc)
                 continue

@@ -66,11 +66,15 @@ def relay_udp(args: argparse.Namespace) -> None:
     rx.bind(src.sockaddr)
     tx = socket.socket(dst.family, socket.SOCK_DGRAM)
     tx.connect(dst.sockaddr)
+    # into one buffer, as quatd's UDP source reads (a fresh 64 KiB bytes object per
+    # datagram would cost the floor more than the relaying)
+    buf = bytearray(65536)
+    view = memoryview(buf)
     print("ready", flush=True)
     while True:
-        data = rx.recv(70000)  # a datagram is already a block of N samples
+        size = rx.recv_into(buf)  # a datagram is already a block of N samples
         with contextlib.suppress(OSError):
-            tx.send(data)
+            tx.send(view[:size])
 
 
 def relay_modbus(args: argparse.Namespace) -> None:

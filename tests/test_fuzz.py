@@ -16,8 +16,10 @@ from quatd import wire
 from quatd.block import Block
 from quatd.config import ConfigError, validate
 from quatd.status import Status
+from quatd.wire_reader import BodyBlockReader
 from tests.helpers import sim_pipeline
 from tests.test_can_codec import compiled
+from tests.test_wire_reader import fast, oracle, same
 
 FUZZ = settings(max_examples=300, deadline=None,
                 suppress_health_check=[HealthCheck.too_slow])
@@ -29,9 +31,22 @@ def _valid_datagram() -> bytes:
     return wire.encode(b, "t", 100.0, "xyz", "g", frame="body", with_angles=True)
 
 
+_READER = BodyBlockReader(2, 64)
+
+
+def _compiled_reader_agrees(datagram: bytes) -> None:
+    """The UDP source's compiled reader takes nothing msgpack refuses, and reads what it
+    takes as msgpack does (``tests/test_wire_reader.py``)."""
+    got = fast(_READER, datagram)
+    if got is not None:
+        want = oracle(datagram, sensors=2)
+        assert want is not None and same(got, want)
+
+
 @FUZZ
 @given(st.binary(max_size=600))
 def test_wire_decode_random_bytes(data):
+    _compiled_reader_agrees(data)
     try:
         m = wire.decode(data)
     except wire.WireError:
@@ -47,6 +62,7 @@ def test_wire_decode_mutated_datagrams(data):
         i = data.draw(st.integers(0, len(d) - 1))
         d[i] = data.draw(st.integers(0, 255))
     cut = data.draw(st.integers(0, len(d)))
+    _compiled_reader_agrees(bytes(d[:cut]))
     try:
         m = wire.decode(bytes(d[:cut]))
     except wire.WireError:
@@ -61,8 +77,10 @@ def test_wire_decode_mutated_datagrams(data):
                                  st.text(max_size=5), st.none(), st.floats())))
 def test_wire_decode_hostile_maps(fields):
     """Only WireError may come out (any other exception fails the test)."""
+    datagram = msgpack.packb(fields, use_bin_type=True)
+    _compiled_reader_agrees(datagram)
     with contextlib.suppress(wire.WireError):
-        wire.decode(msgpack.packb(fields, use_bin_type=True))
+        wire.decode(datagram)
 
 
 @FUZZ
