@@ -85,6 +85,8 @@ class UdpSink(Sink):
         self.next_try = 0.0
 
     def open(self) -> None:
+        # load the datagram writer for this table's block types (no block waits for Numba)
+        self.encoder.encode_into(Block(1, self.table.sensors, self.table.dtype))
         a = self.addr
         sock = socket.socket(a.family, socket.SOCK_DGRAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.options.sndbuf)
@@ -127,7 +129,7 @@ class UdpSink(Sink):
             if not self.connected:
                 self.count("dropped")
                 return
-        data = self.encoder.encode(block)
+        data = self.encoder.encode_into(block)
         try:
             self.sock.send(data)
         except BlockingIOError:

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
+from quatd import compiled, wire_writer
 from quatd.block import Block
 
 SCHEMA_VERSION = 1
@@ -60,12 +61,16 @@ class Encoder:
     """Encodes blocks of one table into datagrams; the constant fields are packed once.
 
     The output is exactly ``msgpack.packb`` of the documented map (the tests check it with
-    msgpack itself), built from a pre-packed constant part, the few per-block scalars and
-    the raw array bytes, joined in one copy.
+    msgpack itself): the pre-packed constant pieces, the few per-block scalars and the raw
+    array bytes, written in one compiled pass (``quatd.wire_writer``) into a buffer reused
+    from block to block.
     """
 
     def __init__(self, table_id: str, rate: float, order: str, units: str, sensors: int,
                  dtype: str, frame: str = "world", with_angles: bool = False) -> None:
+        if not np.little_endian:
+            raise NotImplementedError("the block datagram is written from the block's "
+                                      "memory: a little-endian host is needed")
         self.frame = frame
         self.with_angles = with_angles
         self.k = sensors
@@ -74,58 +79,59 @@ class Encoder:
         mid = {"rate": float(rate)}
         tail = {"k": sensors, "frame": frame, "order": order, "units": units,
                 "dtype": np.dtype(_DTYPES.get(dtype, dtype)).newbyteorder("<").str}
-        scalars, bins = 6, 4 + (1 if with_angles else 0)  # see encode()
-        self._map = pk.pack_map_header(len(head) + len(mid) + len(tail) + scalars + bins)
-        self._head = b"".join(pk.pack(k) + pk.pack(v) for k, v in head.items())
-        self._keys = {k: pk.pack(k) for k in ("block", "seq0", "t0", "n", "recv_ns",
-                                               "sent_ns", "seq", "t", "status", "angles",
-                                               "data")}
-        self._mid = b"".join(pk.pack(k) + pk.pack(v) for k, v in mid.items())
-        self._tail = b"".join(pk.pack(k) + pk.pack(v) for k, v in tail.items())
-        self._pk = pk
+        self._names = ["seq", "t", "status", *(["angles"] if with_angles else []), "data"]
+        scalars = 6  # block, seq0, t0, n, recv_ns, sent_ns: see wire_writer.write_block
+        entries = len(head) + len(mid) + len(tail) + scalars + len(self._names)
+
+        def pairs(d: dict) -> bytes:
+            return b"".join(pk.pack(k) + pk.pack(v) for k, v in d.items())
+
+        pieces = [pk.pack_map_header(entries) + pairs(head) + pk.pack("block"),
+                  pk.pack("seq0"), pk.pack("t0"), pairs(mid) + pk.pack("n"),
+                  pairs(tail) + pk.pack("recv_ns"), pk.pack("sent_ns"),
+                  *(pk.pack(name) for name in self._names)]
+        self._consts = np.frombuffer(b"".join(pieces), dtype=np.uint8)
+        self._cuts = np.cumsum([0, *(len(x) for x in pieces)]).astype(np.int64)
+        self._fbits = np.zeros(1)
+        self._write = wire_writer.write_block  # bound to a block's types by _bind
+        self._block: Block | None = None
 
     def _bind(self, block: Block) -> None:
-        """Byte views of the block's arrays, made once per block object (it is reused)."""
+        """Byte views of the block's arrays and an output buffer, made once per block
+        object (it is reused)."""
         vec = block.world if self.frame == "world" else block.accel
-        arrays = [("seq", block.seq), ("t", block.t), ("status", block.status)]
-        if self.with_angles:
-            arrays.append(("angles", block.angles))
-        arrays.append(("data", vec))
-        self._views = [(self._keys[name], _le(a), a.nbytes // a.shape[0])
-                       for name, a in arrays]
+        arrays = {"seq": block.seq, "t": block.t, "status": block.status,
+                  "angles": block.angles, "data": vec}
+        chosen = [arrays[name] for name in self._names]
+        if not all(a.flags.c_contiguous for a in chosen):
+            raise ValueError("the block's arrays must be C-contiguous")
+        self._fields = tuple(a.reshape(-1).view(np.uint8) for a in chosen)
+        self._rows = np.array([a.nbytes // a.shape[0] for a in chosen], dtype=np.int64)
+        # the largest datagram of this block: constants, six scalars of at most 9 bytes,
+        # and per field a bin32 header and every row
+        most = len(self._consts) + 6 * 9 + sum(5 + block.size * int(r) for r in self._rows)
+        self._out = np.zeros(most, dtype=np.uint8)
+        self._view = memoryview(self._out)
+        # loaded or compiled now, for exactly these types (no per-call dispatch)
+        self._write = compiled.bind(wire_writer.write_block, self._out, self._consts,
+                                    self._cuts, block.index, block.seq, block.t,
+                                    block.recv_ns, 0, block.n, self._fields, self._rows,
+                                    self._fbits)
         self._block = block
 
-    _block: Block | None = None
+    def encode_into(self, block: Block) -> memoryview:
+        """The datagram for ``block`` (its first ``n`` rows), as a view of the encoder's
+        buffer: valid until the next call."""
+        if block is not self._block:
+            self._bind(block)
+        size = self._write(self._out, self._consts, self._cuts, block.index, block.seq,
+                           block.t, block.recv_ns, time.monotonic_ns(), block.n,
+                           self._fields, self._rows, self._fbits)
+        return self._view[:size]
 
     def encode(self, block: Block) -> bytes:
         """The datagram for ``block`` (its first ``n`` rows)."""
-        if block is not self._block:
-            self._bind(block)
-        n = block.n
-        pk, key = self._pk.pack, self._keys
-        parts = [
-            self._map, self._head,
-            key["block"], pk(block.index),
-            key["seq0"], pk(int(block.seq[0]) if n else -1),
-            key["t0"], pk(float(block.t[0]) if n else 0.0),
-            self._mid, key["n"], pk(n), self._tail,
-            key["recv_ns"], pk(int(block.recv_ns[n - 1]) if n else 0),
-            key["sent_ns"], pk(time.monotonic_ns()),
-        ]
-        for k, view, row in self._views:
-            size = n * row
-            parts.append(k)
-            parts.append(_bin_header(size))
-            parts.append(view[:size])
-        return b"".join(parts)
-
-
-def _bin_header(size: int) -> bytes:
-    if size < 256:
-        return b"\xc4" + size.to_bytes(1, "big")
-    if size < 65536:
-        return b"\xc5" + size.to_bytes(2, "big")
-    return b"\xc6" + size.to_bytes(4, "big")
+        return bytes(self.encode_into(block))
 
 
 def encode(block: Block, table_id: str, rate: float, order: str, units: str,
@@ -134,13 +140,6 @@ def encode(block: Block, table_id: str, rate: float, order: str, units: str,
     vec = block.world if frame == "world" else block.accel
     return Encoder(table_id, rate, order, units, block.sensors, vec.dtype.str, frame,
                    with_angles).encode(block)
-
-
-def _le(a: np.ndarray) -> memoryview:
-    """Little-endian bytes of a C-contiguous array without a copy on little-endian hosts."""
-    if not np.little_endian or a.dtype.byteorder == ">":
-        a = a.astype(a.dtype.newbyteorder("<"))
-    return memoryview(a).cast("B")
 
 
 class WireError(ValueError):

@@ -83,6 +83,52 @@ def test_datagram_is_plain_msgpack_with_data_last():
     assert not m.data.flags.writeable and m.data.base is not None  # a view, not a copy
 
 
+@pytest.mark.parametrize(("n", "k", "dtype", "angles", "index", "seq0"), [
+    (0, 1, "float64", False, 0, 0), (1, 4, "float32", True, 300, -1),
+    (8, 4, "float64", True, 2**40, -200), (100, 2, "float32", False, 70000, 2**33),
+    (16, 4, "float64", False, 127, -40000), (8, 1, "float64", True, 65536, -2**40),
+    (3000, 4, "float64", True, 2**31, 2**62)])  # the last: bin32 fields
+def test_the_encoder_writes_msgpacks_own_bytes(n, k, dtype, angles, index, seq0):
+    """The compiled writer's datagram is byte for byte ``msgpack.packb`` of the documented
+    map (integers in their smallest format, floats as float64, bin8 / bin16 / bin32)."""
+    rng = np.random.default_rng(n)
+    b = Block(max(n, 1), k, dtype)
+    b.n, b.index = n, index
+    b.seq[:] = seq0 + np.arange(b.size)
+    b.t[:] = rng.normal(size=b.size)
+    b.recv_ns[:] = rng.integers(0, 2**62, size=b.size)
+    b.status[:] = rng.integers(0, 2**16, size=b.size)
+    b.angles[:] = rng.normal(size=b.angles.shape)
+    b.world[:] = rng.normal(size=b.world.shape)
+    enc = wire.Encoder("tab-1", 4096.0, "zyx", "m/s^2", k, dtype, with_angles=angles)
+    for _ in range(2):  # the buffer is reused: a second block is written afresh
+        d = enc.encode(b)
+        sent = msgpack.unpackb(d)["sent_ns"]
+        want = {"v": 1, "table": "tab-1", "block": index, "seq0": seq0 if n else -1,
+                "t0": float(b.t[0]) if n else 0.0, "rate": 4096.0, "n": n, "k": k,
+                "frame": "world", "order": "zyx", "units": "m/s^2",
+                "dtype": "<f4" if dtype == "float32" else "<f8",
+                "recv_ns": int(b.recv_ns[n - 1]) if n else 0, "sent_ns": sent,
+                "seq": b.seq[:n].tobytes(), "t": b.t[:n].tobytes(),
+                "status": b.status[:n].tobytes(),
+                **({"angles": b.angles[:n].tobytes()} if angles else {}),
+                "data": b.world[:n].tobytes()}
+        assert d == msgpack.packb(want, use_bin_type=True)
+        b.n, b.index = max(n - 1, 0), index + 1
+        n, index = b.n, b.index
+
+
+def test_the_writer_packs_every_integer_as_msgpack_does():
+    from quatd.wire_writer import _put_int
+
+    edges = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1]
+    edges += [-v for v in (1, 32, 33, 128, 129, 32768, 32769, 2**31, 2**31 + 1, 2**63)]
+    out = np.zeros(9, dtype=np.uint8)
+    for v in edges:
+        size = _put_int(out, 0, v)
+        assert out[:size].tobytes() == msgpack.packb(v), v
+
+
 @pytest.mark.parametrize("garbage", [b"", b"\x00" * 10, msgpack.packb({"v": 2}),
                                      msgpack.packb({"v": 1, "n": 3, "k": 1, "dtype": "<f8"}),
                                      msgpack.packb([1, 2, 3])])
