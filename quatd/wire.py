@@ -77,8 +77,9 @@ class Encoder:
         pk = msgpack.Packer(use_bin_type=True)
         head = {"v": SCHEMA_VERSION, "table": table_id}
         mid = {"rate": float(rate)}
+        self._dtype = np.dtype(_DTYPES.get(dtype, dtype)).newbyteorder("<")
         tail = {"k": sensors, "frame": frame, "order": order, "units": units,
-                "dtype": np.dtype(_DTYPES.get(dtype, dtype)).newbyteorder("<").str}
+                "dtype": self._dtype.str}
         self._names = ["seq", "t", "status", *(["angles"] if with_angles else []), "data"]
         scalars = 6  # block, seq0, t0, n, recv_ns, sent_ns: see wire_writer.write_block
         entries = len(head) + len(mid) + len(tail) + scalars + len(self._names)
@@ -105,6 +106,9 @@ class Encoder:
         chosen = [arrays[name] for name in self._names]
         if not all(a.flags.c_contiguous for a in chosen):
             raise ValueError("the block's arrays must be C-contiguous")
+        if vec.dtype != self._dtype or vec.shape[1] != self.k:
+            raise ValueError(f"encoder for {self.k} sensors of {self._dtype.str}, block has "
+                             f"{vec.shape[1]} of {vec.dtype.str}")
         self._fields = tuple(a.reshape(-1).view(np.uint8) for a in chosen)
         self._rows = np.array([a.nbytes // a.shape[0] for a in chosen], dtype=np.int64)
         # the largest datagram of this block: constants, six scalars of at most 9 bytes,

@@ -118,6 +118,16 @@ def test_the_encoder_writes_msgpacks_own_bytes(n, k, dtype, angles, index, seq0)
         n, index = b.n, b.index
 
 
+def test_the_encoder_refuses_a_block_of_other_types():
+    """The datagram declares the encoder's dtype and k: a block of others would be sent as
+    bytes that do not mean what the header says."""
+    enc = wire.Encoder("t", 1.0, "xyz", "g", 4, "float32")
+    for block in (Block(8, 4, "float64"), Block(8, 3, "float32")):
+        with pytest.raises(ValueError, match="encoder for 4 sensors of <f4"):
+            enc.encode(block)
+    assert enc.encode(Block(8, 4, "float32"))
+
+
 def test_the_writer_packs_every_integer_as_msgpack_does():
     from quatd.wire_writer import _put_int
 
