@@ -258,6 +258,8 @@ class BusHandle:
 
     def _configure(self) -> None:
         self._raise_rcvbuf()
+        if self.accept_ids is None:  # only written to: no copy of every frame for it
+            can_mcast.leave_group(self.bus)
         sock = can_filter.bus_socket(self.bus)
         if sock is not None and self.kernel_filter:
             try:
@@ -673,7 +675,8 @@ class CanSink(Sink):
         self.encoder = FrameEncoder(options.seq_bits)
         self.mod = 1 << options.seq_bits if options.seq_bits < 63 else 0  # counter wrap
         self.send_errors = 0
-        # the sink never reads its bus: the kernel drops what udp_multicast delivers to it
+        # the sink never reads its bus: on udp_multicast it leaves the group (no copy of
+        # every frame for it), elsewhere the kernel filter drops what arrives
         self.handle = BusHandle(options.bus, options.rcvbuf,
                                 (options.reopen_min_s, options.reopen_max_s), self.counters,
                                 f"can sink {options.bus.get('channel', '')}",

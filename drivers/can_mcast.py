@@ -51,6 +51,7 @@ _TS_KEY = b"\xa9timestamp\xcb"  # "timestamp": float 64
 _DATA_KEY = b"\xa4data\xc4"  # "data": bin 8
 _TS = struct.Struct("@ll")  # struct timespec (SO_TIMESTAMPNS) or timeval (SO_TIMESTAMP)
 SO_TIMESTAMP, SO_TIMESTAMPNS = 29, 35  # Linux; python-can enables one of them
+_IP_MULTICAST_ALL, _IPV6_MULTICAST_ALL = 49, 29  # Linux (in.h, in6.h)
 
 
 class Frame(NamedTuple):
@@ -286,6 +287,35 @@ def reader(bus: object, counters: dict[str, int] | None = None) -> FastReader | 
     if mc is None:
         return None
     return FastReader(mc._socket, bool(getattr(mc, "timestamp_nanosecond", False)), counters)
+
+
+def leave_group(bus: object) -> bool:
+    """Drop a udp_multicast bus's membership of its group, for a bus that is only written
+    to: sending to the group needs none, and every member is handed a copy of every frame
+    on the bus, at the sender's cost (~0.5 µs a frame here, even when a socket filter then
+    drops it).  The mirror of python-can's join; False where ``bus`` is not a python-can
+    udp_multicast bus or the kernel refuses."""
+    mc = _multicast(bus)
+    group, version = getattr(mc, "group", None), getattr(mc, "ip_version", None)
+    if mc is None or not isinstance(group, str) or version not in (4, 6):
+        return False
+    sock = mc._socket
+    try:
+        # Linux still hands a socket bound to the port every group *any* socket joined
+        # (IP_MULTICAST_ALL defaults to 1): turn that off first, then leave
+        if version == 4:
+            sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+            request = socket.inet_pton(socket.AF_INET, group) + struct.pack(
+                "@I", socket.INADDR_ANY)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, request)
+        else:
+            sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+            request = socket.inet_pton(socket.AF_INET6, group) + struct.pack("@I", 0)
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_LEAVE_GROUP, request)
+    except OSError as exc:
+        log.info("can: udp_multicast bus stays in its group: %s", exc)
+        return False
+    return True
 
 
 def writer(bus: object, msg: can.Message) -> FastWriter | None:

@@ -139,6 +139,35 @@ def test_a_datagram_that_is_not_a_frame_is_counted_and_skipped(multicast_on_loop
         bus.shutdown()
 
 
+def test_a_bus_that_left_its_group_still_sends_and_is_handed_nothing(multicast_on_loopback):
+    """A write-only bus (the CAN sink's) leaves the group: its frames still reach every
+    member, and the kernel no longer hands it a copy of each frame on the bus — not even
+    with another socket of this host still in the group (Linux's IP_MULTICAST_ALL)."""
+    port = _port() + 5
+    member, writer = _bus(port), _bus(port)
+    try:
+        assert can_mcast.leave_group(writer)
+        for i in range(3):
+            writer.send(can.Message(arbitration_id=0x200 + i, is_extended_id=False,
+                                    data=bytes([i])))
+            member.send(can.Message(arbitration_id=0x300 + i, is_extended_id=False,
+                                    data=bytes([i])))
+        got = _recv_all(can_mcast.reader(member).recv, 6)
+        assert sorted(f.arbitration_id for f in got) == [0x200, 0x201, 0x202, 0x300, 0x301,
+                                                         0x302]
+        time.sleep(0.05)
+        with pytest.raises(BlockingIOError):
+            can_mcast._multicast(writer)._socket.recv(4096, socket.MSG_DONTWAIT)
+    finally:
+        member.shutdown()
+        writer.shutdown()
+    virtual = can.Bus(interface="virtual", channel="quatd-test-leave")
+    try:
+        assert not can_mcast.leave_group(virtual)  # not udp_multicast: nothing to leave
+    finally:
+        virtual.shutdown()
+
+
 def test_classic_bus_refuses_fd_frames_through_python_can():
     """An FD frame on a bus opened without fd is left to python-can, which raises."""
     class Classic:
