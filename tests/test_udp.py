@@ -264,3 +264,63 @@ def test_udp_source_counts_bad_datagrams():
     p.close()
     assert c["malformed"] == 1 and c["wrong_frame"] == 1 and c["wrong_shape"] == 1
     assert p.counters.samples_in == 0
+
+
+_UDP_NO_JIT_AFTER_OPEN = """
+import socket, sys, time
+import numpy as np
+from numba.core.dispatcher import Dispatcher
+from quatd import assembler, kernel, wire, wire_reader, wire_writer
+from quatd.block import Block
+from quatd.config import validate
+from quatd.pipeline import Pipeline
+
+def signatures():
+    return {f"{m.__name__}.{name}": len(fn.signatures)
+            for m in (kernel, assembler, wire_reader, wire_writer)
+            for name, fn in vars(m).items() if isinstance(fn, Dispatcher)}
+
+out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+out.bind(("127.0.0.1", 0))
+cfg, opts = validate({"table": {"sensors": 4, "block_size": 8, "dtype": sys.argv[1]},
+                      "source": [{"driver": "udp", "address": "127.0.0.1:0"}],
+                      "sink": [{"driver": "udp",
+                                "address": "127.0.0.1:%d" % out.getsockname()[1]}]})
+p = Pipeline.from_config(cfg, opts)
+p.open()
+host, port = p.sources[0].bound.rsplit(":", 1)
+tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+blk = Block(8, 4, sys.argv[1])
+blk.n = 8
+enc = wire.Encoder("t", 1.0, "xyz", "g", 4, sys.argv[1], frame="body", with_angles=True)
+datagrams = []
+for i in range(4):  # the test's controller encodes before the count: not quatd
+    blk.seq[:] = np.arange(8) + 8 * i
+    datagrams += [enc.encode(blk), b"\\xc1 not a block"]
+before = signatures()
+for d in datagrams:
+    tx.sendto(d, (host, int(port)))
+deadline = time.monotonic() + 10
+while p.counters.blocks < 4 and time.monotonic() < deadline:
+    p.step(0.05)
+p.close()
+assert p.counters.blocks == 4 and p.sources[0].counters["malformed"] == 4, p.snapshot()
+late = {k: v - before[k] for k, v in signatures().items() if v != before[k]}
+print(late)
+"""
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_no_udp_block_waits_for_numba_after_open(dtype):
+    """Opening a UDP in → UDP out pipeline loads every compiled call its data path makes
+    (the datagram reader and writer, the bulk intake, the kernel): streaming afterwards,
+    malformed datagrams included, loads or compiles nothing.  In a fresh interpreter."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    run = subprocess.run([sys.executable, "-c", _UDP_NO_JIT_AFTER_OPEN, dtype], cwd=root,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "{}", run.stdout
