@@ -17,10 +17,15 @@ sending each sample as it is taken) the loop sleeps until a margin (``COALESCE_M
 periods, at least ``COALESCE_MARGIN_MIN_S``) before the block's last sample is due, reads
 what arrived meanwhile in one go, and waits in ``select`` for the rest.  A block's latency
 is set by the arrival of its last reading, which is still met in ``select``; the wake-ups
-per block drop from one per frame to about three.  Input in bursts (a whole block at once)
-is never slept on: its blocks are not paced.  A block whose last reading was already
-waiting when a sleep ended (the sleep overshot) turns coalescing off for the next block,
-which re-anchors the schedule on a reading met in ``select``.
+per block drop from one per frame to about three.  The cost, measured on our 2 GHz test VM
+(CAN, 4096 Hz, block 8): coalescing halved the daemon's CPU (35 → 17 % of a core) and raised
+its p50 latency by 15–20 µs (112–122 → 128–135 µs), the last frame being handled by a
+process whose code and data have gone colder in the caches since its previous wake;
+``daemon.coalesce_wakeups = false`` is the other side of that trade.
+Input in bursts (a whole block at once) is never slept on: its blocks are not paced.  A
+block whose last reading was already waiting when a sleep ended (the sleep overshot) turns
+coalescing off for the next block, which re-anchors the schedule on a reading met in
+``select``.
 """
 
 from __future__ import annotations
