@@ -150,7 +150,7 @@ class DaemonConfig(Strict):
     #: when frames arrive paced at the sample rate, sleep while a block fills instead of
     #: waking for every frame, and be back in ``select`` before its last frame is due
     #: (``quatd.pipeline``): a fraction of the wake-ups.  Off: a wake per frame, about
-    #: twice the CPU and 15–20 µs less p50 latency on our test machine (README, [daemon])
+    #: twice the CPU and 6–20 µs less p50 latency on our test machine (README, [daemon])
     coalesce_wakeups: bool = True
 
 

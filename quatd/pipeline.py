@@ -18,9 +18,10 @@ periods, at least ``COALESCE_MARGIN_MIN_S``) before the block's last sample is d
 what arrived meanwhile in one go, and waits in ``select`` for the rest.  A block's latency
 is set by the arrival of its last reading, which is still met in ``select``; the wake-ups
 per block drop from one per frame to about three.  The cost, measured on our 2 GHz test VM
-(CAN, 4096 Hz, block 8): coalescing halved the daemon's CPU (35 → 17 % of a core) and raised
-its p50 latency by 15–20 µs (112–122 → 128–135 µs), the last frame being handled by a
-process whose code and data have gone colder in the caches since its previous wake;
+(CAN, 4096 Hz, block 8): coalescing halved the daemon's CPU (33–35 → 15–17 % of a core) and
+raised its p50 latency by 6 µs on a quiet machine (111 → 117 µs; p99 139–151 → 152–199 µs)
+and by 15–20 µs on a busy one, the last frame being handled by a process whose code and
+data have gone colder in the caches since they last ran;
 ``daemon.coalesce_wakeups = false`` is the other side of that trade.
 Input in bursts (a whole block at once) is never slept on: its blocks are not paced.  A
 block whose last reading was already waiting when a sleep ended (the sleep overshot) turns
