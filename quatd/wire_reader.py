@@ -168,7 +168,7 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8,
     also the work space (nothing is allocated).  On ``OK``, ``info[INFO_N]`` is the sample
     count and ``info[INFO_ITEMSIZE]`` the data's item size (4: in ``data4``)."""
     p = 0
-    if size < 1:
+    if size < 1 or size > buf.shape[0]:  # compiled code does not check indices: nor past it
         return NOT_HANDLED
     c = buf[0]
     if 0x80 <= c <= 0x8F:

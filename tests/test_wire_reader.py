@@ -165,6 +165,13 @@ def test_corrupted_datagrams_are_never_read_differently(reader):
     assert taken > 300  # changes inside the arrays' bytes are still valid blocks
 
 
+def test_a_size_beyond_the_buffer_is_never_read(reader):
+    d = _body(_block(8))
+    buf = np.frombuffer(bytearray(d), dtype=np.uint8)
+    assert reader.read(buf, len(d)) is not None
+    assert reader.read(buf, len(d) + 1) is None and reader.read(buf, 10**9) is None
+
+
 def test_a_block_larger_than_the_staging_arrays_is_left_to_msgpack():
     small = BodyBlockReader(K, 4)
     d = _body(_block(5))
