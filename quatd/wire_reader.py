@@ -121,25 +121,19 @@ def _value(buf, p, size, out):  # pragma: no cover - compiled
             return -1
         out[0] = 4
         return p + w
-    elif 0xCC <= c <= 0xCF:  # uint8 .. uint64
-        w = 1 << (c - 0xCC)
-        if p + w > size:
-            return -1
-        x = _be(buf, p, w)
-        if x > np.uint64(0x7FFFFFFFFFFFFFFF):
-            out[0] = 4  # beyond int64: no count or version, but skipped like a float
-        else:
-            out[0], out[1] = 1, np.int64(x)
-        return p + w
-    elif 0xD0 <= c <= 0xD3:  # int8 .. int64
-        w = 1 << (c - 0xD0)
+    elif 0xCC <= c <= 0xD3:  # uint8 .. uint64, int8 .. int64
+        signed = c >= 0xD0
+        w = 1 << (c - (0xD0 if signed else 0xCC))
         if p + w > size:
             return -1
         x = _be(buf, p, w)
         bits = 8 * w
-        v = np.int64(x) if bits == 64 else np.int64(x) - (
-            np.int64(1) << bits if x >> np.uint64(bits - 1) else 0)
-        out[0], out[1] = 1, v
+        if not signed and x > np.uint64(0x7FFFFFFFFFFFFFFF):
+            out[0] = 4  # beyond int64: no count or version, but skipped like a float
+        elif signed and bits < 64 and x >> np.uint64(bits - 1):
+            out[0], out[1] = 1, np.int64(x) - (np.int64(1) << bits)  # negative
+        else:
+            out[0], out[1] = 1, np.int64(x)  # (int64: the same bits)
         return p + w
     else:  # maps, arrays, ext, 0xC1
         return -1

@@ -67,10 +67,7 @@ def _put_bytes(out, p, src, n):
 @nb.njit(cache=True, inline="always")
 def _put_piece(out, p, consts, cuts, i):
     """Constant piece ``i``: ``consts[cuts[i]:cuts[i + 1]]``."""
-    a, b = cuts[i], cuts[i + 1]
-    for j in range(a, b):
-        out[p + j - a] = consts[j]
-    return p + b - a
+    return _put_bytes(out, p, consts[cuts[i]:], cuts[i + 1] - cuts[i])
 
 
 @nb.njit(cache=True, nogil=True)

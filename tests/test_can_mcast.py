@@ -5,6 +5,7 @@ image is byte for byte python-can's ``pack_message``."""
 from __future__ import annotations
 
 import os
+import select
 import socket
 import time
 
@@ -155,9 +156,12 @@ def test_a_bus_that_left_its_group_still_sends_and_is_handed_nothing(multicast_o
         got = _recv_all(can_mcast.reader(member).recv, 6)
         assert sorted(f.arbitration_id for f in got) == [0x200, 0x201, 0x202, 0x300, 0x301,
                                                          0x302]
-        time.sleep(0.05)
+        # loopback delivers to every member within the sender's call: the member has had
+        # all six, so anything for the writer is queued by now (a short bounded wait, no more)
+        wsock = can_mcast._multicast(writer)._socket
+        assert select.select([wsock], [], [], 0.05)[0] == []
         with pytest.raises(BlockingIOError):
-            can_mcast._multicast(writer)._socket.recv(4096, socket.MSG_DONTWAIT)
+            wsock.recv(4096, socket.MSG_DONTWAIT)
     finally:
         member.shutdown()
         writer.shutdown()

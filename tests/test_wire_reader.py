@@ -103,7 +103,8 @@ def _variants() -> list[tuple[str, bytes, bool]]:
     out.append(("extra map", pack({**base, "zz": {"a": 1}, "data": data}), False))
     out.append(("non-ASCII table", pack({**base, "table": "tä", "data": data}), False))
     out.append(("data not last", pack({"data": data, **base}), False))
-    for key, value in (("v", 2), ("v", True), ("v", 1.0), ("n", 8.0), ("n", -1), ("k", 3),
+    for key, value in (("v", 2), ("v", True), ("v", 1.0), ("n", 8.0), ("n", -1), ("n", -100),
+                       ("n", -40000), ("n", 2**64 - 1), ("k", 3),
                        ("k", True), ("frame", "world"), ("dtype", "<f2"), ("dtype", ">f8"),
                        ("seq", b"\x00" * 8), ("status", "x"), ("t", None)):
         out.append((f"{key}={value!r}", pack({**base, key: value, "data": data}), False))
