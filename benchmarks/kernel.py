@@ -102,24 +102,27 @@ def latency(n: int, k: int, calls: int) -> dict:
     scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(n, kernel.CHUNK))
     plan = kernel.make_plan(quatd.ORDERS["body"], k)
 
-    def api() -> None:
-        quatd.correct(v, ang, out=out)
-
+    correct = quatd.correct
     # what the pipeline's corrector calls: the kernel bound to its block's types
     bound = compiled.bind(kernel.correct_block, ang, v, out, status, n, plan, scratch)
-
-    def block() -> None:
+    clock = time.perf_counter_ns
+    ts = {name: np.empty(calls) for name in ("api", "block_kernel")}
+    correct(v, ang, out=out)
+    bound(ang, v, out, status, n, plan, scratch)
+    # each call timed on its own line (no wrapper function between the clock and the call:
+    # one Python call frame is ~0.05 µs, 2 % of a 64-sample block)
+    api, blk = ts["api"], ts["block_kernel"]
+    for c in range(calls):
+        t0 = clock()
+        correct(v, ang, out=out)
+        api[c] = clock() - t0
+    for c in range(calls):
+        t0 = clock()
         bound(ang, v, out, status, n, plan, scratch)
-
+        blk[c] = clock() - t0
     res = {}
-    for name, fn in (("api", api), ("block_kernel", block)):
-        fn()
-        ts = np.empty(calls)
-        for c in range(calls):
-            t0 = time.perf_counter_ns()
-            fn()
-            ts[c] = time.perf_counter_ns() - t0
-        p50, p99, p999 = np.percentile(ts, [50, 99, 99.9]) / 1e3
+    for name, t in ts.items():
+        p50, p99, p999 = np.percentile(t, [50, 99, 99.9]) / 1e3
         res[name] = {"p50_us": p50, "p99_us": p99, "p999_us": p999}
     return {"n": n, "k": k, **res}
 

@@ -169,14 +169,16 @@ def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool)
 
 # --- the block kernels -------------------------------------------------------------------
 #
-# A block is processed in chunks of C samples (C = scratch capacity) in four passes, each a
-# flat loop over contiguous memory so that LLVM vectorises what it can and nothing is
+# A block is processed in chunks of at most C samples (C = scratch capacity) in four passes.
+# Each pass is handed the chunk's own views (its rows of the block's arrays), and the scratch
+# runs of a chunk of c samples are laid out back to back with stride c, so every pass is a
+# flat loop over contiguous memory that LLVM vectorises where it can, and nothing is
 # allocated:
 #
-#   1. half angles, transposed to one run per axis (structure of arrays), noting whether
-#      every half angle is within ±0.785 rad (then no reduction is needed) or any beyond
-#      1e6 rad (then libm redoes those);
-#   2. sin and cos of every half angle (the polynomial above);
+#   1. half angles, transposed row by row into one run per axis (structure of arrays),
+#      noting whether every half angle is within ±0.785 rad (then no reduction is needed)
+#      or any is beyond 1e6 rad (then libm redoes those);
+#   2. sin and cos of all 3c half angles in one loop (the polynomial above);
 #   3. per sample, the quaternion (Eq. 9 / 11 generalised by the order's signs) and the
 #      nine coefficients of its Eq. 13 / 15 matrix, again one run per coefficient;
 #   4. per sample and sensor, ``out = M · (A_m · v) - g ẑ`` (A_m the mounting matrix), and
@@ -186,7 +188,11 @@ def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool)
 #
 # The scalars and mounting matrices a kernel needs come in one float64 ``plan`` array
 # (``make_plan``): numba's dispatch costs ~0.1 µs per argument, a third of a 64-sample
-# block's budget.
+# block's budget.  Measured per pass at N = 64, K = 4 (this 2 GHz Zen 1 VM, in a compiled
+# loop): sincos 0.45 µs, matrices 0.29, rotation 0.61, check 0.28.  Passing each pass its
+# chunk's views (start 0) instead of the block and an offset saved 0.25 µs per call, and
+# reading the coefficient runs through slices (not ``c[k * cap + t]``, whose index LLVM
+# cannot prove non-negative) 0.2 µs in the rotation.
 
 #: float64 elements of kernel scratch per sample of a chunk: 3 half angles, 3 sines,
 #: 3 cosines and the 9 matrix coefficients.
@@ -236,65 +242,70 @@ def make_plan(signs: tuple[float, float, float, float], sensors: int,
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _sincos_chunk(angles, start, count, cap, ws):  # pragma: no cover - compiled
-    """Passes 1 and 2: ``ws[0:3C]`` half angles, ``[3C:6C]`` sines, ``[6C:9C]`` cosines,
-    one run of C per axis (x, y, z)."""
+def _sincos_chunk(angles, ws):  # pragma: no cover - compiled
+    """Passes 1 and 2 for a chunk of c = ``angles.shape[0]`` samples: ``ws[0:3c]`` half
+    angles, ``[3c:6c]`` sines, ``[6c:9c]`` cosines, one run of c per axis (x, y, z)."""
+    count = angles.shape[0]
+    hx, hy, hz = ws[0:count], ws[count:2 * count], ws[2 * count:3 * count]
     small = True
     big = False
-    for a in range(3):
-        h = ws[a * cap:a * cap + count]
-        for t in range(count):
-            x = 0.5 * np.float64(angles[start + t, a])
-            h[t] = x
-            small = small & (abs(x) <= _NO_REDUCTION)
-            big = big | (abs(x) > _REDUCE_LIMIT)
-    for a in range(3):
-        h = ws[a * cap:a * cap + count]
-        sn = ws[(3 + a) * cap:(3 + a) * cap + count]
-        cs = ws[(6 + a) * cap:(6 + a) * cap + count]
-        if small:  # the common case: sincos_poly with q = 0, bit for bit
-            for t in range(count):
-                r = h[t]
-                z = r * r
-                sn[t] = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (
-                    _S5 + z * _S6)))))
-                cs[t] = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (
-                    _C4 + z * (_C5 + z * _C6)))))
-        else:
-            for t in range(count):
-                s, c = sincos_poly(h[t])
+    for t in range(count):  # row by row: LLVM vectorises the three-way de-interleave
+        x = 0.5 * np.float64(angles[t, 0])
+        y = 0.5 * np.float64(angles[t, 1])
+        z = 0.5 * np.float64(angles[t, 2])
+        hx[t] = x
+        hy[t] = y
+        hz[t] = z
+        # a NaN may be dropped by max: harmless, the polynomial turns it into NaN anyway
+        # and the check pass flags the sample
+        m = max(abs(x), max(abs(y), abs(z)))
+        small = small & (m <= _NO_REDUCTION)
+        big = big | (m > _REDUCE_LIMIT)
+    h = ws[0:3 * count]
+    sn = ws[3 * count:6 * count]
+    cs = ws[6 * count:9 * count]
+    if small:  # the common case: sincos_poly with q = 0, bit for bit
+        for t in range(3 * count):
+            r = h[t]
+            z = r * r
+            sn[t] = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (
+                _S5 + z * _S6)))))
+            cs[t] = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (
+                _C4 + z * (_C5 + z * _C6)))))
+    else:
+        for t in range(3 * count):
+            s, c = sincos_poly(h[t])
+            sn[t] = s
+            cs[t] = c
+    if big:
+        for t in range(3 * count):
+            if abs(h[t]) > _REDUCE_LIMIT:
+                s, c = sincos(h[t])
                 sn[t] = s
                 cs[t] = c
-        if big:
-            for t in range(count):
-                if abs(h[t]) > _REDUCE_LIMIT:
-                    s, c = sincos(h[t])
-                    sn[t] = s
-                    cs[t] = c
 
 
 @nb.njit(cache=True, inline="always")
-def _coefficient_runs(count, cap, ws):
-    """The nine coefficient runs ``ws[(9 + i)·C:][:count]``, i = 0..8 row-major (separate
-    slices: LLVM vectorises the loops that fill them only when each has its own base)."""
-    return (ws[9 * cap:9 * cap + count], ws[10 * cap:10 * cap + count],
-            ws[11 * cap:11 * cap + count], ws[12 * cap:12 * cap + count],
-            ws[13 * cap:13 * cap + count], ws[14 * cap:14 * cap + count],
-            ws[15 * cap:15 * cap + count], ws[16 * cap:16 * cap + count],
-            ws[17 * cap:17 * cap + count])
+def _coefficient_runs(count, ws):
+    """The nine coefficient runs ``ws[(9 + i)·c:][:c]``, i = 0..8 row-major (separate
+    slices: LLVM vectorises the loops that fill them only when each has its own base, and
+    indexes them without the negative-index fix-up ``ws[k·c + t]`` would cost)."""
+    return (ws[9 * count:10 * count], ws[10 * count:11 * count],
+            ws[11 * count:12 * count], ws[12 * count:13 * count],
+            ws[13 * count:14 * count], ws[14 * count:15 * count],
+            ws[15 * count:16 * count], ws[16 * count:17 * count],
+            ws[17 * count:18 * count])
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _matrices_from_euler(count, cap, ws, plan):  # pragma: no cover - compiled
-    """Pass 3 from the sines and cosines of pass 2: coefficients into ``ws[9C:18C]`` (of
+def _matrices_from_euler(count, ws, plan):  # pragma: no cover - compiled
+    """Pass 3 from the sines and cosines of pass 2: coefficients into ``ws[9c:18c]`` (of
     the conjugate quaternion, i.e. the transpose, for the inverse)."""
     e, gx, gy, gz = plan[PLAN_E], plan[PLAN_GX], plan[PLAN_GY], plan[PLAN_GZ]
     conj = -1.0 if plan[PLAN_INVERSE] != 0.0 else 1.0
-    sx, sy, sz = ws[3 * cap:3 * cap + count], ws[4 * cap:4 * cap + count], ws[
-        5 * cap:5 * cap + count]
-    cx, cy, cz = ws[6 * cap:6 * cap + count], ws[7 * cap:7 * cap + count], ws[
-        8 * cap:8 * cap + count]
-    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(count, cap, ws)
+    sx, sy, sz = ws[3 * count:4 * count], ws[4 * count:5 * count], ws[5 * count:6 * count]
+    cx, cy, cz = ws[6 * count:7 * count], ws[7 * count:8 * count], ws[8 * count:9 * count]
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(count, ws)
     for t in range(count):
         w, x, y, z = compose(sx[t], cx[t], sy[t], cy[t], sz[t], cz[t], e, gx, gy, gz)
         x, y, z = conj * x, conj * y, conj * z
@@ -303,70 +314,103 @@ def _matrices_from_euler(count, cap, ws, plan):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _matrices_from_quat(quat, start, count, cap, ws, plan):  # pragma: no cover - compiled
-    """Pass 3 for attitude given as unit quaternions ``quat`` (N, 4), scalar-first."""
+def _matrices_from_quat(quat, ws, plan):  # pragma: no cover - compiled
+    """Pass 3 for a chunk's attitude given as unit quaternions ``quat`` (c, 4),
+    scalar-first."""
     conj = -1.0 if plan[PLAN_INVERSE] != 0.0 else 1.0
-    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(count, cap, ws)
-    for t in range(count):
-        s = start + t
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(quat.shape[0], ws)
+    for t in range(quat.shape[0]):
         c0[t], c1[t], c2[t], c3[t], c4[t], c5[t], c6[t], c7[t], c8[t] = rotation_matrix(
-            quat[s, 0], conj * quat[s, 1], conj * quat[s, 2], conj * quat[s, 3], False)
+            quat[t, 0], conj * quat[t, 1], conj * quat[t, 2], conj * quat[t, 3], False)
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _rotate_chunk(accel, out, start, count, cap, ws, plan):  # pragma: no cover - compiled
-    """Pass 4: ``out = M · (A_m · v) - g ẑ`` (inverse: ``A_mᵀ · (Mᵀ · v) - g ẑ``)."""
-    c = ws[9 * cap:18 * cap]
+def _rotate_plain(accel, out, ws, grav):  # pragma: no cover - compiled
+    """Pass 4 without mounting rotation: ``out = M · v - g ẑ`` for a chunk."""
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(accel.shape[0], ws)
+    for t in range(accel.shape[0]):
+        m00, m01, m02 = c0[t], c1[t], c2[t]
+        m10, m11, m12 = c3[t], c4[t], c5[t]
+        m20, m21, m22 = c6[t], c7[t], c8[t]
+        a = accel[t]
+        o = out[t]
+        for m in range(accel.shape[1]):
+            v1 = np.float64(a[m, 0])
+            v2 = np.float64(a[m, 1])
+            v3 = np.float64(a[m, 2])
+            o[m, 0] = m00 * v1 + m01 * v2 + m02 * v3
+            o[m, 1] = m10 * v1 + m11 * v2 + m12 * v3
+            o[m, 2] = m20 * v1 + m21 * v2 + m22 * v3 - grav
+
+
+@nb.njit(cache=True, inline="always")
+def _mount_times(mounts, b, v1, v2, v3):
+    """``A · v`` for the row-major 3 × 3 ``A = mounts[b:b + 9]``."""
+    return (mounts[b] * v1 + mounts[b + 1] * v2 + mounts[b + 2] * v3,
+            mounts[b + 3] * v1 + mounts[b + 4] * v2 + mounts[b + 5] * v3,
+            mounts[b + 6] * v1 + mounts[b + 7] * v2 + mounts[b + 8] * v3)
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _rotate_mounted(accel, out, ws, plan):  # pragma: no cover - compiled
+    """Pass 4 with the plan's mounting matrices: ``out = M · (A_m · v) - g ẑ``
+    (inverse: ``A_mᵀ · (Mᵀ · v) - g ẑ``) for a chunk.  (The mounting matrices are one
+    slice taken outside the loops: a slice per sensor inside them cost 5× the pass.)"""
     grav = plan[PLAN_GRAVITY]
     inverse = plan[PLAN_INVERSE] != 0.0
-    mount_first = plan[PLAN_MOUNT] != 0.0 and not inverse
-    mount_last = plan[PLAN_MOUNT] != 0.0 and inverse
-    for t in range(count):
-        s = start + t
-        m00, m01, m02 = c[t], c[cap + t], c[2 * cap + t]
-        m10, m11, m12 = c[3 * cap + t], c[4 * cap + t], c[5 * cap + t]
-        m20, m21, m22 = c[6 * cap + t], c[7 * cap + t], c[8 * cap + t]
-        for m in range(accel.shape[1]):
-            v1 = np.float64(accel[s, m, 0])
-            v2 = np.float64(accel[s, m, 1])
-            v3 = np.float64(accel[s, m, 2])
-            if mount_first:
-                a = plan[PLAN_HEADER + 9 * m:PLAN_HEADER + 9 * m + 9]
-                v1, v2, v3 = (a[0] * v1 + a[1] * v2 + a[2] * v3,
-                              a[3] * v1 + a[4] * v2 + a[5] * v3,
-                              a[6] * v1 + a[7] * v2 + a[8] * v3)
-            o1 = m00 * v1 + m01 * v2 + m02 * v3
-            o2 = m10 * v1 + m11 * v2 + m12 * v3
-            o3 = m20 * v1 + m21 * v2 + m22 * v3
-            if mount_last:
-                a = plan[PLAN_HEADER + 9 * m:PLAN_HEADER + 9 * m + 9]
-                o1, o2, o3 = (a[0] * o1 + a[1] * o2 + a[2] * o3,
-                              a[3] * o1 + a[4] * o2 + a[5] * o3,
-                              a[6] * o1 + a[7] * o2 + a[8] * o3)
-            out[s, m, 0] = o1
-            out[s, m, 1] = o2
-            out[s, m, 2] = o3 - grav
+    mounts = plan[PLAN_HEADER:PLAN_HEADER + 9 * accel.shape[1]]
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(accel.shape[0], ws)
+    for t in range(accel.shape[0]):
+        m00, m01, m02 = c0[t], c1[t], c2[t]
+        m10, m11, m12 = c3[t], c4[t], c5[t]
+        m20, m21, m22 = c6[t], c7[t], c8[t]
+        a = accel[t]
+        o = out[t]
+        if not inverse:
+            for m in range(accel.shape[1]):
+                v1, v2, v3 = _mount_times(mounts, 9 * m, np.float64(a[m, 0]),
+                                          np.float64(a[m, 1]), np.float64(a[m, 2]))
+                o[m, 0] = m00 * v1 + m01 * v2 + m02 * v3
+                o[m, 1] = m10 * v1 + m11 * v2 + m12 * v3
+                o[m, 2] = m20 * v1 + m21 * v2 + m22 * v3 - grav
+        else:
+            for m in range(accel.shape[1]):
+                v1 = np.float64(a[m, 0])
+                v2 = np.float64(a[m, 1])
+                v3 = np.float64(a[m, 2])
+                o1, o2, o3 = _mount_times(mounts, 9 * m, m00 * v1 + m01 * v2 + m02 * v3,
+                                          m10 * v1 + m11 * v2 + m12 * v3,
+                                          m20 * v1 + m21 * v2 + m22 * v3)
+                o[m, 0] = o1
+                o[m, 1] = o2
+                o[m, 2] = o3 - grav
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _within(values, lo, hi, limit):  # pragma: no cover - compiled
-    """True if every element of the flat ``values[lo:hi]`` is within ``±limit`` (NaN is
-    not)."""
-    ok = True
-    run = values[lo:hi]
-    for i in range(run.shape[0]):
-        ok = ok & (abs(run[i]) <= limit)
-    return ok
+def _rotate_chunk(accel, out, ws, plan):  # pragma: no cover - compiled
+    """Pass 4 for a chunk (its rows of ``accel`` and ``out``, coefficients in ``ws``)."""
+    if plan[PLAN_MOUNT] == 0.0:
+        _rotate_plain(accel, out, ws, plan[PLAN_GRAVITY])
+    else:
+        _rotate_mounted(accel, out, ws, plan)
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _flag_chunk(attitude, accel, out, status, start, count, att_limit,
-                acc_limit):  # pragma: no cover - compiled
+def _within(values, limit):  # pragma: no cover - compiled
+    """True if every element of the flat ``values`` is within ``±limit`` (NaN is not)."""
+    bad = 0
+    for i in range(values.shape[0]):  # a count vectorises into fewer operations than `and`
+        bad += not (abs(values[i]) <= limit)
+    return bad == 0
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _flag_chunk(attitude, accel, out, status, att_limit, acc_limit):  # pragma: no cover
     """Blank (NaN) and flag the sensors of a chunk that failed the flat check: a sensor
     with a reading beyond ``acc_limit``, or every sensor of a sample whose attitude row
     has a value beyond ``att_limit``.  Returns the number of samples flagged."""
     bad = 0
-    for s in range(start, start + count):
+    for s in range(accel.shape[0]):
         att_bad = False
         for j in range(attitude.shape[1]):
             att_bad = att_bad or not abs(attitude[s, j]) <= att_limit
@@ -386,21 +430,17 @@ def _flag_chunk(attitude, accel, out, status, start, count, att_limit,
 
 
 @nb.njit(cache=True, fastmath=_FM)
-def _check_chunk(attitude, accel, out, status, start, count, att_limit,
-                 acc_limit):  # pragma: no cover - compiled
-    """The flat check of pass 4, then ``_flag_chunk`` only if it failed."""
-    w = attitude.shape[1]
-    k3 = 3 * accel.shape[1]
-    ok = _within(attitude.reshape(attitude.size), w * start, w * (start + count),
-                 att_limit)
-    ok = ok & _within(accel.reshape(accel.size), k3 * start, k3 * (start + count),
-                      acc_limit)
+def _check_chunk(attitude, accel, out, status, att_limit, acc_limit):  # pragma: no cover
+    """The flat check of pass 4 over a chunk's rows, then ``_flag_chunk`` only if it
+    failed."""
+    ok = _within(attitude.reshape(attitude.size), att_limit)
+    ok = ok & _within(accel.reshape(accel.size), acc_limit)
     if ok:
         return 0
-    return _flag_chunk(attitude, accel, out, status, start, count, att_limit, acc_limit)
+    return _flag_chunk(attitude, accel, out, status, att_limit, acc_limit)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True)
 def passthrough_rows(status, bit, accel, out, n):  # pragma: no cover - compiled
     """Copy ``accel`` to ``out`` for the rows of ``status[:n]`` that have ``bit`` set.
 
@@ -427,7 +467,7 @@ def passthrough_rows(status, bit, accel, out, n):  # pragma: no cover - compiled
     return copied
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, fastmath=_FM)
 def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no cover - compiled
     """Rotate ``accel[:n]`` (N, K, 3) with the attitude ``angles[:n]`` (N, 3) into ``out``.
 
@@ -454,20 +494,34 @@ def correct_block(angles, accel, out, status, n, plan, scratch):  # pragma: no c
     acc_limit = plan[PLAN_ACCEL_LIMIT]
     ang_limit = plan[PLAN_ANGLE_LIMIT]
     bad = 0
-    start = 0
-    while start < n:
-        count = min(cap, n - start)
-        _sincos_chunk(angles, start, count, cap, scratch)
-        _matrices_from_euler(count, cap, scratch, plan)
-        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
-        bad += _check_chunk(angles, accel, out, status, start, count, ang_limit, acc_limit)
-        start += count
+    for start in range(0, n, cap):
+        stop = min(n, start + cap)
+        ang = angles[start:stop]
+        acc = accel[start:stop]
+        res = out[start:stop]
+        _sincos_chunk(ang, scratch)
+        _matrices_from_euler(stop - start, scratch, plan)
+        _rotate_chunk(acc, res, scratch, plan)
+        bad += _check_chunk(ang, acc, res, status[start:stop], ang_limit, acc_limit)
     if plan[PLAN_PASSTHROUGH] != 0.0:
         passthrough_rows(status, PASSTHROUGH_BIT, accel, out, n)
     return bad
 
 
-@nb.njit(cache=True, nogil=True, fastmath=_FM)
+@nb.njit(cache=True, nogil=True)
+def correct_block_released(angles, accel, out, status, n, plan,
+                           scratch):  # pragma: no cover - compiled
+    """``correct_block`` with the GIL released, for the public API (``quatd.correct``),
+    whose arrays may be large and whose callers may run it from several threads.
+
+    The pipeline calls ``correct_block`` itself: releasing and retaking the GIL costs
+    ~0.15 µs per call here (5 % of a 64-sample block), and a block's corrector has
+    nothing to run alongside it.
+    """
+    return correct_block(angles, accel, out, status, n, plan, scratch)
+
+
+@nb.njit(cache=True, fastmath=_FM)
 def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: no cover
     """``correct_block`` for attitude given as unit quaternions ``quat`` (N, 4), scalar-first.
 
@@ -478,15 +532,16 @@ def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: n
     if plan[PLAN_MOUNT] != 0.0 and plan.shape[0] < PLAN_HEADER + 9 * accel.shape[1]:
         raise ValueError("plan: fewer mounting matrices than sensors")
     cap = scratch.shape[0] // SCRATCH_PER_SAMPLE
+    acc_limit = plan[PLAN_ACCEL_LIMIT]
     bad = 0
-    start = 0
-    while start < n:
-        count = min(cap, n - start)
-        _matrices_from_quat(quat, start, count, cap, scratch, plan)
-        _rotate_chunk(accel, out, start, count, cap, scratch, plan)
-        bad += _check_chunk(quat, accel, out, status, start, count, VALUE_CAP,
-                            plan[PLAN_ACCEL_LIMIT])
-        start += count
+    for start in range(0, n, cap):
+        stop = min(n, start + cap)
+        att = quat[start:stop]
+        acc = accel[start:stop]
+        res = out[start:stop]
+        _matrices_from_quat(att, scratch, plan)
+        _rotate_chunk(acc, res, scratch, plan)
+        bad += _check_chunk(att, acc, res, status[start:stop], VALUE_CAP, acc_limit)
     if plan[PLAN_PASSTHROUGH] != 0.0:
         passthrough_rows(status, PASSTHROUGH_BIT, accel, out, n)
     return bad

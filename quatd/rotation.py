@@ -232,7 +232,7 @@ def correct(
         v, target = v.reshape(n, 1, 3), target.reshape(n, 1, 3)
     if not v.flags.c_contiguous:
         v = np.ascontiguousarray(v)
-    kernel.correct_block(a, v, target, st, n, plan, buffers.scratch)
+    kernel.correct_block_released(a, v, target, st, n, plan, buffers.scratch)
     if not contiguous:
         np.copyto(res, target)
     return res
@@ -252,4 +252,5 @@ def warmup() -> None:
         kernel.quat_from_euler(a, *ORDERS["body"], np.empty((1, 4), dtype=adt))
         for vdt in _FLOATS:
             v = np.zeros((1, 1, 3), dtype=vdt)
-            kernel.correct_block(a, v, np.empty_like(v), st, 1, plan, _tls.scratch)
+            for kern in (kernel.correct_block, kernel.correct_block_released):
+                kern(a, v, np.empty_like(v), st, 1, plan, _tls.scratch)

@@ -379,3 +379,49 @@ def test_bound_block_kernel_equals_the_dispatcher():
     np.testing.assert_array_equal(outs[0][1], outs[1][1])
     np.testing.assert_array_equal(outs[0][2], outs[1][2])
     assert compiled.bind(len, [1]) is len
+
+
+def test_the_public_api_releases_the_gil_and_the_pipeline_kernel_keeps_it():
+    """``quatd.correct`` runs with the GIL released (a caller's other threads go on while a
+    large array is rotated); the block kernel the pipeline calls keeps it (releasing and
+    retaking it costs ~0.15 µs per block).  Measured: the longest pause of a Python loop in
+    this thread while another thread makes one long call."""
+    import threading
+    import time
+
+    rng = np.random.default_rng(5)
+    n = 1_500_000
+    ang = rng.uniform(-0.3, 0.3, size=(n, 3))
+    v = rng.normal(size=(n, 1, 3))
+    out = np.empty_like(v)
+    status = np.zeros(n, dtype=np.uint16)
+    plan = kernel.make_plan(quatd.ORDERS["body"], 1)
+    scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * kernel.CHUNK)
+    quatd.correct(v[:1], ang[:1])
+    kernel.correct_block(ang, v, out, status, 1, plan, scratch)
+
+    def longest_pause(call) -> tuple[float, float]:
+        """(longest gap between two iterations of a loop here, the call's duration), s."""
+        took = []
+
+        def run() -> None:
+            t0 = time.perf_counter()
+            call()
+            took.append(time.perf_counter() - t0)
+
+        worker = threading.Thread(target=run)
+        last = time.perf_counter()
+        gap = 0.0
+        worker.start()
+        deadline = last + 30.0
+        while worker.is_alive() and last < deadline:
+            now = time.perf_counter()
+            gap, last = max(gap, now - last), now
+        worker.join(timeout=30.0)
+        return gap, took[0]
+
+    gap, took = longest_pause(lambda: quatd.correct(v, ang, out=out))
+    assert gap < 0.25 * took, (gap, took)
+    gap, took = longest_pause(
+        lambda: kernel.correct_block(ang, v, out, status, n, plan, scratch))
+    assert gap >= 0.5 * took, (gap, took)
