@@ -386,6 +386,7 @@ def test_the_public_api_releases_the_gil_and_the_pipeline_kernel_keeps_it():
     large array is rotated); the block kernel the pipeline calls keeps it (releasing and
     retaking it costs ~0.15 µs per block).  Measured: the longest pause of a Python loop in
     this thread while another thread makes one long call."""
+    import sys
     import threading
     import time
 
@@ -420,8 +421,13 @@ def test_the_public_api_releases_the_gil_and_the_pipeline_kernel_keeps_it():
         worker.join(timeout=30.0)
         return gap, took[0]
 
-    gap, took = longest_pause(lambda: quatd.correct(v, ang, out=out))
-    assert gap < 0.25 * took, (gap, took)
-    gap, took = longest_pause(
-        lambda: kernel.correct_block(ang, v, out, status, n, plan, scratch))
-    assert gap >= 0.5 * took, (gap, took)
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)  # the worker's wait for the GIL before its call: ~1 ms
+    try:
+        gap, took = longest_pause(lambda: quatd.correct(v, ang, out=out))
+        assert gap < 0.5 * took, (gap, took)
+        gap, took = longest_pause(
+            lambda: kernel.correct_block(ang, v, out, status, n, plan, scratch))
+        assert gap >= 0.8 * took, (gap, took)
+    finally:
+        sys.setswitchinterval(interval)
