@@ -12,12 +12,19 @@ Then per-call latency for blocks of N = 1, 8, 64, 256, 1024 samples (K = 4, floa
 the public API and through the block kernel as the pipeline calls it (bound to its block's
 types, ``quatd.compiled``).
 
+The process is pinned to one CPU (the second one, where the HIL bench pins the daemon, as a
+real installation pins it with ``daemon.cpu_affinity``; ``--cpu -1``: not pinned).  Slow
+calls (0.8 µs over the p50 at N = 64) come in bursts about once a millisecond on our test VM:
+1.5–5.6 % of calls unpinned against 0.35–1.6 % pinned, in four runs each, and around 1 %
+decides the p99.
+
     python benchmarks/kernel.py [--quick] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 from pathlib import Path
@@ -131,7 +138,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small sizes, for a CI smoke run")
     ap.add_argument("--json", type=Path, default=Path("benchmarks/results/kernel.json"))
+    ap.add_argument("--cpu", type=int, default=None,
+                    help="CPU to pin to (default: the second allowed one; -1: do not pin)")
     args = ap.parse_args(argv)
+    allowed = sorted(os.sched_getaffinity(0))
+    cpu = args.cpu if args.cpu is not None else allowed[min(1, len(allowed) - 1)]
+    if cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
     n = 20_000 if args.quick else 1_000_000
     repeats = 3 if args.quick else 7
     calls = 2_000 if args.quick else 50_000
@@ -140,6 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
     rows = [throughput(n, k, dt, repeats) for dt in (np.float64, np.float32) for k in (1, 4)]
     lat = [latency(b, 4, calls) for b in (1, 8, 64, 256, 1024)]
 
+    print(f"pinned to CPU {cpu}" if cpu >= 0 else "not pinned")
     print(f"throughput, N = {n}: ns per sample (best of {repeats})")
     print(f"{'dtype':8} {'K':>2} {'quatd':>8} {'scipy':>9} {'numpy':>8} {'copy':>7}"
           f" {'scipy/q':>8} {'numpy/q':>8} {'q/copy':>7} {'max err':>9}")
@@ -160,6 +174,7 @@ def main(argv: list[str] | None = None) -> dict:
         "benchmark": "kernel", "quick": args.quick,
         "machine": {"cpu": platform.processor() or platform.machine(),
                     "python": platform.python_version(), "numpy": np.__version__},
+        "pinned_cpu": cpu if cpu >= 0 else None,
         "throughput": rows, "latency": lat,
     }
     return _results.write(args.json, result)
