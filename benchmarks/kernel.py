@@ -144,7 +144,11 @@ def main(argv: list[str] | None = None) -> dict:
     allowed = sorted(os.sched_getaffinity(0))
     cpu = args.cpu if args.cpu is not None else allowed[min(1, len(allowed) - 1)]
     if cpu >= 0:
-        os.sched_setaffinity(0, {cpu})
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError as exc:  # a sandbox that refuses it: measure unpinned, and say so
+            print(f"cannot pin to CPU {cpu} ({exc}): not pinned")
+            cpu = -1
     n = 20_000 if args.quick else 1_000_000
     repeats = 3 if args.quick else 7
     calls = 2_000 if args.quick else 50_000
