@@ -117,6 +117,9 @@ class _Base:
         self.table = table
         self.cfg = cfg
         self.block = block
+        #: the block's seq, t and recv_ns as memoryviews (the block is never reallocated)
+        self._row_views = (memoryview(block.seq), memoryview(block.t),
+                           memoryview(block.recv_ns))
         self.on_full = on_full
         self.c = counters
         self.k = table.sensors
@@ -370,21 +373,23 @@ class SeqAssembler(_Base):
         accelerations and angles (radians) are written; record it, publish a full block."""
         b = self.block
         r = b.n
-        b.seq[r] = seq
-        b.t[r] = t
-        b.recv_ns[r] = recv_ns
+        seq_row, t_row, recv_row = self._row_views
+        seq_row[r] = seq  # through memoryviews: half the cost of NumPy's scalar setitem
+        t_row[r] = t
+        recv_row[r] = recv_ns
         if self.pending_gap:
             b.status[r] = _GAP
             self.pending_gap = False
-        held = b.angles[r].tolist()  # before the block is published and reset
         b.n = r + 1
         if b.n < b.size:
-            self._record_in_order(seq, t, held)
+            self._record_in_order(seq, t, b.angles[r].tolist())
             return
-        try:  # the block's last sample: publish first, book-keeping after (off the latency)
+        try:  # the block's last sample: publish first, book-keeping after (off the latency;
+            # publishing leaves the block's rows as they are: sinks only read them, and
+            # ``Block.reset`` clears the fill count and status bits)
             self.on_full()
         finally:
-            self._record_in_order(seq, t, held)
+            self._record_in_order(seq, t, b.angles[r].tolist())
 
     def _record_in_order(self, seq: int, t: float, held: list[float]) -> None:
         """The assembler's state after in-order sample ``seq`` went into the block."""

@@ -186,7 +186,7 @@ class Pipeline:
 
     def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
         """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable."""
-        self._selector.register(fd, selectors.EVENT_READ, callback)
+        self._selector.register(fd, selectors.EVENT_READ, (callback, None))
 
     def step(self, timeout: float) -> int:
         """Wait at most ``timeout`` s for input, handle it; returns the source frames read.
@@ -205,11 +205,14 @@ class Pipeline:
             time.sleep(min(hold, timeout))
         wait = 0.0 if self._unselectable else timeout
         if self._selector.get_map():
+            # each key's data: (a source's read, the assembler) or (a reader's callback,
+            # None); no isinstance on an ABC here: ~1 µs of a block's last frame, cold
             for key, _ in self._selector.select(wait):
-                if isinstance(key.data, Source):
-                    frames += key.data.read(self.assembler, 0.0)
+                fn, into = key.data
+                if into is not None:
+                    frames += fn(into, 0.0)
                 else:
-                    key.data()
+                    fn()
         live = [s for s in self._unselectable if not s.finished]
         for s in live:
             frames += s.read(self.assembler, timeout / len(live))
@@ -245,7 +248,8 @@ class Pipeline:
                     with contextlib.suppress(KeyError, ValueError, OSError):
                         self._selector.unregister(old[0])
                 if fd is not None:
-                    self._selector.register(fd, selectors.EVENT_READ, s)
+                    self._selector.register(fd, selectors.EVENT_READ,
+                                            (s.read, self.assembler))
                 self._source_fd[id(s)] = key
             if fd is None:
                 unselectable.append(s)
