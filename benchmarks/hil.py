@@ -57,6 +57,10 @@ def main(argv: list[str] | None = None) -> dict:
     for tr in ("can", "udp", "modbus"):
         out["headline"][tr] = run(Settings(transport=tr, rate=4096, sensors=4, block=8,
                                            seconds=head_s, rounds=head_r))
+    # the latency-first setting: the daemon woken by every frame
+    out["headline"]["can_wake_per_frame"] = run(Settings(
+        transport="can", rate=4096, sensors=4, block=8, seconds=head_s, rounds=head_r,
+        wake_per_frame=True))
     for tr in ("can", "udp", "modbus"):
         for block in (1, 8, 64):
             out["blocks"].append(run(Settings(transport=tr, rate=4096 if tr != "modbus"
@@ -82,7 +86,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _row(r: dict) -> str:
     lat, rl = r["latency_us"], r["relay_latency_us"]
-    return (f"| {r['transport']} | {r['sample_rate_hz']:g} | {r['block_size']} | "
+    name = r["transport"] + (", a wake per frame" if r.get("wake_per_frame") else "")
+    return (f"| {name} | {r['sample_rate_hz']:g} | {r['block_size']} | "
             f"{r['rounds']}×{r['seconds']:g} s | {r['samples_sent']} | {r['samples_lost']} | "
             f"{r['max_error']:.1e} | {r['max_distortion']:.3f} | {lat['p50']:.0f} / "
             f"{lat['p99']:.0f} | {rl['p50']:.0f} / {rl['p99']:.0f} | "
@@ -119,6 +124,10 @@ def write_markdown(out: dict, quick: bool) -> None:
         "publishes stale values.",
         "", "## Headline: 4096 Hz, 4 sensors, block 8", "", HEADER,
         *(_row(r) for r in out["headline"].values()), "",
+        "\"A wake per frame\": `daemon.coalesce_wakeups = false` and the CAN source's "
+        "`burst = 1`, so the daemon handles each frame as it arrives. The default wakes "
+        "about twice per block: less CPU, more latency. Every other row uses the default.",
+        "",
         "## Block sizes 1, 8 and 64", "", HEADER, *(_row(r) for r in out["blocks"]), "",
         "## Highest loss-free rate (block 8, 4 sensors, quatd only)", "",
         "| transport | loss-free up to (Hz) | tried |", "|---|---|---|",

@@ -67,6 +67,15 @@ class Settings:
     #: pin the controller (this process) and the process under test (quatd or the relay)
     #: to separate CPUs, as a real installation pins the daemon (``daemon.cpu_affinity``)
     pin: bool = True
+    #: the daemon woken by every frame (``daemon.coalesce_wakeups = false``; a CAN source
+    #: takes one frame per read, ``burst = 1``): lower latency for more CPU
+    wake_per_frame: bool = False
+
+
+def daemon_section(st: Settings, tmp: Path) -> str:
+    """The ``[daemon]`` table of a bench configuration."""
+    text = f'\n[daemon]\ncontrol_socket = "{tmp / "ctl.sock"}"\n'
+    return text + ("coalesce_wakeups = false\n" if st.wake_per_frame else "")
 
 
 def pinning(st: Settings) -> tuple[set[int], set[int]] | None:
@@ -152,10 +161,12 @@ class CanTransport:
         text = text.replace("block_size = 8", f"block_size = {st.block}")
         text = text.replace("sample_rate_hz = 4096", f"sample_rate_hz = {st.rate:g}")
         text = text.replace("sensors = 4", f"sensors = {st.sensors}")
+        if st.wake_per_frame:  # the source's first seq_bits: one frame per read
+            text = text.replace("seq_bits = 16\n", "seq_bits = 16\nburst = 1\n", 1)
         for k in range(st.sensors, 4):  # drop the signals of absent sensors
             text = "\n".join(ln for ln in text.splitlines()
                              if not ln.startswith((f"S{k}_", f"W{k}_")))
-        text += f'\n[daemon]\ncontrol_socket = "{tmp / "ctl.sock"}"\n'
+        text += daemon_section(st, tmp)
         self.config = tmp / "quatd.toml"
         self.config.write_text(text)
         import tomllib
@@ -263,6 +274,7 @@ block_size = {st.block}
 
 [daemon]
 control_socket = "{tmp / 'ctl.sock'}"
+{"coalesce_wakeups = false" if st.wake_per_frame else ""}
 
 [[source]]
 driver = "udp"
@@ -368,7 +380,7 @@ class ModbusTransport:
         text = text.replace("sample_rate_hz = 1024", f"sample_rate_hz = {st.rate:g}")
         text = text.replace("block_size = 8", f"block_size = {st.block}")
         text = text.replace("sensors = 4", f"sensors = {st.sensors}")
-        text += f'\n[daemon]\ncontrol_socket = "{tmp / "ctl.sock"}"\n'
+        text += daemon_section(st, tmp)
         self.config = tmp / "quatd.toml"
         self.config.write_text(text)
         validate(__import__("tomllib").loads(text))
@@ -609,6 +621,7 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
 
     return {
         "transport": st.transport, "sample_rate_hz": st.rate, "block_size": st.block,
+        "wake_per_frame": st.wake_per_frame,
         "sensors": st.sensors, "seconds": st.seconds, "rounds": st.rounds,
         "samples_sent": sum(r.sent for r in q), "samples_received": sum(r.received for r in q),
         "samples_lost": sum(r.sent - r.received for r in q),

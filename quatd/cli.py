@@ -85,7 +85,8 @@ def _bench_hil(args: argparse.Namespace) -> int:
 
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
-                  with_relay=not args.no_relay, progress=args.progress, pin=not args.no_pin)
+                  with_relay=not args.no_relay, progress=args.progress, pin=not args.no_pin,
+                  wake_per_frame=args.wake_per_frame)
     res = hil(st, json_path=Path(args.json) if args.json else None,
               report=Path(args.report) if args.report else None)
     print_summary(res)
@@ -137,6 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--progress", action="store_true")
     h.add_argument("--no-pin", action="store_true",
                    help="do not pin the controller and the daemon / relay to separate CPUs")
+    h.add_argument("--wake-per-frame", action="store_true",
+                   help="run the daemon woken by every frame (coalesce_wakeups = false; a "
+                        "CAN source takes one frame per read): lower latency, more CPU")
     h.set_defaults(fn=_bench_hil)
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")

@@ -149,8 +149,9 @@ class DaemonConfig(Strict):
     idle_flush_s: float = Field(0.1, gt=0, le=60)
     #: when frames arrive paced at the sample rate, sleep while a block fills instead of
     #: waking for every frame, and be back in ``select`` before its last frame is due
-    #: (``quatd.pipeline``): a fraction of the wake-ups.  Off: a wake per frame, about
-    #: twice the CPU and 6–20 µs less p50 latency on our test machine (README, [daemon])
+    #: (``quatd.pipeline``): a fraction of the wake-ups.  Off: a wake per frame; with a
+    #: CAN source's ``burst = 1`` that is 1.5× the CPU and ~10 µs less p50 latency on our
+    #: test machine (README, [daemon])
     coalesce_wakeups: bool = True
 
 

@@ -6,7 +6,7 @@ data in the form ``socket.recvmsg`` gives.  The pipeline uses it to let a block'
 frames arrive without a Python-level wake-up per frame (each one costs more CPU than the
 frame's own work), while the frame that completes the block is still met in ``select`` and
 handled alone: the block's latency is still set by its last frame (though, measured, it is
-handled 6–20 µs slower: ``quatd.pipeline``), and unlike a timed sleep it cannot oversleep a
+handled ~10 µs slower: ``quatd.pipeline``), and unlike a timed sleep it cannot oversleep a
 frame that arrives early.
 
 Every buffer is allocated once (``capacity`` datagrams of ``max_datagram`` bytes and

@@ -18,11 +18,11 @@ periods, at least ``COALESCE_MARGIN_MIN_S``) before the block's last sample is d
 what arrived meanwhile in one go, and waits in ``select`` for the rest.  A block's latency
 is set by the arrival of its last reading, which is still met in ``select``; the wake-ups
 per block drop from one per frame to about three.  The cost, measured on our 2 GHz test VM
-(CAN, 4096 Hz, block 8): coalescing halved the daemon's CPU (33–35 → 15–17 % of a core) and
-raised its p50 latency by 6 µs on a quiet machine (111 → 117 µs; p99 139–151 → 152–199 µs)
-and by 15–20 µs on a busy one, the last frame being handled by a process whose code and
-data have gone colder in the caches since they last ran;
-``daemon.coalesce_wakeups = false`` is the other side of that trade.
+(CAN, 4096 Hz, block 8, HIL quick runs): coalescing, 15–16 % of a core and p50 112–113 µs;
+a wake per frame (``daemon.coalesce_wakeups = false`` and the CAN source's ``burst = 1``,
+so every frame takes the one-frame path), 23.5–24 % and 102–103 µs.  The last frame is
+handled by a process that has been idle ~1.7 ms instead of one period, and whose code and
+data have gone colder in the caches since they last ran.
 Input in bursts (a whole block at once) is never slept on: its blocks are not paced.  A
 block whose last reading was already waiting when a sleep ended (the sleep overshot) turns
 coalescing off for the next block, which re-anchors the schedule on a reading met in

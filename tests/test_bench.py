@@ -14,12 +14,14 @@ from quatd.bench import Settings, hil
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.parametrize(("transport", "rate", "tol"), [("udp", 2048, 1e-9),
-                                                         ("can", 2048, 1e-5),
-                                                         ("modbus", 1024, 1e-5)])
-def test_hil_smoke(transport, rate, tol, tmp_path):
-    st = Settings(transport=transport, rate=rate, sensors=4, block=8, seconds=1.5, rounds=1)
+@pytest.mark.parametrize(("transport", "rate", "tol", "wake_per_frame"),
+                         [("udp", 2048, 1e-9, False), ("can", 2048, 1e-5, False),
+                          ("can", 2048, 1e-5, True), ("modbus", 1024, 1e-5, False)])
+def test_hil_smoke(transport, rate, tol, wake_per_frame, tmp_path):
+    st = Settings(transport=transport, rate=rate, sensors=4, block=8, seconds=1.5, rounds=1,
+                  wake_per_frame=wake_per_frame)
     res = hil(st, json_path=tmp_path / "r.json")
+    assert res["wake_per_frame"] is wake_per_frame
     assert res["samples_sent"] == int(1.5 * rate)
     assert res["samples_lost"] == 0
     assert res["max_error"] <= tol
