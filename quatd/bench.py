@@ -271,11 +271,7 @@ id = "hil-udp"
 sensors = {st.sensors}
 sample_rate_hz = {st.rate:g}
 block_size = {st.block}
-
-[daemon]
-control_socket = "{tmp / 'ctl.sock'}"
-{"coalesce_wakeups = false" if st.wake_per_frame else ""}
-
+{daemon_section(st, tmp)}
 [[source]]
 driver = "udp"
 address = "127.0.0.1:{self.in_port}"

@@ -324,31 +324,41 @@ def _matrices_from_quat(quat, ws, plan):  # pragma: no cover - compiled
             quat[t, 0], conj * quat[t, 1], conj * quat[t, 2], conj * quat[t, 3], False)
 
 
-@nb.njit(cache=True, fastmath=_FM)
-def _rotate_plain(accel, out, ws, grav):  # pragma: no cover - compiled
-    """Pass 4 without mounting rotation: ``out = M · v - g ẑ`` for a chunk."""
-    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(accel.shape[0], ws)
-    for t in range(accel.shape[0]):
-        m00, m01, m02 = c0[t], c1[t], c2[t]
-        m10, m11, m12 = c3[t], c4[t], c5[t]
-        m20, m21, m22 = c6[t], c7[t], c8[t]
-        a = accel[t]
-        o = out[t]
-        for m in range(accel.shape[1]):
-            v1 = np.float64(a[m, 0])
-            v2 = np.float64(a[m, 1])
-            v3 = np.float64(a[m, 2])
-            o[m, 0] = m00 * v1 + m01 * v2 + m02 * v3
-            o[m, 1] = m10 * v1 + m11 * v2 + m12 * v3
-            o[m, 2] = m20 * v1 + m21 * v2 + m22 * v3 - grav
+@nb.njit(cache=True, inline="always")
+def _matrix_at(runs, t):
+    """Sample ``t``'s nine coefficients (row-major) from ``_coefficient_runs``."""
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = runs
+    return c0[t], c1[t], c2[t], c3[t], c4[t], c5[t], c6[t], c7[t], c8[t]
 
 
 @nb.njit(cache=True, inline="always")
-def _mount_times(mounts, b, v1, v2, v3):
-    """``A · v`` for the row-major 3 × 3 ``A = mounts[b:b + 9]``."""
-    return (mounts[b] * v1 + mounts[b + 1] * v2 + mounts[b + 2] * v3,
-            mounts[b + 3] * v1 + mounts[b + 4] * v2 + mounts[b + 5] * v3,
-            mounts[b + 6] * v1 + mounts[b + 7] * v2 + mounts[b + 8] * v3)
+def _nine(a, b):
+    """``a[b:b + 9]`` as a 9-tuple (a mounting matrix of the plan, row-major)."""
+    return a[b], a[b + 1], a[b + 2], a[b + 3], a[b + 4], a[b + 5], a[b + 6], a[b + 7], a[b + 8]
+
+
+@nb.njit(cache=True, inline="always", fastmath=_FM)
+def _times(m, v):
+    """``M · v`` for the row-major 3 × 3 ``M`` given as a 9-tuple, ``v`` a 3-tuple."""
+    return (m[0] * v[0] + m[1] * v[1] + m[2] * v[2],
+            m[3] * v[0] + m[4] * v[1] + m[5] * v[2],
+            m[6] * v[0] + m[7] * v[1] + m[8] * v[2])
+
+
+@nb.njit(cache=True, fastmath=_FM)
+def _rotate_plain(accel, out, ws, grav):  # pragma: no cover - compiled
+    """Pass 4 without mounting rotation: ``out = M · v - g ẑ`` for a chunk."""
+    runs = _coefficient_runs(accel.shape[0], ws)
+    for t in range(accel.shape[0]):
+        mt = _matrix_at(runs, t)
+        a = accel[t]
+        o = out[t]
+        for m in range(accel.shape[1]):
+            o1, o2, o3 = _times(mt, (np.float64(a[m, 0]), np.float64(a[m, 1]),
+                                     np.float64(a[m, 2])))
+            o[m, 0] = o1
+            o[m, 1] = o2
+            o[m, 2] = o3 - grav
 
 
 @nb.njit(cache=True, fastmath=_FM)
@@ -359,31 +369,20 @@ def _rotate_mounted(accel, out, ws, plan):  # pragma: no cover - compiled
     grav = plan[PLAN_GRAVITY]
     inverse = plan[PLAN_INVERSE] != 0.0
     mounts = plan[PLAN_HEADER:PLAN_HEADER + 9 * accel.shape[1]]
-    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _coefficient_runs(accel.shape[0], ws)
+    runs = _coefficient_runs(accel.shape[0], ws)
     for t in range(accel.shape[0]):
-        m00, m01, m02 = c0[t], c1[t], c2[t]
-        m10, m11, m12 = c3[t], c4[t], c5[t]
-        m20, m21, m22 = c6[t], c7[t], c8[t]
+        mt = _matrix_at(runs, t)
         a = accel[t]
         o = out[t]
-        if not inverse:
-            for m in range(accel.shape[1]):
-                v1, v2, v3 = _mount_times(mounts, 9 * m, np.float64(a[m, 0]),
-                                          np.float64(a[m, 1]), np.float64(a[m, 2]))
-                o[m, 0] = m00 * v1 + m01 * v2 + m02 * v3
-                o[m, 1] = m10 * v1 + m11 * v2 + m12 * v3
-                o[m, 2] = m20 * v1 + m21 * v2 + m22 * v3 - grav
-        else:
-            for m in range(accel.shape[1]):
-                v1 = np.float64(a[m, 0])
-                v2 = np.float64(a[m, 1])
-                v3 = np.float64(a[m, 2])
-                o1, o2, o3 = _mount_times(mounts, 9 * m, m00 * v1 + m01 * v2 + m02 * v3,
-                                          m10 * v1 + m11 * v2 + m12 * v3,
-                                          m20 * v1 + m21 * v2 + m22 * v3)
-                o[m, 0] = o1
-                o[m, 1] = o2
-                o[m, 2] = o3 - grav
+        for m in range(accel.shape[1]):
+            v = (np.float64(a[m, 0]), np.float64(a[m, 1]), np.float64(a[m, 2]))
+            if inverse:
+                o1, o2, o3 = _times(_nine(mounts, 9 * m), _times(mt, v))
+            else:
+                o1, o2, o3 = _times(mt, _times(_nine(mounts, 9 * m), v))
+            o[m, 0] = o1
+            o[m, 1] = o2
+            o[m, 2] = o3 - grav
 
 
 @nb.njit(cache=True, fastmath=_FM)
