@@ -8,14 +8,20 @@ Two joins (``[assembler] join``):
          sample is resolved: no accelerometer reading at all is a *gap* (counted, the next
          sample gets ``GAP_BEFORE``); missing sensors become NaN (``MISSING_SENSOR``); a
          missing attitude is replaced by the last one (``HELD``) while it is younger than
-         ``stale_timeout_s``, else ``STALE`` and ``stale_policy`` applies.
+         ``stale_timeout_s``, else ``STALE`` and ``stale_policy`` applies.  A counter that
+         jumps out of the window is a candidate, never followed on one reading: forward
+         when the next number follows it, backward (a restart) once it has counted on for
+         ``restart_confirm_s`` of receive time with nothing of the old count in between.
+         So a late duplicate, a corrupted counter or garbage is dropped and counted
+         (``unconfirmed``), never published again.
 
 ``time`` Frames carry timestamps (same clock for both streams).  Each accelerometer sample's
          attitude is slerp-interpolated between the attitude readings around it
          (``INTERPOLATED``, the article's slerp), extrapolated from the last two for at most
          ``extrapolate_limit_s`` (``EXTRAPOLATED``), held within ``stale_timeout_s``
          (``HELD``), and past that ``STALE`` with ``stale_policy``.  A sample may wait up to
-         ``max_wait_s`` for a later attitude reading so it can be interpolated.
+         ``max_wait_s`` for a later attitude reading so it can be interpolated.  A clock
+         that restarted is followed by the seq join's rule for restarts.
 
 Stale policies: ``hold`` keeps using the last attitude (flagged ``STALE``); ``passthrough``
 publishes the uncorrected body-frame values (``STALE|PASSTHROUGH``); ``drop`` publishes
@@ -241,10 +247,14 @@ class SeqAssembler(_Base):
         self.pending_gap = False
         self.held: tuple[float, float, float] | None = None  # radians
         self.held_t = 0.0
+        #: a counter jump not yet confirmed: (first seq, latest seq, receive ns of the
+        #: first, backward) (see ``_jump_confirmed``)
+        self._jump: tuple[int, int, int, bool] | None = None
+        self._confirm_ns = int(cfg.restart_confirm_s * 1e9)
 
     # -- intake ---------------------------------------------------------------------------
 
-    def _slot(self, seq: int | None) -> int:
+    def _slot(self, seq: int | None, recv_ns: int = 0) -> int:
         """Ring index for ``seq``, claiming the slot; -1 if the reading is to be ignored."""
         if seq is None:
             self.c.late += 1  # a seq join cannot place a frame without a counter
@@ -260,13 +270,18 @@ class SeqAssembler(_Base):
             if self.next_seq - seq <= self.ring:
                 self.c.late += 1
                 return -1
-            self.flush()  # far behind and not a duplicate: the counter restarted
+            if not self._jump_confirmed(seq, recv_ns, backward=True):
+                return -1
+            self.flush()  # the counter restarted: deliver what the old count left pending
             self.c.resyncs += 1
+            self._clear_ring()  # no slot of the old count may be taken for the new one
             self.next_seq = seq
             self.max_seq = seq - 1
             self.pending_gap = True
-        if seq >= self.next_seq + self.ring:  # far ahead: resolve what is pending, then jump
-            self._drain(force_until=self.max_seq)
+        elif seq >= self.next_seq + self.ring:
+            if not self._jump_confirmed(seq, recv_ns, backward=False):
+                return -1
+            self._drain(force_until=self.max_seq)  # resolve what is pending, then jump
             if seq >= self.next_seq + self.ring:
                 missing = seq - self.next_seq
                 self.c.gaps += missing
@@ -274,6 +289,8 @@ class SeqAssembler(_Base):
                 self.pending_gap = True
                 self.next_seq = seq
                 self.max_seq = max(self.max_seq, seq - 1)
+        elif self._jump is not None:
+            self._jump = None  # the count goes on: the jump was a stray reading
         idx = seq & self.rmask
         if self.tag[idx] != seq:
             self.tag[idx] = seq
@@ -287,9 +304,39 @@ class SeqAssembler(_Base):
             self.max_seq = seq
         return idx
 
+    def _jump_confirmed(self, seq: int, recv_ns: int, backward: bool) -> bool:
+        """Whether a counter that left the window (``seq`` beyond ``ring`` samples of the
+        next expected one) is to be followed; False: the reading is dropped and counted.
+
+        A jump is followed only once the new count proves itself: forward, when the next
+        number follows it; backward (a restart), when it has counted on consecutively for
+        ``restart_confirm_s`` of receive time with nothing of the old count in between.  A
+        late duplicate (however many samples it holds, they arrive at once), a corrupted
+        counter or garbage never passes; the first ``restart_confirm_s`` after a real restart
+        are the price (counted in ``unconfirmed``, the first sample followed has
+        ``GAP_BEFORE``).
+        """
+        now = recv_ns or time.monotonic_ns()
+        jump = self._jump
+        if jump is not None and jump[3] == backward and jump[1] <= seq <= jump[1] + 1:
+            first, _, since, _ = jump
+            self._jump = (first, seq, since, backward)
+            if seq > first and (not backward or now - since >= self._confirm_ns):
+                self._jump = None
+                return True
+        else:  # a new candidate (replacing any other: that one did not go on)
+            self._jump = (seq, seq, now, backward)
+        self.c.unconfirmed += 1
+        return False
+
+    def _clear_ring(self) -> None:
+        for i in range(self.ring):
+            self.tag[i] = -1
+            self.done[i] = False
+
     def accel(self, seq: int | None, t: float, sensor: int, x: float, y: float, z: float,
               recv_ns: int = 0) -> None:
-        idx = self._slot(seq)
+        idx = self._slot(seq, recv_ns)
         if idx < 0:
             return
         bit = 1 << sensor
@@ -309,7 +356,7 @@ class SeqAssembler(_Base):
 
     def accel_all(self, seq: int | None, t: float, values: np.ndarray, recv_ns: int = 0) -> None:
         """All K sensors of one sample in one reading (a duplicate frame counts once)."""
-        idx = self._slot(seq)
+        idx = self._slot(seq, recv_ns)
         if idx < 0:
             return
         if self.mask[idx]:
@@ -330,7 +377,7 @@ class SeqAssembler(_Base):
 
     def attitude(self, seq: int | None, t: float, roll: float, pitch: float, yaw: float,
                  recv_ns: int = 0) -> None:
-        idx = self._slot(seq)
+        idx = self._slot(seq, recv_ns)
         if idx < 0:
             return
         if self.has_att[idx]:
@@ -570,6 +617,11 @@ class TimeAssembler(_Base):
         self.pending_gap = False  # a gap was seen in the input before the next sample
         self.dropped_gap = False  # a sample was dropped (stale policy) before the next output
         self.rejected: tuple[int | None, float] | None = None  # the last refused sample
+        #: a step back in time not yet confirmed as a restart: (latest t, latest seq,
+        #: receive ns of the first); attitude readings of that new clock are kept aside
+        self._jump: tuple[float, int | None, int] | None = None
+        self._jump_att: deque[tuple[float, tuple[float, float, float, float]]] = deque()
+        self._confirm_ns = int(cfg.restart_confirm_s * 1e9)
 
     # -- intake ---------------------------------------------------------------------------
 
@@ -604,11 +656,15 @@ class TimeAssembler(_Base):
         if self.last_t is not None:
             if t < self.last_t or (seq is not None and self.last_seq is not None
                                    and seq <= self.last_seq):
+                if self._restart_confirmed(seq, t, recv_ns):
+                    self._resync()
+                    return self._start(seq, t, recv_ns)
                 if seq is not None and self.last_seq is not None and seq <= self.last_seq:
                     self.c.late += 1
                 else:
                     self.c.time_backwards += 1
                 return False
+            self._jump = None  # the clock goes on: any step back was a stray sample
             if t == self.last_t:
                 self.c.duplicates += 1
                 return False
@@ -637,6 +693,36 @@ class TimeAssembler(_Base):
         self.c.samples_in += 1
         return True
 
+    def _restart_confirmed(self, seq: int | None, t: float, recv_ns: int) -> bool:
+        """Whether a sample behind the last one starts a restarted clock to follow (see
+        ``SeqAssembler._jump_confirmed``): its samples must go on, each later than the one
+        before (and, with counters, the next number), for ``restart_confirm_s`` of receive
+        time with nothing of the old clock in between.  A late or duplicated sample never
+        does; the restart's first ``restart_confirm_s`` are counted as ``time_backwards``."""
+        now = recv_ns or time.monotonic_ns()
+        jump = self._jump
+        if jump is not None and t > jump[0] and (seq is None or jump[1] is None
+                                                 or seq == jump[1] + 1):
+            self._jump = (t, seq, jump[2])
+            if now - jump[2] >= self._confirm_ns:
+                self._jump = None
+                return True
+            return False
+        self._jump = (t, seq, now)
+        return False
+
+    def _resync(self) -> None:
+        """Follow a restarted clock: deliver the old one's pending samples, then start over
+        with the attitude readings kept aside for the new one."""
+        self.flush()
+        self.open = False
+        self.c.resyncs += 1
+        self.last_t = self.last_seq = None
+        self.rejected = None
+        self.att, self._jump_att = self._jump_att, deque()
+        self.prev = None
+        self.pending_gap = True
+
     def _close(self) -> None:
         cur = (self.tail - 1) & (self.cap - 1)
         if self.p_mask[cur] != self.full_mask:
@@ -650,18 +736,32 @@ class TimeAssembler(_Base):
         if self.att and t <= self.att[-1][0]:
             if t == self.att[-1][0]:
                 self.c.duplicates += 1
-            else:
-                self.c.late += 1
+                return
+            self.c.late += 1
+            # perhaps the first readings of a restarted clock: kept aside (a later reading
+            # of the running clock discards them), taken up if the restart is confirmed
+            aside = self._jump_att
+            if aside and t <= aside[-1][0]:
+                aside.clear()
+            aside.append((t, self._quat(roll, pitch, yaw)))
+            if len(aside) > self.ATT_KEEP:
+                aside.popleft()
             return
-        r, p, y = self._angles_rad(roll, pitch, yaw)
-        lim = self.angle_limit
-        if abs(r) > lim or abs(p) > lim or abs(y) > lim:
-            r = _NAN  # the kernel flags every sample that uses this attitude
-        q = kernel.euler_quat(r, p, y, *self.signs)
-        self.att.append((t, q))
+        if self._jump_att:
+            self._jump_att.clear()
+        self.att.append((t, self._quat(roll, pitch, yaw)))
         if len(self.att) > self.ATT_KEEP:
             self.prev = self.att.popleft()
         self._drain()
+
+    def _quat(self, roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+        """The attitude reading (table units) as a quaternion; NaN beyond the angle limit
+        (the kernel flags every sample that uses it)."""
+        r, p, y = self._angles_rad(roll, pitch, yaw)
+        lim = self.angle_limit
+        if abs(r) > lim or abs(p) > lim or abs(y) > lim:
+            r = _NAN
+        return kernel.euler_quat(r, p, y, *self.signs)
 
     # -- output ---------------------------------------------------------------------------
 

@@ -129,6 +129,11 @@ class AssemblerConfig(Strict):
     #: time join: a sample may wait this long (seconds of sample time) for a later attitude
     #: so it can be interpolated instead of extrapolated.  0 = never wait.
     max_wait_s: float = Field(0.0, ge=0, le=1.0)
+    #: a counter that jumps back beyond the reorder window (a restart) is followed only
+    #: after it has counted on, consecutively, for this long (seconds of receive time) with
+    #: nothing of the old count in between; until then its readings are dropped (counted
+    #: in ``unconfirmed``).  A late duplicate or a corrupted counter never qualifies.
+    restart_confirm_s: float = Field(0.02, gt=0, le=10.0)
     #: readings with |acceleration| above this (in table units) are invalid.
     accel_limit: float = Field(1000.0, gt=0)
     #: attitude with |angle| above this (degrees) is invalid.

@@ -30,6 +30,9 @@ class Counters:
     missing_sensor: int = 0  #: samples published with at least one sensor missing
     time_backwards: int = 0  #: samples dropped because their timestamp went backwards
     resyncs: int = 0  #: sequence restarts (controller restarted / counter reset)
+    #: readings dropped because their counter left the reorder window and the jump was not
+    #: (yet) confirmed: a late duplicate, a corrupted counter, a restart's first readings
+    unconfirmed: int = 0
     sink_errors: int = 0  #: exceptions raised by sinks (counted, never fatal)
 
     def as_dict(self) -> dict[str, int]:

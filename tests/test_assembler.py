@@ -174,25 +174,93 @@ def test_out_of_range_values_become_invalid():
     assert np.all(np.isnan(out["world"][4, 1])) and np.all(np.isfinite(out["world"][4, 0]))
 
 
-def test_counter_restart_resynchronises():
+def _published(b, emitted) -> np.ndarray:
+    return np.concatenate([e[0] for e in emitted] + [b.seq[:b.n]])
+
+
+def _feed(a, seqs, t0_ns: int, step_ns: int, value=None) -> None:
+    """One complete sample per counter value, received ``step_ns`` apart from ``t0_ns``."""
+    for i, s in enumerate(seqs):
+        rn = t0_ns + i * step_ns
+        a.accel_all(s, s / 1e3, np.full((2, 3), float(s) if value is None else value), rn)
+        a.attitude(s, s / 1e3, 0, 0, 0, rn)
+
+
+MS = 1_000_000  # ns
+
+
+def test_counter_restart_resynchronises_once_the_new_count_goes_on():
+    """A controller rebooted: after a silence its counter starts again at 0 and counts on.
+    The first ``restart_confirm_s`` (20 ms) of the new count are dropped and counted, then
+    it is followed; nothing of the old count is published again."""
     a, b, c, emitted = _seq_asm(window=1)
-    for s in [*range(40), *range(10)]:
-        a.accel_all(s, s / 1e3, np.ones((2, 3)))
-        a.attitude(s, s / 1e3, 0, 0, 0)
+    _feed(a, range(40), 0, MS)
+    _feed(a, range(30), 2000 * MS, MS)  # 2 s later, one sample per ms
     a.flush()
-    seqs = np.concatenate([e[0] for e in emitted] + [b.seq[:b.n]])
-    np.testing.assert_array_equal(seqs, [*range(40), *range(10)])
-    assert c.resyncs == 1
+    np.testing.assert_array_equal(_published(b, emitted), [*range(40), *range(20, 30)])
+    assert c.resyncs == 1 and c.unconfirmed == 2 * 20  # accel + attitude readings of 0..19
+    first_new = 40  # the first sample of the new count
+    statuses = np.concatenate([e[1] for e in emitted] + [b.status[:b.n]])
+    assert statuses[first_new] == S.GAP_BEFORE
+    assert c.samples_out <= c.samples_in
+
+
+def test_a_late_duplicate_block_is_never_published_again():
+    """Issue 24, finding 1: samples 0..31, then 0..7 again (a network duplicate, 24 samples
+    late, all in one datagram): counted, dropped, nothing republished; the stream goes on."""
+    a, b, c, emitted = _seq_asm(window=4)
+    rn = 0
+    for first in range(0, 32, 8):
+        seq = np.arange(first, first + 8)
+        a.samples(seq, seq / 1e3, np.ones((8, 2, 3)), np.zeros((8, 3)), rn)
+        rn += 2 * MS
+    dup = np.arange(8)
+    a.samples(dup, dup / 1e3, np.full((8, 2, 3), 7.0), np.zeros((8, 3)), rn)
+    for _ in range(5):  # the same duplicate again and again, over 50 ms
+        rn += 10 * MS
+        a.samples(dup, dup / 1e3, np.full((8, 2, 3), 7.0), np.zeros((8, 3)), rn)
+    seq = np.arange(32, 40)
+    a.samples(seq, seq / 1e3, np.ones((8, 2, 3)), np.zeros((8, 3)), rn + MS)
+    a.flush()
+    np.testing.assert_array_equal(_published(b, emitted), np.arange(40))
+    assert c.resyncs == 0 and c.unconfirmed == 6 * 8 * 2
+    assert not any(np.any(e[2] == 7.0) for e in emitted)
+    assert c.samples_out == c.samples_in == 40
+
+
+def test_a_corrupted_counter_is_dropped_not_followed():
+    """One row's counter corrupted, far behind or far ahead: that reading is dropped and
+    counted, the sample is a gap, the count goes on."""
+    for bad in (3, 10**12):
+        a, b, c, emitted = _seq_asm(window=2)
+        seqs = [*range(40), bad, *range(41, 60)]
+        _feed(a, seqs, 0, MS)
+        a.flush()
+        np.testing.assert_array_equal(_published(b, emitted), [*range(40), *range(41, 60)])
+        assert c.unconfirmed == 2 and c.resyncs == 0 and c.gaps == 1
+
+
+def test_garbage_counters_never_publish_more_than_came_in():
+    rng = np.random.default_rng(7)
+    a, b, c, emitted = _seq_asm(window=3)
+    _feed(a, rng.integers(0, 2**40, 3000).tolist(), 0, 10_000)
+    a.flush()
+    out = _published(b, emitted)
+    assert c.samples_out <= c.samples_in
+    assert len(np.unique(out)) == len(out)
 
 
 def test_far_jump_ahead_is_one_gap():
+    """A far jump ahead (a link outage the controller counted through) is followed once the
+    next number follows it; the jump's first sample is part of the one gap."""
     a, b, c, _emitted = _seq_asm(window=1)
-    for s in [0, 1, 1_000_000, 1_000_001]:
+    for s in [0, 1, 1_000_000, 1_000_001, 1_000_002]:
         a.accel_all(s, s / 1e3, np.ones((2, 3)))
         a.attitude(s, s / 1e3, 0, 0, 0)
     a.flush()
-    assert c.gaps == 1_000_000 - 2 and c.gap_events == 1
+    assert c.gaps == 1_000_001 - 2 and c.gap_events == 1 and c.unconfirmed == 2
     assert b.n == 4 and b.status[2] == S.GAP_BEFORE
+    np.testing.assert_array_equal(b.seq[:4], [0, 1, 1_000_001, 1_000_002])
 
 
 def test_frames_without_counter_in_seq_join_are_counted():
@@ -292,6 +360,45 @@ def test_time_backwards_and_gaps():
     assert c.time_backwards == 1
     assert c.gaps == 2 and c.gap_events == 1
     assert b.n == 4 and b.status[2] & S.GAP_BEFORE
+
+
+def test_time_join_follows_a_restarted_clock_not_a_late_sample():
+    """Time join: a sample behind the last is dropped (``time_backwards``); a controller
+    whose clock restarted (t back to 0, counting on) is followed after 20 ms of receive
+    time, with the attitude readings of the new clock, and ``GAP_BEFORE``."""
+    a, b, c = _time_asm()
+    for i in range(40):  # the old clock, up to t = 0.039
+        a.sample(None, i / 1e3, np.array([[0.0, 0.0, 1.0]]), 0.0, 0.0, 0.0, i * MS)
+    a.sample(None, 0.005, np.array([[9.0, 9.0, 9.0]]), 0.0, 0.0, 0.0, 40 * MS)  # late
+    assert c.time_backwards == 1 and c.resyncs == 0
+    for i in range(30):  # restarted 1 s later: t = 0, 1 ms, ...; rolled by 0.1 rad
+        a.sample(None, i / 1e3, np.array([[0.0, 0.0, 1.0]]), 0.1, 0.0, 0.0,
+                 (1000 + i) * MS)
+    a.flush()
+    assert c.resyncs == 1 and c.time_backwards == 1 + 20
+    np.testing.assert_allclose(b.t[:b.n], [*(np.arange(40) / 1e3), *(np.arange(20, 30) / 1e3)])
+    assert b.status[40] == S.GAP_BEFORE and not b.status[41:b.n].any()
+    assert not b.status[:40].any()
+    rolled = Rotation.from_euler("XYZ", [0.1, 0, 0]).as_quat(scalar_first=True)
+    np.testing.assert_allclose(b.quat[40:b.n], np.tile(rolled, (10, 1)), atol=1e-12)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 80), st.integers(0, 30)), max_size=200),
+       st.integers(1, 4))
+def test_no_sample_is_published_twice_whatever_the_counters(events, window):
+    """Any counters at any receive times: between two counted resyncs every published
+    number is new and increasing, and no more samples go out than came in."""
+    a, b, c, emitted = _seq_asm(window=window)
+    rn = 0
+    for s, dt_ms in events:
+        rn += dt_ms * MS
+        a.accel_all(s, s / 1e3, np.ones((2, 3)), rn)
+        a.attitude(s, s / 1e3, 0, 0, 0, rn)
+    a.flush()
+    out = _published(b, emitted)
+    assert c.samples_out <= c.samples_in
+    assert np.sum(np.diff(out) <= 0) <= c.resyncs
 
 
 @settings(max_examples=60, deadline=None)

@@ -603,6 +603,8 @@ def test_writing_in_order_samples_straight_into_the_block_changes_nothing(seed, 
         data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel},
                        block_size=block)
         data["sink"] = [{"driver": "memory"}]
+        # the script's restart is sent at once: confirmed by its second sample
+        data.setdefault("assembler", {})["restart_confirm_s"] = 1e-9
         cfg, opts = validate(data, base_dir=CONFIG)
         p = Pipeline.from_config(cfg, opts)
         p.open()

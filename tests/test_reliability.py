@@ -370,3 +370,129 @@ address = "{sub.address}"
     st = np.concatenate([m.status for m in msgs])
     assert np.all(np.diff(seq_t) > 0)
     assert st[np.flatnonzero(np.isclose(seq_t, 0.5))[0]] & Status.GAP_BEFORE
+
+
+def _every_sample_once(msgs: list, sent: list[np.ndarray]) -> None:
+    """The published stream is the sent one, each sample exactly once: the old count, then
+    (after the restart's unconfirmed start) the tail of the new one, both in order."""
+    seq, st, _data = joined(msgs)
+    restart = np.flatnonzero(np.diff(seq) <= 0) + 1
+    assert len(restart) == 1, f"published numbering restarts {len(restart)} times"
+    old, new = seq[:restart[0]], seq[restart[0]:]
+    np.testing.assert_array_equal(old, sent[0][sent[0] <= old[-1]])
+    assert new[-1] == sent[1][-1] and np.all(np.diff(new) == 1)
+    assert len(new) >= len(sent[1]) // 2  # the new count is followed, not dropped
+    assert st[restart[0]] & Status.GAP_BEFORE
+
+
+def test_late_duplicate_corrupted_counter_and_restart_over_udp(tmp_path):
+    """Issue 24 finding 1 through a real daemon: blocks S..S+31, the first block again
+    (a network duplicate, 24 samples late), one row's counter corrupted, then the controller
+    reboots (silence, counter back to 0, paced): every sample is published exactly once,
+    the restart is followed, and no more samples go out than came in."""
+    rx = Subscriber("127.0.0.1:0")
+    in_addr = rx.address
+    rx.close()
+    s0, rate = 5000, 4096.0
+    with Subscriber("127.0.0.1:0") as sub:
+        text = f"""
+[table]
+sensors = 4
+sample_rate_hz = {rate}
+block_size = 8
+
+[[source]]
+driver = "udp"
+address = "{in_addr}"
+
+[[sink]]
+driver = "udp"
+address = "{sub.address}"
+"""
+        with QuatdProcess(tmp_path, text) as q:
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            host, p = in_addr.rsplit(":", 1)
+            enc = Encoder("t", rate, "xyz", "g", 4, "float64", frame="body",
+                          with_angles=True)
+            b = Block(8, 4)
+
+            def send(seqs: np.ndarray) -> None:
+                tr = truth_for(np.abs(seqs) % 100_000, rate)
+                b.n = len(seqs)
+                b.seq[:b.n], b.t[:b.n] = seqs, seqs / rate
+                b.accel[:b.n], b.angles[:b.n] = tr["body"], tr["angles"]
+                tx.sendto(enc.encode(b), (host, int(p)))
+                b.index += 1
+
+            first = np.arange(s0, s0 + 64)
+            for i in range(0, 32, 8):
+                send(first[i:i + 8])
+                time.sleep(0.002)
+            send(first[:8])  # the network duplicate
+            corrupted = first[32:40].copy()
+            corrupted[3] = 7  # one row's counter corrupted (far behind)
+            send(corrupted)
+            for i in range(40, 64, 8):
+                send(first[i:i + 8])
+                time.sleep(0.002)
+            time.sleep(0.3)  # the controller reboots
+            again = np.arange(0, 400)
+            for i in range(0, 400, 8):  # paced: 8 samples every ~2 ms
+                send(again[i:i + 8])
+                time.sleep(0.002)
+            tx.close()
+            snap = q.wait_for(lambda s: s["counters"]["resyncs"] >= 1, timeout=10)
+            msgs = collect(sub, 0.5)
+            assert q.alive()
+    c = snap["counters"]
+    sent_old = np.delete(first, 35)  # sample s0 + 35 never came with its own counter
+    _every_sample_once(msgs, [sent_old, again])
+    assert c["resyncs"] == 1 and c["duplicates"] == 0
+    assert c["unconfirmed"] >= 2 * 8 + 1  # duplicate and corrupted readings, restart's start
+    assert c["samples_out"] <= c["samples_in"]
+    seq, st, data = joined(msgs)
+    ok = st == 0
+    tr = truth_for(seq % 100_000, rate)
+    assert ok.sum() > 100 and np.max(np.abs(data[ok] - tr["world"][ok])) <= 1e-9
+
+
+def test_late_can_frame_and_restart_over_can(tmp_path, multicast_on_loopback):
+    """The same over CAN FD: frame 0 resent after 40 frames (republished before, with
+    GAP_BEFORE), then a reboot (counter back to 0 after a silence)."""
+    import tomllib
+
+    import can
+
+    from drivers.can import CanReadingsSender
+
+    port = free_port()
+    group = "239.74.163.51"
+    with Subscriber("127.0.0.1:0") as sub:
+        text = can_fd_config(group, port).split("[[sink]]")[0] + (
+            f'[[sink]]\ndriver = "udp"\naddress = "{sub.address}"\n')
+        cfg, opts = validate(tomllib.loads(text))
+        bus = {"interface": "udp_multicast", "channel": group, "port": port, "fd": True}
+        with QuatdProcess(tmp_path, text) as q:
+            tx = can.Bus(**bus)
+            sender = CanReadingsSender(opts[("source", 0)], cfg.table, bus=tx)
+            tr = truth_for(np.arange(400), 4096)
+
+            def send(s: int) -> None:
+                sender.sample(s, s / 4096, tr["body"][s], *map(float, tr["angles"][s]))
+
+            order = [*range(40), 0, *range(40, 200)]
+            for s in order:
+                send(s)
+                time.sleep(0.0003)
+            time.sleep(0.3)  # the controller reboots
+            for s in range(400):
+                send(s)
+                time.sleep(0.0003)
+            snap = q.wait_for(lambda s: s["counters"]["resyncs"] >= 1, timeout=10)
+            msgs = collect(sub, 0.5)
+            tx.shutdown()
+            assert q.alive()
+    c = snap["counters"]
+    _every_sample_once(msgs, [np.arange(200), np.arange(400)])
+    assert c["resyncs"] == 1 and c["samples_out"] <= c["samples_in"]
+    assert c["unconfirmed"] >= 1
