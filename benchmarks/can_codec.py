@@ -23,8 +23,7 @@ from pathlib import Path
 import _results
 import cantools
 import numpy as np
-
-from drivers import can_codec as cc
+from quatd.drivers.can import codec as cc
 
 ROOT = Path(__file__).resolve().parent.parent
 BATCH = 64

@@ -16,7 +16,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from quatd.bench import Settings, hil
+from quatd.bench.hil import Settings, hil
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benchmarks" / "results"
@@ -116,7 +116,7 @@ def write_markdown(out: dict, quick: bool) -> None:
         "alternating. Errors are against the simulator's truth; distortion is what the "
         "uncorrected readings are off by (seismic-like motion, ±12° rotations). The CAN "
         "relay reads and writes the udp_multicast socket at the same level as quatd's CAN "
-        "driver (``drivers.can_mcast``), so python-can's per-frame cost is in neither. "
+        "driver (``quatd.drivers.can.mcast``), so python-can's per-frame cost is in neither. "
         "Modbus is polled: its latency is set by the polling cadence (a quarter of the "
         "64-slot ring) and the number of requests per poll; every output slot carries a "
         "tag (the sample number mod 65536) and readers reject slots whose tag is not the "

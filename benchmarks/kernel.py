@@ -10,7 +10,7 @@ All peers run in the same process, on the same data, in the same run:
 
 Then per-call latency for blocks of N = 1, 8, 64, 256, 1024 samples (K = 4, float64) through
 the public API and through the block kernel as the pipeline calls it (bound to its block's
-types, ``quatd.compiled``).
+types, ``quatd.rotation.compiled``).
 
 The process is pinned to one CPU (the second one, where the HIL bench pins the daemon, as a
 real installation pins it with ``daemon.cpu_affinity``; ``--cpu -1``: not pinned).  Slow
@@ -34,7 +34,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import quatd
-from quatd import compiled, kernel
+from quatd.rotation import compiled, kernel
 
 
 def numpy_correct(v: np.ndarray, ang: np.ndarray) -> np.ndarray:

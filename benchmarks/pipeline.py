@@ -26,11 +26,11 @@ from pathlib import Path
 import _results
 import numpy as np
 
-from quatd import kernel
-from quatd.config import validate
-from quatd.pipeline import Pipeline
-from quatd.plugins import Sink
-from quatd.rotation import ORDERS
+from quatd.rotation import kernel
+from quatd.rotation.conventions import ORDERS
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
+from quatd.stream.plugins import Sink
 
 
 class NullSink(Sink):
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     cfg, opts = validate({"table": {"sensors": k}, "source": [{"driver": "sim"}],
                           "sink": [{"driver": "memory"}]})
-    from drivers.sim import SimSource
+    from quatd.drivers.sim.source import SimSource
 
     sim = SimSource(opts[("source", 0)], cfg.table)
     seq = np.arange(total)

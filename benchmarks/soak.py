@@ -17,11 +17,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from quatd.drivers.sim.source import SimSource
 
-from drivers.sim import SimSource
-from quatd.bench import TRANSPORTS, Settings, run_round
-from quatd.config import validate
-from quatd.control import query
+from quatd.bench.hil import TRANSPORTS, Settings, run_round
+from quatd.service.control import query
+from quatd.stream.config import validate
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -4,7 +4,7 @@ live, an absent and a stuck listener — all in the same run.
 Latency (one way, same host, CLOCK_MONOTONIC): a receiver process gets datagrams paced every
 ``--period-us``; rounds alternate between
 
-* ``quatd``: ``UdpSink.send(block)`` (msgpack encode + send) → ``quatd.client`` decode, timed
+* ``quatd``: ``UdpSink.send(block)`` (msgpack encode + send) → ``quatd.wire.client`` decode, timed
   from before the encode to after the decode;
 * ``bare``: ``socket.send`` of the same number of bytes, pre-built → ``recv``.
 
@@ -26,10 +26,10 @@ from pathlib import Path
 import _results
 import numpy as np
 
-from quatd.block import Block
-from quatd.client import Subscriber
-from quatd.config import validate
-from quatd.pipeline import Pipeline
+from quatd.stream.block import Block
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
+from quatd.wire.client import Subscriber
 
 
 def _receiver(kind: str, count: int, ready, results) -> None:
@@ -62,14 +62,14 @@ def latency_round(kind: str, count: int, period_s: float, k: int, n: int) -> np.
     cfg, opts = validate({"table": {"sensors": k, "block_size": n},
                           "source": [{"driver": "sim"}],
                           "sink": [{"driver": "udp", "address": address}]})
-    from drivers.udp import UdpSink
+    from quatd.drivers.udp.driver import UdpSink
 
     sink = UdpSink(opts[("sink", 0)], cfg.table)
     sink.open()
     block = Block(n, k)
     block.n = n
     block.world[:] = np.random.default_rng(0).normal(size=block.world.shape)
-    from quatd import wire
+    from quatd.wire import schema as wire
 
     size = len(wire.encode(block, "t", 1.0, "xyz", "g"))
     bare = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -7,11 +7,11 @@ Public API::
     quatd.warmup()                                        # compile every kernel signature
     quatd.Status                                          # per-sample status bits
 
-Angles are (roll, pitch, yaw) in radians; see ``quatd.rotation`` for the conventions.
+Angles are (roll, pitch, yaw) in radians; see ``quatd.rotation.conventions`` for the conventions.
 """
 
-from quatd.rotation import ORDERS, correct, euler_to_quaternion, parse_order, warmup
-from quatd.status import Status
+from quatd.rotation.conventions import ORDERS, correct, euler_to_quaternion, parse_order, warmup
+from quatd.stream.status import Status
 
 __all__ = ["ORDERS", "Status", "correct", "euler_to_quaternion", "parse_order", "warmup"]
 __version__ = "0.1.0"

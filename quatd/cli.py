@@ -14,18 +14,18 @@ import argparse
 import json
 import sys
 
-from quatd import logs
+from quatd.service import logs
 
 
 def _run(args: argparse.Namespace) -> int:
-    from quatd.daemon import Daemon
+    from quatd.service.daemon import Daemon
 
     logs.setup(args.log_level)
     return Daemon(args.config).run()
 
 
 def _check_config(args: argparse.Namespace) -> int:
-    from quatd.config import ConfigError, load_config
+    from quatd.stream.config import ConfigError, load_config
 
     try:
         load_config(args.file)
@@ -39,14 +39,14 @@ def _check_config(args: argparse.Namespace) -> int:
 
 
 def _status(args: argparse.Namespace) -> int:
-    from quatd.control import default_socket_path, query
+    from quatd.service.control import default_socket_path, query
 
     path = args.socket
     if path is None:
         if args.config is None:
             print("status: give --socket PATH or --config FILE", file=sys.stderr)
             return 2
-        from quatd.config import ConfigError, load_config
+        from quatd.stream.config import ConfigError, load_config
 
         try:
             cfg, _ = load_config(args.config)
@@ -81,7 +81,7 @@ def _status(args: argparse.Namespace) -> int:
 def _bench_hil(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from quatd.bench import Settings, hil, print_summary
+    from quatd.bench.hil import Settings, hil, print_summary
 
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
@@ -98,7 +98,7 @@ def _bench_hil(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from quatd.bench import demo
+    from quatd.bench.hil import demo
 
     return demo(seconds=args.seconds)
 

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from quatd.control import query
+from quatd.service.control import query
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from quatd.config import validate
-from quatd.pipeline import Pipeline
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
 
 
 def sim_pipeline(table: dict[str, Any] | None = None, sim: dict[str, Any] | None = None,
@@ -35,14 +35,14 @@ def run_sim(**kw: Any) -> tuple[Pipeline, dict, dict]:
 
 def modbus_controller(port: int, rate: float, sensors: int, seconds: float,
                       epoch: float, ready_s: float = 30.0):
-    """Start ``python -m drivers.modbus_sim`` on ``port`` (counter following ``epoch``) and
-    wait, at most ``ready_s``, for its ``ready`` line; the caller terminates it."""
+    """Start ``python -m quatd.drivers.modbus.controller`` on ``port`` (counter following
+    ``epoch``) and wait, at most ``ready_s``, for its ``ready`` line; the caller terminates it."""
     import select
     import subprocess
     import sys
     from pathlib import Path
 
-    cmd = [sys.executable, "-m", "drivers.modbus_sim", "--port", str(port), "--rate",
+    cmd = [sys.executable, "-m", "quatd.drivers.modbus.controller", "--port", str(port), "--rate",
            f"{rate:g}", "--sensors", str(sensors), "--seconds", f"{seconds:g}", "--epoch",
            str(epoch)]
     proc = subprocess.Popen(cmd, cwd=Path(__file__).resolve().parent.parent,

@@ -11,11 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
-from quatd.assembler import SeqAssembler, SeqUnwrapper, TimeAssembler, slerp
-from quatd.block import Block
-from quatd.config import AssemblerConfig, TableConfig
-from quatd.metrics import Counters
-from quatd.status import Status
+from quatd.stream.assembler import SeqAssembler, SeqUnwrapper, TimeAssembler, slerp
+from quatd.stream.block import Block
+from quatd.stream.config import AssemblerConfig, TableConfig
+from quatd.stream.metrics import Counters
+from quatd.stream.status import Status
 from tests.conftest import scipy_apply
 from tests.helpers import run_sim
 

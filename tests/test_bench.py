@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from quatd.bench import Settings, hil
+from quatd.bench.hil import Settings, hil
 
 ROOT = Path(__file__).resolve().parent.parent
 

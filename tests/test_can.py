@@ -16,15 +16,17 @@ import can
 import cantools
 import numpy as np
 import pytest
+from quatd.drivers.can import kernel_filter as can_filter
+from quatd.drivers.can import mcast as can_mcast
+from quatd.drivers.can.driver import CanReadingsSender
+from quatd.drivers.sim.source import SimSource
 
-from drivers import can_filter, can_mcast
-from drivers.can import CanReadingsSender
-from drivers.sim import SimSource
-from quatd.bench import can_fd_config
-from quatd.config import validate
-from quatd.control import query
-from quatd.netaddr import set_rcvbuf
-from quatd.pipeline import Pipeline
+from quatd.bench.hil import can_fd_config
+from quatd.service.control import query
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
+from quatd.wire import mmsg
+from quatd.wire.netaddr import set_rcvbuf
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -234,7 +236,7 @@ def test_config_errors_name_the_signal(tmp_path):
     data["source"][0]["frame"][0]["signals"]["S0_Y"] = "accel.9.y"
     del data["source"][0]["frame"][0]["signals"]["YAW"]
     data["sink"][0]["frame"][0]["message"] = "MISSING"
-    from quatd.config import ConfigError
+    from quatd.stream.config import ConfigError
 
     with pytest.raises(ConfigError) as ei:
         validate(data, base_dir=CONFIG)
@@ -347,8 +349,9 @@ def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
 
 
 def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loopback):
-    from drivers.can import CanSink
-    from quatd.block import Block
+    from quatd.drivers.can.driver import CanSink
+
+    from quatd.stream.block import Block
 
     port = 44000 + os.getpid() % 900 + 1
     bus = {"interface": "udp_multicast", "channel": "239.74.163.14", "port": port, "fd": True}
@@ -389,7 +392,7 @@ def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loo
 def _source_holding_five_samples(**source_opts):
     """The shipped CAN FD source on a fresh virtual bus on which samples 0..4 (every value
     of sample s equal to s) are waiting; returns (cfg, source, the sender's bus)."""
-    from drivers.can import CanSource
+    from quatd.drivers.can.driver import CanSource
 
     channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
     data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
@@ -501,7 +504,7 @@ def _paced_can_run(coalesce: bool, port: int, n: int = 256, rate: float = 1024.0
     return wakes, p.sinks[0].arrays()["seq"]
 
 
-@pytest.mark.skipif(not __import__("quatd.mmsg").mmsg.BatchReceiver.available,
+@pytest.mark.skipif(not mmsg.BatchReceiver.available,
                     reason="no recvmmsg")
 def test_batch_reads_take_a_block_in_two_wakes_and_lose_nothing(multicast_on_loopback):
     """With coalescing, all but a block's last frame arrive in one kernel wait
@@ -585,7 +588,7 @@ def test_writing_in_order_samples_straight_into_the_block_changes_nothing(seed, 
     """The frame that completes a block is decoded straight into it when it is the next in
     sequence (``cc.decode_sample``); for any stream the published blocks (every value, time
     and status bit) and every counter equal those of the general path, frame for frame."""
-    from drivers import can_codec as cc
+    from quatd.drivers.can import codec as cc
 
     written = []
     real = cc.decode_sample
@@ -638,11 +641,11 @@ def test_writing_in_order_samples_straight_into_the_block_changes_nothing(seed, 
 
 
 def test_bound_kernels_are_only_called_with_the_types_they_were_bound_to(monkeypatch):
-    """``quatd.compiled.bind`` skips Numba's type dispatch, and the entry point it returns
+    """``quatd.rotation.compiled.bind`` skips Numba's type dispatch, and the entry point it returns
     does not refuse an array of the wrong dimensions or layout.  Run CAN in → quatd → CAN
     out through a bad-day stream with a ``bind`` that checks every call's argument types
     against the bound signature: the CAN source, sink and corrector must never pass others."""
-    from quatd import compiled
+    from quatd.rotation import compiled
 
     real_bind = compiled.bind
     calls: dict[str, int] = {}
@@ -691,9 +694,10 @@ def test_bound_kernels_are_only_called_with_the_types_they_were_bound_to(monkeyp
 def test_decode_sample_writes_the_row_only_for_the_expected_counter():
     """``cc.decode_sample`` decodes like ``cc.decode`` and writes accelerations and scaled
     angles into the block row only when the frame carries the expected counter."""
-    from drivers import can_codec as cc
-    from drivers.can import compile_layouts
-    from quatd.block import Block
+    from quatd.drivers.can import codec as cc
+    from quatd.drivers.can.driver import compile_layouts
+
+    from quatd.stream.block import Block
 
     channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
     _, opts = validate(shipped("can_fd.toml", {"interface": "virtual", "channel": channel}),
@@ -722,11 +726,11 @@ _NO_JIT_AFTER_OPEN = """
 import sys, uuid
 import can, numpy as np
 from numba.core.dispatcher import Dispatcher
-from drivers import can_codec
-from drivers.can import CanReadingsSender
-from quatd import kernel
-from quatd.config import validate
-from quatd.pipeline import Pipeline
+from quatd.drivers.can import codec as can_codec
+from quatd.drivers.can.driver import CanReadingsSender
+from quatd.rotation import kernel
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
 from tests.test_can import CONFIG, shipped
 
 def signatures():

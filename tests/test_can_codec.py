@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from drivers import can_codec as cc
+from quatd.drivers.can import codec as cc
 
 ORDERS = ["little_endian", "big_endian"]
 

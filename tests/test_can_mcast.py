@@ -1,4 +1,4 @@
-"""The udp_multicast fast path (drivers.can_mcast) against python-can itself: what python-can
+"""The udp_multicast fast path (quatd.drivers.can.mcast) against python-can itself: what python-can
 sends it reads identically, what it sends python-can reads identically, and its packed
 image is byte for byte python-can's ``pack_message``."""
 
@@ -15,9 +15,9 @@ import pytest
 from can.interfaces.udp_multicast.utils import pack_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from quatd.drivers.can import mcast as can_mcast
 
-from drivers import can_mcast
-from quatd import mmsg
+from quatd.wire import mmsg
 
 GROUP = "239.74.163.11"
 

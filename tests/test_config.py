@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from quatd.config import ConfigError, load_config, validate
-from quatd.plugins import Sink, Source, available, find_driver
+from quatd.stream.config import ConfigError, load_config, validate
+from quatd.stream.plugins import Sink, Source, available, find_driver
 
 GOOD = {"source": [{"driver": "sim"}], "sink": [{"driver": "memory"}]}
 

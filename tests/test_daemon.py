@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from quatd.client import Subscriber
-from quatd.control import query
+from quatd.service.control import query
 
 ROOT = Path(__file__).resolve().parent.parent
 QUATD = [sys.executable, "-m", "quatd.cli"]

@@ -9,14 +9,14 @@ import msgpack
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from quatd.drivers.can import codec as cc
+from quatd.drivers.modbus import registers as mr
 
-from drivers import can_codec as cc
-from drivers import modbus_regs as mr
-from quatd import wire
-from quatd.block import Block
-from quatd.config import ConfigError, validate
-from quatd.status import Status
-from quatd.wire_reader import BodyBlockReader
+from quatd.stream.block import Block
+from quatd.stream.config import ConfigError, validate
+from quatd.stream.status import Status
+from quatd.wire import schema as wire
+from quatd.wire.reader import BodyBlockReader
 from tests.helpers import sim_pipeline
 from tests.test_can_codec import compiled
 from tests.test_wire_reader import fast, oracle, same
@@ -107,7 +107,7 @@ def test_udp_multicast_datagram_parser(data):
     """Random bytes and hostile msgpack maps: a Frame with well-typed fields, or a count."""
     import socket
 
-    from drivers.can_mcast import FastReader
+    from quatd.drivers.can.mcast import FastReader
 
     counters: dict[str, int] = {}
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:

@@ -16,14 +16,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymodbus.client import ModbusTcpClient
+from quatd.drivers.modbus import registers as mr
+from quatd.drivers.modbus.controller import INPUT, OUTPUT, ModbusController
+from quatd.drivers.sim.source import SimSource
 
-from drivers import modbus_regs as mr
-from drivers.modbus_sim import INPUT, OUTPUT, ModbusController
-from drivers.sim import SimSource
-from quatd.bench import free_port
-from quatd.config import ConfigError, validate
-from quatd.pipeline import Pipeline
-from quatd.status import Status
+from quatd.bench.hil import free_port
+from quatd.stream.config import ConfigError, validate
+from quatd.stream.pipeline import Pipeline
+from quatd.stream.status import Status
 from tests.helpers import modbus_controller
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -347,7 +347,7 @@ def test_server_killed_and_restarted_mid_stream(tmp_path):
 
 def _controller_and_sink():
     """A simulated controller (1 sensor) and a quatd Modbus sink writing its output ring."""
-    from drivers.modbus import ModbusSink
+    from quatd.drivers.modbus.driver import ModbusSink
 
     ctl = ModbusController(1, 100.0)
     ctl.open()
@@ -363,7 +363,7 @@ def _controller_and_sink():
 def test_output_ring_never_exposes_stale_slots_after_a_gap():
     """Samples lost between two blocks: their slots are written NO_SAMPLE, so a reader
     trusting the counter never gets an older sample's values (a bug the bench found)."""
-    from quatd.block import Block
+    from quatd.stream.block import Block
 
     ctl, sink = _controller_and_sink()
     b = Block(8, 1)
@@ -389,8 +389,9 @@ def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
     """A timed-out write the server executes after newer ones puts an older sample back in
     a slot; the slot's tag no longer matches the sample the counter says is there, so the
     reader drops and counts it instead of publishing the older sample's values."""
-    from drivers.modbus import slot_registers
-    from quatd.block import Block
+    from quatd.drivers.modbus.driver import slot_registers
+
+    from quatd.stream.block import Block
 
     ctl, sink = _controller_and_sink()
     per = slot_registers(OUTPUT, 1, "out")
@@ -422,8 +423,8 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
     source treats them as lost; the samples it returns are always the ones the slots held
     (the bug the overloaded Modbus bench found: slots 64 samples newer than their counter
     said, 0.0124 g off)."""
-    from drivers.modbus import Counter, ModbusSource
-    from drivers.modbus_sim import RegisterMap
+    from quatd.drivers.modbus.controller import RegisterMap
+    from quatd.drivers.modbus.driver import Counter, ModbusSource
 
     ring = RegisterMap(counter_address=0, data_address=2, slots=16)
     ctl = ModbusController(1, 100.0, inputs=ring)

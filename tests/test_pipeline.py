@@ -7,10 +7,10 @@ import time
 import numpy as np
 import pytest
 
-from quatd.metrics import Histogram
-from quatd.pipeline import Pipeline
-from quatd.plugins import Sink
-from quatd.status import Status
+from quatd.stream.metrics import Histogram
+from quatd.stream.pipeline import Pipeline
+from quatd.stream.plugins import Sink
+from quatd.stream.status import Status
 from tests.helpers import run_sim, sim_pipeline
 
 PROFILES = ["sine", "sweep", "random", "seismic"]
@@ -109,9 +109,9 @@ def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 102
     import socket
     import threading
 
-    from quatd import wire
-    from quatd.block import Block
-    from quatd.config import validate
+    from quatd.stream.block import Block
+    from quatd.stream.config import validate
+    from quatd.wire import schema as wire
 
     cfg, opts = validate({"table": {"sensors": 1, "block_size": 8, "sample_rate_hz": rate},
                           "daemon": {"coalesce_wakeups": coalesce},

@@ -17,14 +17,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from quatd.drivers.sim.source import SimSource
 
-from drivers.sim import SimSource
-from quatd.bench import can_fd_config, free_port
-from quatd.block import Block
+from quatd.bench.hil import can_fd_config, free_port
 from quatd.client import Subscriber
-from quatd.config import validate
-from quatd.status import Status
-from quatd.wire import Encoder
+from quatd.stream.block import Block
+from quatd.stream.config import validate
+from quatd.stream.status import Status
+from quatd.wire.schema import Encoder
 from tests.faults import QuatdProcess, sim_config
 from tests.helpers import modbus_controller
 
@@ -108,8 +108,7 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
     import tomllib
 
     import can
-
-    from drivers.can import CanReadingsSender
+    from quatd.drivers.can.driver import CanReadingsSender
 
     port = 42500 + os.getpid() % 400
     group = "239.74.163.50"
@@ -462,8 +461,7 @@ def test_late_can_frame_and_restart_over_can(tmp_path, multicast_on_loopback):
     import tomllib
 
     import can
-
-    from drivers.can import CanReadingsSender
+    from quatd.drivers.can.driver import CanReadingsSender
 
     port = free_port()
     group = "239.74.163.51"

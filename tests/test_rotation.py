@@ -10,7 +10,7 @@ from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation
 
 import quatd
-from quatd import kernel
+from quatd.rotation import kernel
 from tests.conftest import ORDERS6, scipy_apply, scipy_rotation
 
 DEG = np.pi / 180.0
@@ -358,10 +358,10 @@ def test_a_plan_with_too_few_mounting_matrices_is_refused():
 
 
 def test_bound_block_kernel_equals_the_dispatcher():
-    """``quatd.compiled.bind`` returns the very compiled code the dispatcher runs: the same
+    """``quatd.rotation.compiled.bind`` returns the very compiled code the dispatcher runs: the same
     outputs, status bits and count for a block with a NaN; a plain function is returned as
     it is."""
-    from quatd import compiled
+    from quatd.rotation import compiled
 
     rng = np.random.default_rng(3)
     ang = rng.uniform(-3, 3, (16, 3))

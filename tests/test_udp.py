@@ -11,11 +11,11 @@ import msgpack
 import numpy as np
 import pytest
 
-from quatd import wire
-from quatd.block import Block
 from quatd.client import Subscriber
-from quatd.config import ConfigError, validate
-from quatd.pipeline import Pipeline
+from quatd.stream.block import Block
+from quatd.stream.config import ConfigError, validate
+from quatd.stream.pipeline import Pipeline
+from quatd.wire import schema as wire
 from tests.helpers import sim_pipeline
 
 SINE = {"profile": "sine", "rotation_deg": 15.0}
@@ -25,7 +25,7 @@ def _with_udp_sink(address: str, **sink) -> Pipeline:
     p = sim_pipeline(sim=SINE)
     cfg, opts = validate({"table": p.cfg.table.model_dump(), "source": [{"driver": "sim"}],
                           "sink": [{"driver": "udp", "address": address, **sink}]})
-    from drivers.udp import UdpSink
+    from quatd.drivers.udp.driver import UdpSink
 
     s = UdpSink(opts[("sink", 0)], cfg.table)
     s.open()
@@ -129,7 +129,7 @@ def test_the_encoder_refuses_a_block_of_other_types():
 
 
 def test_the_writer_packs_every_integer_as_msgpack_does():
-    from quatd.wire_writer import _put_int
+    from quatd.wire.writer import _put_int
 
     edges = [0, 1, 127, 128, 255, 256, 65535, 65536, 2**32 - 1, 2**32, 2**63 - 1]
     edges += [-v for v in (1, 32, 33, 128, 129, 32768, 32769, 2**31, 2**31 + 1, 2**63)]
@@ -270,10 +270,12 @@ _UDP_NO_JIT_AFTER_OPEN = """
 import socket, sys, time
 import numpy as np
 from numba.core.dispatcher import Dispatcher
-from quatd import assembler, kernel, wire, wire_reader, wire_writer
-from quatd.block import Block
-from quatd.config import validate
-from quatd.pipeline import Pipeline
+from quatd.stream import assembler
+from quatd.rotation import kernel
+from quatd.wire import schema as wire, reader as wire_reader, writer as wire_writer
+from quatd.stream.block import Block
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
 
 def signatures():
     return {f"{m.__name__}.{name}": len(fn.signatures)

@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from quatd import wire
-from quatd.block import Block
-from quatd.wire_reader import BodyBlockReader
+from quatd.stream.block import Block
+from quatd.wire import schema as wire
+from quatd.wire.reader import BodyBlockReader
 
 K = 4
 

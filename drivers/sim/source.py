@@ -1,0 +1,318 @@
+"""The simulated controller: 6-DOF table motion with ground truth, as a real Source.
+
+Motion (deterministic under ``seed``, a pure function of sample time, so any chunking gives
+the same stream):
+
+* world-frame translational acceleration of the table, peak ``accel_amplitude`` (table
+  units), and roll / pitch / yaw, peak ``rotation_deg``, from one of the profiles
+  ``sine`` (each DOF its own frequency), ``sweep`` (logarithmic swept sine, repeating every
+  ``period_s``), ``random`` (band-limited: a sum of sines in ``[f_low_hz, f_high_hz]``,
+  soft-limited so the peak is never exceeded) or ``seismic`` (the random motion under a
+  rise / strong-motion / decay envelope, one event every ``period_s``);
+* sensor k's world-frame truth is the table's acceleration scaled by ``1 + 0.1·k`` (so a
+  sensor mix-up is visible) plus ``gravity`` along world +z (a DC-coupled sensor at rest
+  measures +1 g up);
+* body-frame readings are computed from the truth with *rotation matrices* built from the
+  elementary rotations (article Eq. 1; not quaternions, so the simulator is independent of
+  the kernel it checks): ``body_k = M_kᵀ · Rᵀ · world_k`` with ``R = R_a R_b R_c`` for
+  order ``"abc"`` and ``M_k`` the sensor's mounting rotation.
+
+Delivery options reproduce what real links do: noise, dropped / duplicated / reordered
+frames, attitude at its own rate (time join) or delayed by whole samples, the attitude
+stream stopping, NaN bursts, and accelerometer and attitude in one frame, two frames, or one
+frame per sensor.  Every injected fault is recorded (``self.injected``) for the tests.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import time
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from quatd.stream.config import Strict, TableConfig
+from quatd.stream.plugins import Readings, Source
+
+_BASE_FREQS = np.array([1.1, 1.7, 2.3, 0.7, 0.9, 1.3])  # Hz: x, y, z, roll, pitch, yaw
+
+
+def elementary(axis: int, theta: np.ndarray) -> np.ndarray:
+    """Right-handed rotation matrices (n, 3, 3) about ``axis`` (0 = x, 1 = y, 2 = z)."""
+    c, s = np.cos(theta), np.sin(theta)
+    m = np.zeros((len(theta), 3, 3))
+    a, b = [(1, 2), (2, 0), (0, 1)][axis]
+    m[:, axis, axis] = 1.0
+    m[:, a, a] = c
+    m[:, b, b] = c
+    m[:, a, b] = -s
+    m[:, b, a] = s
+    return m
+
+
+def table_matrices(order: str, angles: np.ndarray) -> np.ndarray:
+    """``R = R_a(θ_a) R_b(θ_b) R_c(θ_c)`` for order ``"abc"``; angles (n, 3) roll/pitch/yaw."""
+    o = {"body": "xyz", "world": "zyx"}.get(order, order)
+    axes = ["xyz".index(ch) for ch in o]
+    r = elementary(axes[0], angles[:, axes[0]])
+    for ax in axes[1:]:
+        r = r @ elementary(ax, angles[:, ax])
+    return r
+
+
+def quaternion_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit scalar-first quaternion (textbook form)."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+class Motion:
+    """Six normalised DOF signals in [-1, 1] as a function of time (seconds)."""
+
+    COMPONENTS = 24
+
+    def __init__(self, profile: str, seed: int, f_low: float, f_high: float,
+                 period: float) -> None:
+        rng = np.random.default_rng(seed)
+        self.profile = profile
+        self.period = period
+        self.f_low, self.f_high = f_low, f_high
+        self.phase = rng.uniform(0, 2 * np.pi, 6)
+        self.freqs = rng.uniform(f_low, f_high, (6, self.COMPONENTS))
+        self.phases = rng.uniform(0, 2 * np.pi, (6, self.COMPONENTS))
+
+    def _random(self, t: np.ndarray) -> np.ndarray:
+        arg = 2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None]
+        y = np.sin(arg).sum(axis=1) / math.sqrt(self.COMPONENTS)  # rms 1/√2
+        return np.tanh(y)  # soft limit: |x| < 1 always
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """(6, n): x, y, z translation then roll, pitch, yaw, each in [-1, 1]."""
+        if self.profile == "sine":
+            return np.sin(2 * np.pi * _BASE_FREQS[:, None] * t[None, :] + self.phase[:, None])
+        if self.profile == "sweep":
+            k = self.f_high / self.f_low
+            tau = np.mod(t, self.period)
+            ph = 2 * np.pi * self.f_low * self.period / math.log(k) * (
+                k ** (tau / self.period) - 1.0)
+            return np.sin(ph[None, :] + self.phase[:, None])
+        x = self._random(t)
+        if self.profile == "seismic":
+            tau = np.mod(t, self.period) / self.period
+            env = np.where(tau < 0.1, (tau / 0.1) ** 2,
+                           np.where(tau < 0.4, 1.0, np.exp(-6.0 * (tau - 0.4))))
+            x = x * env[None, :]
+        return x
+
+
+class SimSource(Source):
+    """Simulated controller streaming body-frame readings and attitude (see module doc)."""
+
+    class Config(Strict):
+        profile: Literal["sine", "sweep", "random", "seismic"] = "seismic"
+        seed: int = 0
+        #: seconds of sample time to produce; 0 = endless
+        duration_s: float = Field(10.0, ge=0)
+        #: pace at the table's sample rate (False: as fast as the pipeline reads)
+        realtime: bool = True
+        #: samples generated per read when not real-time
+        chunk: int = Field(256, ge=1, le=65536)
+        accel_amplitude: float = Field(0.5, gt=0)
+        rotation_deg: float = Field(10.0, ge=0, le=45)
+        f_low_hz: float = Field(0.5, gt=0)
+        f_high_hz: float = Field(20.0, gt=0)
+        period_s: float = Field(20.0, gt=0)
+        gravity: float = Field(0.0, ge=0)
+        noise: float = Field(0.0, ge=0)
+        frames: Literal["sample", "split", "sensor"] = "sample"
+        with_seq: bool = True
+        drop_prob: float = Field(0.0, ge=0, le=0.5)
+        attitude_drop_prob: float = Field(0.0, ge=0, le=0.5)
+        dup_prob: float = Field(0.0, ge=0, le=0.5)
+        reorder_prob: float = Field(0.0, ge=0, le=0.5)
+        nan_prob: float = Field(0.0, ge=0, le=0.1)
+        nan_burst: int = Field(3, ge=1, le=10000)
+        #: attitude at its own rate (needs ``join = "time"``); None = with each sample
+        attitude_rate_hz: float | None = Field(None, gt=0)
+        attitude_delay_samples: int = Field(0, ge=0, le=1000)
+        #: the attitude stream stops after this many seconds of sample time
+        attitude_stop_s: float | None = Field(None, ge=0)
+
+        @model_validator(mode="after")
+        def _band(self):
+            if self.f_high_hz <= self.f_low_hz:
+                raise ValueError("f_high_hz must be above f_low_hz")
+            return self
+
+    def __init__(self, options: Config, table: TableConfig) -> None:
+        super().__init__(options, table)
+        o = options
+        self.rate = table.sample_rate_hz
+        self.k = table.sensors
+        self.motion = Motion(o.profile, o.seed, o.f_low_hz, o.f_high_hz, o.period_s)
+        mq = table.mount_quaternions()
+        self.mount_m = (np.stack([quaternion_matrix(q) for q in mq]) if mq is not None
+                        else np.tile(np.eye(3), (self.k, 1, 1)))
+        self.scale_k = 1.0 + 0.1 * np.arange(self.k)
+        self.rng = np.random.default_rng(o.seed + 1)
+        self.total = round(o.duration_s * self.rate) if o.duration_s > 0 else None
+        self.next = 0
+        self.t_start: float | None = None
+        self.heap: list = []
+        self.counter = 0
+        self.next_att = 0  # attitude-rate stream index
+        self.nan_left = 0
+        self.injected: dict[str, list[int]] = {k: [] for k in
+                                               ("drop", "attitude_drop", "dup", "reorder",
+                                                "nan")}
+        self.angle_out = 180.0 / math.pi if table.angle_units == "deg" else 1.0
+        self.faulty = any((o.noise, o.drop_prob, o.attitude_drop_prob, o.dup_prob,
+                           o.reorder_prob, o.nan_prob, o.attitude_rate_hz,
+                           o.attitude_delay_samples, o.attitude_stop_s is not None,
+                           o.frames != "sample", not o.with_seq))
+
+    # -- ground truth ---------------------------------------------------------------------
+
+    def truth(self, seq: np.ndarray) -> dict[str, np.ndarray]:
+        """Ground truth for sample indices ``seq``: world (with gravity), motion, angles, body.
+
+        ``world`` (n, K, 3) is what a perfect corrector publishes without gravity removal,
+        ``motion`` the same with gravity removed; ``angles`` (n, 3) in radians; ``body``
+        (n, K, 3) the noiseless body-frame readings.
+        """
+        t = np.asarray(seq, dtype=np.float64) / self.rate
+        x = self.motion(t)
+        acc = self.options.accel_amplitude * x[:3].T  # (n, 3)
+        ang = math.radians(self.options.rotation_deg) * x[3:].T
+        motion = acc[:, None, :] * self.scale_k[None, :, None]
+        world = motion.copy()
+        world[:, :, 2] += self.options.gravity
+        r = table_matrices(self.table.order, ang)
+        # body_k = M_kᵀ Rᵀ world_k
+        table_frame = np.einsum("nji,nkj->nki", r, world)
+        body = np.einsum("kji,nkj->nki", self.mount_m, table_frame)
+        return {"world": world, "motion": motion, "angles": ang, "body": body}
+
+    # -- Source ---------------------------------------------------------------------------
+
+    @property
+    def finished(self) -> bool:
+        return self.total is not None and self.next >= self.total and not self.heap
+
+    def read(self, into: Readings, timeout: float) -> int:
+        o = self.options
+        if self.finished:
+            time.sleep(min(timeout, 0.01))
+            return 0
+        if o.realtime:
+            now = time.monotonic()
+            if self.t_start is None:
+                self.t_start = now
+            due = int((now - self.t_start) * self.rate) + 1 - self.next
+            if due <= 0:
+                wait = (self.next / self.rate) - (now - self.t_start)
+                time.sleep(max(0.0, min(timeout, wait)))
+                return 0
+            count = due
+        else:
+            count = o.chunk
+        if self.total is not None:
+            count = min(count, self.total - self.next)
+        return self._emit(into, self.next, self.next + count)
+
+    def _emit(self, into: Readings, s0: int, s1: int) -> int:
+        o = self.options
+        seq = np.arange(s0, s1)
+        tr = self.truth(seq)
+        t = seq / self.rate
+        body = tr["body"]
+        angles = tr["angles"] * self.angle_out
+        self.next = s1
+        if not self.faulty:
+            into.samples(seq, t, body, angles)
+            return len(seq)
+        n = len(seq)
+        rng = self.rng
+        if o.noise:
+            body = body + rng.normal(0.0, o.noise, body.shape)
+        body = body.copy()
+        for r in range(n):  # NaN bursts
+            if self.nan_left == 0 and rng.random() < o.nan_prob:
+                self.nan_left = o.nan_burst
+            if self.nan_left:
+                body[r, int(rng.integers(self.k)), int(rng.integers(3))] = np.nan
+                self.injected["nan"].append(int(seq[r]))
+                self.nan_left -= 1
+        d = o.attitude_delay_samples
+        for r in range(n):
+            s = int(seq[r])
+            key = float(s)
+            if rng.random() < o.reorder_prob:
+                key += 1.5  # delivered after the next sample
+                self.injected["reorder"].append(s)
+            if rng.random() < o.drop_prob:
+                self.injected["drop"].append(s)
+            else:
+                self._push(key, ("accel", s, t[r], body[r]))
+                if rng.random() < o.dup_prob:
+                    self.injected["dup"].append(s)
+                    self._push(key + 0.25, ("accel", s, t[r], body[r]))
+            if o.attitude_rate_hz is None:
+                stopped = o.attitude_stop_s is not None and t[r] >= o.attitude_stop_s
+                if not stopped:
+                    if rng.random() < o.attitude_drop_prob:
+                        self.injected["attitude_drop"].append(s)
+                    else:
+                        self._push(key + d + 0.5, ("att", s, t[r], angles[r]))
+        if o.attitude_rate_hz is not None:
+            self._attitude_stream(t[0], t[-1] + 1.0 / self.rate, d)
+        frames = 0
+        horizon = float(s1)
+        final = self.total is not None and s1 >= self.total
+        while self.heap and (final or self.heap[0][0] < horizon):
+            _, _, ev = heapq.heappop(self.heap)
+            frames += self._deliver(into, ev)
+        return frames
+
+    def _attitude_stream(self, t_from: float, t_to: float, delay: int) -> None:
+        """Attitude readings at their own rate for sample times in [t_from, t_to)."""
+        o = self.options
+        rate = o.attitude_rate_hz
+        while True:
+            ta = self.next_att / rate
+            if ta >= t_to:
+                break
+            self.next_att += 1
+            if ta < t_from or (o.attitude_stop_s is not None and ta >= o.attitude_stop_s):
+                continue
+            if self.rng.random() < o.attitude_drop_prob:
+                self.injected["attitude_drop"].append(self.next_att - 1)
+                continue
+            x = self.motion(np.array([ta]))
+            ang = math.radians(o.rotation_deg) * x[3:, 0] * self.angle_out
+            self._push(ta * self.rate + delay + 0.5, ("att", None, ta, ang))
+
+    def _push(self, key: float, ev: tuple) -> None:
+        self.counter += 1
+        heapq.heappush(self.heap, (key, self.counter, ev))
+
+    def _deliver(self, into: Readings, ev: tuple) -> int:
+        kind, s, t, payload = ev
+        seq = s if self.options.with_seq else None
+        if kind == "att":
+            into.attitude(seq, float(t), float(payload[0]), float(payload[1]),
+                          float(payload[2]))
+            return 1
+        if self.options.frames == "sensor":
+            for m in range(self.k):
+                v = payload[m]
+                into.accel(seq, float(t), m, float(v[0]), float(v[1]), float(v[2]))
+            return self.k
+        into.accel_all(seq, float(t), payload)
+        return 1

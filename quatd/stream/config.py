@@ -1,0 +1,257 @@
+"""Configuration: one TOML file per table, validated by pydantic, every problem reported at once.
+
+Layout of a file::
+
+    [table]          # what the table is: sensors, rate, order, units, block size, mounting
+    [assembler]      # how accelerometer and attitude readings are joined
+    [daemon]         # service options (optional)
+    [[source]]       # one or more: driver = "sim" | "udp" | ... plus that driver's keys
+    [[sink]]         # one or more: driver = "memory" | "udp" | ... plus that driver's keys
+
+Each driver declares its own pydantic model (``Driver.Config``); its keys are validated
+against it and reported under ``source.N.key`` / ``sink.N.key``.  ``load_config`` raises
+``ConfigError`` whose ``problems`` are ``"key.path: message"`` strings, all of them.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from quatd.rotation.conventions import ORDERS
+from quatd.stream.block import MAX_BLOCK
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; ``problems`` lists every ``key.path: message``."""
+
+    def __init__(self, problems: list[str], source: str = "configuration") -> None:
+        self.problems = problems
+        super().__init__(f"{source}: {len(problems)} problem(s):\n  " + "\n  ".join(problems))
+
+
+class Strict(BaseModel):
+    """Base for every section: unknown keys are errors (a typo never passes silently)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Mount(Strict):
+    """A sensor's static orientation on the table (sensor axes → table axes).
+
+    Give either ``quaternion = [w, x, y, z]`` (scalar-first, unit) or
+    ``euler_deg = [roll, pitch, yaw]`` with ``order`` (default ``"body"``).
+    """
+
+    quaternion: tuple[float, float, float, float] | None = None
+    euler_deg: tuple[float, float, float] | None = None
+    order: str = "body"
+
+    @model_validator(mode="after")
+    def _one_form(self) -> Mount:
+        if (self.quaternion is None) == (self.euler_deg is None):
+            raise ValueError("give exactly one of 'quaternion' or 'euler_deg'")
+        if self.order.lower() not in ORDERS:
+            raise ValueError(f"order: unknown order {self.order!r}")
+        if self.quaternion is not None:
+            norm = math.sqrt(sum(c * c for c in self.quaternion))
+            if abs(norm - 1.0) > 1e-6:
+                raise ValueError(f"quaternion: must be a unit quaternion (norm is {norm:.6g})")
+        return self
+
+    def as_quaternion(self) -> np.ndarray:
+        if self.quaternion is not None:
+            return np.asarray(self.quaternion, dtype=np.float64)
+        from quatd.rotation.conventions import euler_to_quaternion
+
+        return euler_to_quaternion(np.radians(np.asarray(self.euler_deg)), self.order)
+
+
+class TableConfig(Strict):
+    """The table: its sensors and how their data is to be corrected."""
+
+    id: str = Field("table", min_length=1, max_length=64)
+    sensors: int = Field(4, ge=1, le=64)
+    sample_rate_hz: float = Field(4096.0, gt=0, le=1e6)
+    order: str = "body"
+    units: Literal["g", "m/s^2"] = "g"
+    angle_units: Literal["rad", "deg"] = "rad"
+    block_size: int = Field(64, ge=1, le=MAX_BLOCK)
+    dtype: Literal["float32", "float64"] = "float64"
+    #: subtracted from world z after correction, in ``units`` (1.0 for DC-coupled sensors in
+    #: g): a sensor at rest measures +1 g up.
+    gravity: float = Field(0.0, ge=0.0, le=100.0)
+    mount: list[Mount] = Field(default_factory=list)
+
+    @field_validator("order")
+    @classmethod
+    def _order(cls, v: str) -> str:
+        if v.lower() not in ORDERS:
+            raise ValueError(f"expected 'body', 'world' or a permutation of 'xyz', got {v!r}")
+        return v.lower()
+
+    @model_validator(mode="after")
+    def _mount_len(self) -> TableConfig:
+        if self.mount and len(self.mount) != self.sensors:
+            raise ValueError(f"mount: expected {self.sensors} entries (one per sensor), "
+                             f"got {len(self.mount)}")
+        return self
+
+    def mount_quaternions(self) -> np.ndarray | None:
+        """(K, 4) scalar-first mounting quaternions, or None when no sensor is mounted."""
+        if not self.mount:
+            return None
+        return np.stack([m.as_quaternion() for m in self.mount])
+
+    @property
+    def angle_scale(self) -> float:
+        """Factor that converts incoming attitude values to radians."""
+        return math.pi / 180.0 if self.angle_units == "deg" else 1.0
+
+
+class AssemblerConfig(Strict):
+    """How accelerometer and attitude readings are joined into samples."""
+
+    #: "seq": by sequence counter (frames carry one); "time": by timestamp, slerp attitude.
+    join: Literal["seq", "time"] = "seq"
+    #: samples an incomplete sample may wait for its missing readings (seq join).
+    reorder_window: int = Field(4, ge=1, le=1024)
+    #: attitude older than this (seconds) is stale and ``stale_policy`` applies.
+    stale_timeout_s: float = Field(0.05, gt=0, le=60)
+    stale_policy: Literal["hold", "passthrough", "drop"] = "hold"
+    #: time join: the attitude may be extrapolated at most this far (seconds).
+    extrapolate_limit_s: float = Field(0.0025, ge=0, le=1.0)
+    #: time join: a sample may wait this long (seconds of sample time) for a later attitude
+    #: so it can be interpolated instead of extrapolated.  0 = never wait.
+    max_wait_s: float = Field(0.0, ge=0, le=1.0)
+    #: a counter that jumps back beyond the reorder window (a restart) is followed only
+    #: after it has counted on, consecutively, for this long (seconds of receive time) with
+    #: nothing of the old count in between; until then its readings are dropped (counted
+    #: in ``unconfirmed``).  A late duplicate or a corrupted counter never qualifies.
+    restart_confirm_s: float = Field(0.02, gt=0, le=10.0)
+    #: readings with |acceleration| above this (in table units) are invalid.
+    accel_limit: float = Field(1000.0, gt=0)
+    #: attitude with |angle| above this (degrees) is invalid.
+    angle_limit_deg: float = Field(360.0, gt=0, le=1e6)
+
+
+class DaemonConfig(Strict):
+    """Service options (see ``quatd.service.daemon``)."""
+
+    control_socket: str | None = None
+    cpu_affinity: list[int] = Field(default_factory=list)
+    sched_fifo_priority: int = Field(0, ge=0, le=99)
+    mlockall: bool = False
+    gc_freeze: bool = True
+    prometheus_port: int | None = Field(None, ge=0, le=65535)
+    prometheus_address: str = "127.0.0.1"
+    #: seconds without any reading after which pending samples are flushed.
+    idle_flush_s: float = Field(0.1, gt=0, le=60)
+    #: when frames arrive paced at the sample rate, sleep while a block fills instead of
+    #: waking for every frame, and be back in ``select`` before its last frame is due
+    #: (``quatd.stream.pipeline``): a fraction of the wake-ups.  Off: a wake per frame; with a
+    #: CAN source's ``burst = 1`` that is 1.5× the CPU and ~10 µs less p50 latency on our
+    #: test machine (README, [daemon])
+    coalesce_wakeups: bool = True
+
+
+class DriverSection(BaseModel):
+    """A ``[[source]]`` or ``[[sink]]`` table: ``driver`` plus that driver's own keys."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+    driver: str = Field(min_length=1)
+
+    def options(self) -> dict[str, Any]:
+        return dict(self.model_extra or {})
+
+
+class Config(Strict):
+    table: TableConfig = Field(default_factory=TableConfig)
+    assembler: AssemblerConfig = Field(default_factory=AssemblerConfig)
+    daemon: DaemonConfig = Field(default_factory=DaemonConfig)
+    source: list[DriverSection] = Field(min_length=1)
+    sink: list[DriverSection] = Field(min_length=1)
+
+
+def _format(err: ValidationError, prefix: str = "") -> list[str]:
+    out = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        out.append(f"{prefix}{loc}: {msg}" if loc else f"{prefix.rstrip('.')}: {msg}")
+    return out
+
+
+def _prefixed(prefix: str, problem: str) -> str:
+    """``source.0`` + ``frame.1.seq: msg`` → ``source.0.frame.1.seq: msg``; a problem that
+    names no key (``a block of ...``) → ``source.0: a block of ...``."""
+    head, sep, _ = problem.partition(": ")
+    if sep and head and " " not in head:
+        return f"{prefix}.{problem}"
+    return f"{prefix}: {problem}"
+
+
+def validate(data: dict[str, Any], source: str = "configuration",
+             base_dir: str | Path | None = None) -> tuple[Config, dict]:
+    """Validate a parsed configuration; returns it and the per-driver option models.
+
+    The second value maps ``("source" | "sink", index)`` to the driver's validated
+    ``Config`` instance.  Relative paths in driver sections (a DBC file) are resolved
+    against ``base_dir`` (the configuration file's folder).  Raises ``ConfigError`` with
+    every problem found.
+    """
+    from quatd.stream.plugins import find_driver
+
+    problems: list[str] = []
+    cfg: Config | None = None
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as err:
+        problems.extend(_format(err))
+    options: dict[tuple[str, int], BaseModel] = {}
+    for kind in ("source", "sink"):
+        sections = data.get(kind) if isinstance(data, dict) else None
+        if not isinstance(sections, list):
+            continue
+        for idx, sec in enumerate(sections):
+            if not isinstance(sec, dict) or not isinstance(sec.get("driver"), str):
+                continue  # already reported by the model above
+            name = sec["driver"]
+            try:
+                cls = find_driver(kind, name)
+            except LookupError as exc:
+                problems.append(f"{kind}.{idx}.driver: {exc}")
+                continue
+            body = {k: v for k, v in sec.items() if k != "driver"}
+            try:
+                options[(kind, idx)] = cls.Config.model_validate(
+                    body, context={"base_dir": str(base_dir) if base_dir else None})
+            except ValidationError as err:
+                problems.extend(_format(err, f"{kind}.{idx}."))
+                continue
+            check = getattr(cls, "check", None)
+            if check is not None and cfg is not None:  # driver checks that need the table
+                problems.extend(_prefixed(f"{kind}.{idx}", p)
+                                for p in check(options[(kind, idx)], cfg.table))
+    if problems or cfg is None:
+        raise ConfigError(problems, source)
+    return cfg, options
+
+
+def load_config(path: str | Path) -> tuple[Config, dict]:
+    """Read and validate a TOML file; ``ConfigError`` for a missing file, bad TOML or values."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"cannot read file: {exc.strerror or exc}"], str(p)) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"invalid TOML: {exc}"], str(p)) from None
+    return validate(data, str(p), base_dir=p.parent)
