@@ -13,13 +13,21 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/quatd demo
+	$(VENV)/bin/quatd demo --out benchmarks/results
 
 test: $(STAMP)
 	$(PY) -m pytest
 
+# import-linter reads the package from the file system: mirror the installed layout
+# (drivers/ is quatd.drivers, config/ is quatd.examples) as symlinks under build/, and check
+# the layer contracts of pyproject.toml there
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+	rm -rf build/lint && mkdir -p build/lint
+	cp -rs $(CURDIR)/quatd build/lint/quatd
+	cp -rs $(CURDIR)/drivers build/lint/quatd/drivers
+	cp -rs $(CURDIR)/config build/lint/quatd/examples
+	cd build/lint && PYTHONPATH=. $(CURDIR)/$(VENV)/bin/lint-imports $(CURDIR)/pyproject.toml
 
 bench: $(STAMP)
 	$(PY) benchmarks/kernel.py
@@ -34,5 +42,5 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/udp.py --quick
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results
+	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build
 	find . -name __pycache__ -prune -exec rm -rf {} +

@@ -62,7 +62,7 @@ def latency_round(kind: str, count: int, period_s: float, k: int, n: int) -> np.
     cfg, opts = validate({"table": {"sensors": k, "block_size": n},
                           "source": [{"driver": "sim"}],
                           "sink": [{"driver": "udp", "address": address}]})
-    from quatd.drivers.udp.driver import UdpSink
+    from quatd.drivers.udp.sink import UdpSink
 
     sink = UdpSink(opts[("sink", 0)], cfg.table)
     sink.open()

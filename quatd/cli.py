@@ -5,7 +5,7 @@
     quatd status [--socket PATH | --config FILE] [--json]
     quatd bench hil --transport {can,modbus,udp} --rate HZ --sensors K --block N
                     --seconds S --rounds R --json PATH [--report PNG]
-    quatd demo                     the embedded demonstration (what `make demo` runs)
+    quatd demo [--out DIR]         the embedded demonstration (what `make demo` runs)
 """
 
 from __future__ import annotations
@@ -81,7 +81,8 @@ def _status(args: argparse.Namespace) -> int:
 def _bench_hil(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from quatd.bench.hil import Settings, hil, print_summary
+    from quatd.bench.hil import Settings, hil
+    from quatd.bench.report import print_summary
 
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
@@ -98,12 +99,16 @@ def _bench_hil(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from quatd.bench.hil import demo
+    from pathlib import Path
 
-    return demo(seconds=args.seconds)
+    from quatd.bench.demo import demo
+
+    return demo(seconds=args.seconds, out=Path(args.out))
 
 
 def main(argv: list[str] | None = None) -> int:
+    from quatd.drivers.peer import peer_names
+
     ap = argparse.ArgumentParser(prog="quatd", description="quaternion correction daemon")
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -126,7 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("bench", help="benchmarks")
     bsub = p.add_subparsers(dest="bench", required=True)
     h = bsub.add_parser("hil", help="loopback hardware-in-the-loop bench against a relay")
-    h.add_argument("--transport", choices=["can", "modbus", "udp"], default="can")
+    h.add_argument("--transport", choices=peer_names(), default="can",
+                   help="a transport with a bench peer (entry points quatd.bench_peers)")
     h.add_argument("--rate", type=float, default=4096.0, help="sample rate, Hz")
     h.add_argument("--sensors", type=int, default=4)
     h.add_argument("--block", type=int, default=8)
@@ -145,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")
     p.add_argument("--seconds", type=float, default=8.0)
+    p.add_argument("--out", default="quatd-demo",
+                   help="folder for the report (demo.png) and the results (demo.json)")
     p.set_defaults(fn=_demo)
 
     args = ap.parse_args(argv)

@@ -53,3 +53,12 @@ def modbus_controller(port: int, rate: float, sensors: int, seconds: float,
         proc.wait()
         raise AssertionError(f"simulated Modbus controller not ready within {ready_s} s")
     return proc
+
+
+def can_fd_config(group: str, port: int) -> str:
+    """The shipped ``config/can_fd.toml`` on multicast ``group:port``, DBC path absolute, as
+    TOML text."""
+    import tomli_w
+    from quatd.drivers.can.peer import shipped_can_fd
+
+    return tomli_w.dumps(shipped_can_fd(group, port))

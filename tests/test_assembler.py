@@ -11,11 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
-from quatd.stream.assembler import SeqAssembler, SeqUnwrapper, TimeAssembler, slerp
+from quatd.rotation.slerp import slerp
 from quatd.stream.block import Block
 from quatd.stream.config import AssemblerConfig, TableConfig
+from quatd.stream.joins import SeqAssembler, TimeAssembler
 from quatd.stream.metrics import Counters
+from quatd.stream.pool import BlockPool
 from quatd.stream.status import Status
+from quatd.stream.support import SeqUnwrapper
 from tests.conftest import scipy_apply
 from tests.helpers import run_sim
 
@@ -127,14 +130,14 @@ def _seq_asm(k=2, window=2, **cfg):
     block = Block(8, k)
     emitted = []
 
-    def on_full():
-        emitted.append((block.seq[:block.n].copy(), block.status[:block.n].copy(),
-                        block.accel[:block.n].copy(), block.angles[:block.n].copy()))
-        block.reset()
+    def publish(b):
+        emitted.append((b.seq[:b.n].copy(), b.status[:b.n].copy(), b.accel[:b.n].copy(),
+                        b.angles[:b.n].copy()))
 
     c = Counters()
-    return SeqAssembler(table, AssemblerConfig(reorder_window=window, **cfg), block,
-                        on_full, c), block, c, emitted
+    pool = BlockPool([block], publish)  # one block: a full one is published at once
+    return SeqAssembler(table, AssemblerConfig(reorder_window=window, **cfg), pool,
+                        c), block, c, emitted
 
 
 def test_missing_sensor_is_nan_and_flagged():
@@ -286,11 +289,12 @@ def test_seq_unwrapper(steps, bits):
 
 
 def _time_asm(rate=1000.0, **cfg):
-    table = TableConfig(sensors=1, block_size=64, sample_rate_hz=rate)
-    block = Block(64, 1, use_quat=True)
+    """A time join into one block longer than any test's stream (never published)."""
+    table = TableConfig(sensors=1, block_size=256, sample_rate_hz=rate)
+    block = Block(256, 1, use_quat=True)
     c = Counters()
-    return TimeAssembler(table, AssemblerConfig(join="time", **cfg), block, lambda: None,
-                         c), block, c
+    return TimeAssembler(table, AssemblerConfig(join="time", **cfg),
+                         BlockPool([block], lambda b: None), c), block, c
 
 
 @settings(max_examples=40, deadline=None)

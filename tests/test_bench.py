@@ -5,13 +5,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from quatd.bench.hil import Settings, hil
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize(("transport", "rate", "tol", "wake_per_frame"),
@@ -37,9 +34,11 @@ def test_hil_smoke(transport, rate, tol, wake_per_frame, tmp_path):
     assert set(saved["latency_us"]) == {"p50", "p99", "p999", "max"}
 
 
-def test_demo_runs_and_writes_its_report():
-    r = subprocess.run([sys.executable, "-m", "quatd.cli", "demo", "--seconds", "2"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+def test_demo_runs_and_writes_its_report(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", "demo", "--seconds", "2", "--out",
+                        str(tmp_path / "out")], cwd=tmp_path, capture_output=True, text=True,
+                       timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "every sample corrected" in r.stdout and "lost 0" in r.stdout
-    assert (ROOT / "benchmarks" / "results" / "demo.png").stat().st_size > 10_000
+    assert (tmp_path / "out" / "demo.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "out" / "demo.json").read_text())["samples_lost"] == 0

@@ -18,15 +18,15 @@ import numpy as np
 import pytest
 from quatd.drivers.can import kernel_filter as can_filter
 from quatd.drivers.can import mcast as can_mcast
-from quatd.drivers.can.driver import CanReadingsSender
+from quatd.drivers.can.sender import CanReadingsSender
 from quatd.drivers.sim.source import SimSource
 
-from quatd.bench.hil import can_fd_config
 from quatd.service.control import query
 from quatd.stream.config import validate
 from quatd.stream.pipeline import Pipeline
 from quatd.wire import mmsg
 from quatd.wire.netaddr import set_rcvbuf
+from tests.helpers import can_fd_config
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -349,7 +349,7 @@ def test_fast_path_socket_failure_reopens_the_bus(multicast_on_loopback):
 
 
 def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loopback):
-    from quatd.drivers.can.driver import CanSink
+    from quatd.drivers.can.sink import CanSink
 
     from quatd.stream.block import Block
 
@@ -392,7 +392,7 @@ def test_fast_path_send_failures_are_counted_and_reopen_the_bus(multicast_on_loo
 def _source_holding_five_samples(**source_opts):
     """The shipped CAN FD source on a fresh virtual bus on which samples 0..4 (every value
     of sample s equal to s) are waiting; returns (cfg, source, the sender's bus)."""
-    from quatd.drivers.can.driver import CanSource
+    from quatd.drivers.can.source import CanSource
 
     channel = f"quatd-test-{uuid.uuid4().hex[:8]}"
     data = shipped("can_fd.toml", {"interface": "virtual", "channel": channel})
@@ -695,7 +695,7 @@ def test_decode_sample_writes_the_row_only_for_the_expected_counter():
     """``cc.decode_sample`` decodes like ``cc.decode`` and writes accelerations and scaled
     angles into the block row only when the frame carries the expected counter."""
     from quatd.drivers.can import codec as cc
-    from quatd.drivers.can.driver import compile_layouts
+    from quatd.drivers.can.layout import compile_layouts
 
     from quatd.stream.block import Block
 
@@ -727,7 +727,7 @@ import sys, uuid
 import can, numpy as np
 from numba.core.dispatcher import Dispatcher
 from quatd.drivers.can import codec as can_codec
-from quatd.drivers.can.driver import CanReadingsSender
+from quatd.drivers.can.sender import CanReadingsSender
 from quatd.rotation import kernel
 from quatd.stream.config import validate
 from quatd.stream.pipeline import Pipeline

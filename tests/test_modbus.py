@@ -18,9 +18,9 @@ from hypothesis import strategies as st
 from pymodbus.client import ModbusTcpClient
 from quatd.drivers.modbus import registers as mr
 from quatd.drivers.modbus.controller import INPUT, OUTPUT, ModbusController
+from quatd.drivers.peer import free_port
 from quatd.drivers.sim.source import SimSource
 
-from quatd.bench.hil import free_port
 from quatd.stream.config import ConfigError, validate
 from quatd.stream.pipeline import Pipeline
 from quatd.stream.status import Status
@@ -347,7 +347,7 @@ def test_server_killed_and_restarted_mid_stream(tmp_path):
 
 def _controller_and_sink():
     """A simulated controller (1 sensor) and a quatd Modbus sink writing its output ring."""
-    from quatd.drivers.modbus.driver import ModbusSink
+    from quatd.drivers.modbus.sink import ModbusSink
 
     ctl = ModbusController(1, 100.0)
     ctl.open()
@@ -389,7 +389,7 @@ def test_a_late_landing_write_is_a_lost_sample_not_wrong_data():
     """A timed-out write the server executes after newer ones puts an older sample back in
     a slot; the slot's tag no longer matches the sample the counter says is there, so the
     reader drops and counts it instead of publishing the older sample's values."""
-    from quatd.drivers.modbus.driver import slot_registers
+    from quatd.drivers.modbus.slots import slot_registers
 
     from quatd.stream.block import Block
 
@@ -424,7 +424,8 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
     (the bug the overloaded Modbus bench found: slots 64 samples newer than their counter
     said, 0.0124 g off)."""
     from quatd.drivers.modbus.controller import RegisterMap
-    from quatd.drivers.modbus.driver import Counter, ModbusSource
+    from quatd.drivers.modbus.slots import Counter
+    from quatd.drivers.modbus.source import ModbusSource
 
     ring = RegisterMap(counter_address=0, data_address=2, slots=16)
     ctl = ModbusController(1, 100.0, inputs=ring)

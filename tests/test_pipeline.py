@@ -164,9 +164,11 @@ def test_coalescing_never_sleeps_on_bursts():
 
 
 def test_coalesce_schedule_rules(monkeypatch):
-    p = sim_pipeline(table={"block_size": 8, "sample_rate_hz": 1000.0})
-    p._unselectable = []  # as if every source were selectable
-    b = p.block
+    from quatd.stream.block import Block
+    from quatd.stream.wakeup import WakeUps
+
+    w = WakeUps(1000.0, coalesce=True)
+    b = Block(8, 4)
     period = 1_000_000  # ns at 1 kHz
     now = 10**15
     monkeypatch.setattr(time, "monotonic_ns", lambda: now)  # a clock that stands still
@@ -174,15 +176,16 @@ def test_coalesce_schedule_rules(monkeypatch):
     def complete(spread_ns: int, slept: bool = False) -> None:
         b.n = 8
         b.recv_ns[:8] = now - spread_ns + np.arange(8) * (spread_ns // 7)
-        p._slept = slept
-        p.process()
+        w.slept = slept
+        w.published(b)
+        b.reset()
 
     complete(7 * period)  # paced
-    hold = p.coalesce_sleep_s()  # next block's last reading is due in 8 ms
+    hold = w.sleep_s(b)  # next block's last reading is due in 8 ms
     assert hold == pytest.approx(8e-3 - 2e-3)  # wake the margin (2 periods) earlier
     complete(0)  # a burst: not paced
-    assert p.coalesce_sleep_s() == 0.0
+    assert w.sleep_s(b) == 0.0
     complete(7 * period)
     complete(7 * period, slept=True)  # the last reading was already there after a sleep
-    assert p.coalesce_sleep_s() == 0.0
-    p.close()
+    assert w.sleep_s(b) == 0.0
+    assert WakeUps(1000.0, coalesce=False).sleep_s(b) == 0.0

@@ -17,16 +17,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+from quatd.drivers.peer import free_port
 from quatd.drivers.sim.source import SimSource
 
-from quatd.bench.hil import can_fd_config, free_port
 from quatd.client import Subscriber
 from quatd.stream.block import Block
 from quatd.stream.config import validate
 from quatd.stream.status import Status
 from quatd.wire.schema import Encoder
 from tests.faults import QuatdProcess, sim_config
-from tests.helpers import modbus_controller
+from tests.helpers import can_fd_config, modbus_controller
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
@@ -108,7 +108,7 @@ def test_can_random_bytes_and_wrong_dlc(tmp_path, multicast_on_loopback):
     import tomllib
 
     import can
-    from quatd.drivers.can.driver import CanReadingsSender
+    from quatd.drivers.can.sender import CanReadingsSender
 
     port = 42500 + os.getpid() % 400
     group = "239.74.163.50"
@@ -461,7 +461,7 @@ def test_late_can_frame_and_restart_over_can(tmp_path, multicast_on_loopback):
     import tomllib
 
     import can
-    from quatd.drivers.can.driver import CanReadingsSender
+    from quatd.drivers.can.sender import CanReadingsSender
 
     port = free_port()
     group = "239.74.163.51"

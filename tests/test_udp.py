@@ -25,7 +25,7 @@ def _with_udp_sink(address: str, **sink) -> Pipeline:
     p = sim_pipeline(sim=SINE)
     cfg, opts = validate({"table": p.cfg.table.model_dump(), "source": [{"driver": "sim"}],
                           "sink": [{"driver": "udp", "address": address, **sink}]})
-    from quatd.drivers.udp.driver import UdpSink
+    from quatd.drivers.udp.sink import UdpSink
 
     s = UdpSink(opts[("sink", 0)], cfg.table)
     s.open()
@@ -270,7 +270,7 @@ _UDP_NO_JIT_AFTER_OPEN = """
 import socket, sys, time
 import numpy as np
 from numba.core.dispatcher import Dispatcher
-from quatd.stream import assembler
+from quatd.stream.joins import base as assembler
 from quatd.rotation import kernel
 from quatd.wire import schema as wire, reader as wire_reader, writer as wire_writer
 from quatd.stream.block import Block
@@ -303,7 +303,8 @@ before = signatures()
 for d in datagrams:
     tx.sendto(d, (host, int(port)))
 deadline = time.monotonic() + 10
-while p.counters.blocks < 4 and time.monotonic() < deadline:
+while (p.counters.blocks < 4 or p.sources[0].counters.get("malformed", 0) < 4) and (
+        time.monotonic() < deadline):
     p.step(0.05)
 p.close()
 assert p.counters.blocks == 4 and p.sources[0].counters["malformed"] == 4, p.snapshot()

@@ -1,0 +1,1 @@
+"""The ``can`` source and sink: DBC-defined frames over python-can (see ``README.md``)."""

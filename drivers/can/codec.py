@@ -279,7 +279,7 @@ def stage_block(world, seq, status, n, mod, rows, values):  # pragma: no cover -
 
     ``world`` (N, 3K), ``seq`` (N,) int64, ``status`` (N,): columns 0..3K-1 get the world
     vectors, ``3K + 3`` the counter ``seq mod mod``, ``3K + 5`` the status (the layout's
-    columns, ``quatd.drivers.can.driver.columns``; ``mod`` 0: no wrap).  Rows
+    columns, ``quatd.drivers.can.layout.columns``; ``mod`` 0: no wrap).  Rows
     ``n .. rows-1`` (the unused samples of a short block's last frame) repeat sample ``n - 1``.
     """
     k3 = world.shape[1]
@@ -289,6 +289,18 @@ def stage_block(world, seq, status, n, mod, rows, values):  # pragma: no cover -
             values[r, c] = world[s, c]
         values[r, k3 + 3] = seq[s] % mod if mod > 0 else seq[s]
         values[r, k3 + 5] = status[s]
+
+
+@nb.njit(cache=True, nogil=True)
+def gather(src, cols, dst, n, rows, values):  # pragma: no cover - compiled
+    """``values[r, dst[j]] = src[s, cols[j]]`` for rows ``r < rows`` (``s = min(r, n - 1)``:
+    the unused samples of a short block's last frame repeat sample ``n - 1``): one channel's
+    elements (``src``, the block's channel as (N, width)) into an output layout's value
+    matrix, for channels other than world / seq / status (``stage_block``)."""
+    for r in range(rows):
+        s = min(r, n - 1)
+        for j in range(cols.shape[0]):
+            values[r, dst[j]] = src[s, cols[j]]
 
 
 @nb.njit(cache=True, nogil=True)

@@ -1,0 +1,1 @@
+"""The ``memory`` sink: blocks kept in memory (see ``README.md``)."""

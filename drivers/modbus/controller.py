@@ -3,7 +3,7 @@
 It serves one register map holding two rings: the *input* ring, which it fills with the
 simulator's body-frame readings and attitude (what a real controller would publish), and the
 *output* ring, which quatd (in client mode) writes its corrected samples into.  Both use the
-layout of ``quatd.drivers.modbus.driver``.
+layout of ``quatd.drivers.modbus.slots``.
 
     python -m quatd.drivers.modbus.controller --port 5020 --rate 1024 --sensors 4 --seconds 20 \\
         [--epoch UNIX_TIME]
@@ -22,12 +22,11 @@ import time
 
 import numpy as np
 from quatd.drivers.modbus import registers as mr
-from quatd.drivers.modbus.driver import (
+from quatd.drivers.modbus.config import ModbusConfig, RegisterMap
+from quatd.drivers.modbus.io import ServerIO
+from quatd.drivers.modbus.slots import (
     NO_SAMPLE,
     Counter,
-    ModbusConfig,
-    RegisterMap,
-    ServerIO,
     decode_out,
     map_size,
     slot_registers,

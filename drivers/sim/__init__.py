@@ -1,0 +1,1 @@
+"""The ``sim`` source: the simulated controller, with ground truth (see ``README.md``)."""

@@ -32,83 +32,10 @@ from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator
+from quatd.drivers.sim.motion import Motion, quaternion_matrix, table_matrices
 
 from quatd.stream.config import Strict, TableConfig
 from quatd.stream.plugins import Readings, Source
-
-_BASE_FREQS = np.array([1.1, 1.7, 2.3, 0.7, 0.9, 1.3])  # Hz: x, y, z, roll, pitch, yaw
-
-
-def elementary(axis: int, theta: np.ndarray) -> np.ndarray:
-    """Right-handed rotation matrices (n, 3, 3) about ``axis`` (0 = x, 1 = y, 2 = z)."""
-    c, s = np.cos(theta), np.sin(theta)
-    m = np.zeros((len(theta), 3, 3))
-    a, b = [(1, 2), (2, 0), (0, 1)][axis]
-    m[:, axis, axis] = 1.0
-    m[:, a, a] = c
-    m[:, b, b] = c
-    m[:, a, b] = -s
-    m[:, b, a] = s
-    return m
-
-
-def table_matrices(order: str, angles: np.ndarray) -> np.ndarray:
-    """``R = R_a(θ_a) R_b(θ_b) R_c(θ_c)`` for order ``"abc"``; angles (n, 3) roll/pitch/yaw."""
-    o = {"body": "xyz", "world": "zyx"}.get(order, order)
-    axes = ["xyz".index(ch) for ch in o]
-    r = elementary(axes[0], angles[:, axes[0]])
-    for ax in axes[1:]:
-        r = r @ elementary(ax, angles[:, ax])
-    return r
-
-
-def quaternion_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit scalar-first quaternion (textbook form)."""
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-class Motion:
-    """Six normalised DOF signals in [-1, 1] as a function of time (seconds)."""
-
-    COMPONENTS = 24
-
-    def __init__(self, profile: str, seed: int, f_low: float, f_high: float,
-                 period: float) -> None:
-        rng = np.random.default_rng(seed)
-        self.profile = profile
-        self.period = period
-        self.f_low, self.f_high = f_low, f_high
-        self.phase = rng.uniform(0, 2 * np.pi, 6)
-        self.freqs = rng.uniform(f_low, f_high, (6, self.COMPONENTS))
-        self.phases = rng.uniform(0, 2 * np.pi, (6, self.COMPONENTS))
-
-    def _random(self, t: np.ndarray) -> np.ndarray:
-        arg = 2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None]
-        y = np.sin(arg).sum(axis=1) / math.sqrt(self.COMPONENTS)  # rms 1/√2
-        return np.tanh(y)  # soft limit: |x| < 1 always
-
-    def __call__(self, t: np.ndarray) -> np.ndarray:
-        """(6, n): x, y, z translation then roll, pitch, yaw, each in [-1, 1]."""
-        if self.profile == "sine":
-            return np.sin(2 * np.pi * _BASE_FREQS[:, None] * t[None, :] + self.phase[:, None])
-        if self.profile == "sweep":
-            k = self.f_high / self.f_low
-            tau = np.mod(t, self.period)
-            ph = 2 * np.pi * self.f_low * self.period / math.log(k) * (
-                k ** (tau / self.period) - 1.0)
-            return np.sin(ph[None, :] + self.phase[:, None])
-        x = self._random(t)
-        if self.profile == "seismic":
-            tau = np.mod(t, self.period) / self.period
-            env = np.where(tau < 0.1, (tau / 0.1) ** 2,
-                           np.where(tau < 0.4, 1.0, np.exp(-6.0 * (tau - 0.4))))
-            x = x * env[None, :]
-        return x
 
 
 class SimSource(Source):
@@ -150,8 +77,8 @@ class SimSource(Source):
                 raise ValueError("f_high_hz must be above f_low_hz")
             return self
 
-    def __init__(self, options: Config, table: TableConfig) -> None:
-        super().__init__(options, table)
+    def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
+        super().__init__(options, table, channels)
         o = options
         self.rate = table.sample_rate_hz
         self.k = table.sensors

@@ -6,11 +6,13 @@ Layout of a file::
     [assembler]      # how accelerometer and attitude readings are joined
     [daemon]         # service options (optional)
     [[source]]       # one or more: driver = "sim" | "udp" | ... plus that driver's keys
+    [[stage]]        # none or more, after the corrector: driver = ... plus its keys
     [[sink]]         # one or more: driver = "memory" | "udp" | ... plus that driver's keys
 
 Each driver declares its own pydantic model (``Driver.Config``); its keys are validated
-against it and reported under ``source.N.key`` / ``sink.N.key``.  ``load_config`` raises
-``ConfigError`` whose ``problems`` are ``"key.path: message"`` strings, all of them.
+against it and reported under ``source.N.key`` / ``stage.N.key`` / ``sink.N.key``.
+``load_config`` raises ``ConfigError`` whose ``problems`` are ``"key.path: message"``
+strings, all of them.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -72,6 +74,10 @@ class Mount(Strict):
         return euler_to_quaternion(np.radians(np.asarray(self.euler_deg)), self.order)
 
 
+#: a coordinate in metres: finite, within 100 m of the reference point
+FiniteMetres = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)]
+
+
 class TableConfig(Strict):
     """The table: its sensors and how their data is to be corrected."""
 
@@ -87,6 +93,10 @@ class TableConfig(Strict):
     #: g): a sensor at rest measures +1 g up.
     gravity: float = Field(0.0, ge=0.0, le=100.0)
     mount: list[Mount] = Field(default_factory=list)
+    #: each sensor's position from the table's reference point, metres, body (table) frame:
+    #: ``[[x, y, z], ...]``, one per sensor (for stages that need the geometry)
+    position: list[tuple[FiniteMetres, FiniteMetres, FiniteMetres]] = Field(
+        default_factory=list)
 
     @field_validator("order")
     @classmethod
@@ -96,10 +106,12 @@ class TableConfig(Strict):
         return v.lower()
 
     @model_validator(mode="after")
-    def _mount_len(self) -> TableConfig:
-        if self.mount and len(self.mount) != self.sensors:
-            raise ValueError(f"mount: expected {self.sensors} entries (one per sensor), "
-                             f"got {len(self.mount)}")
+    def _per_sensor(self) -> TableConfig:
+        for key in ("mount", "position"):
+            n = len(getattr(self, key))
+            if n and n != self.sensors:
+                raise ValueError(f"{key}: expected {self.sensors} entries (one per sensor), "
+                                 f"got {n}")
         return self
 
     def mount_quaternions(self) -> np.ndarray | None:
@@ -154,9 +166,8 @@ class DaemonConfig(Strict):
     idle_flush_s: float = Field(0.1, gt=0, le=60)
     #: when frames arrive paced at the sample rate, sleep while a block fills instead of
     #: waking for every frame, and be back in ``select`` before its last frame is due
-    #: (``quatd.stream.pipeline``): a fraction of the wake-ups.  Off: a wake per frame; with a
-    #: CAN source's ``burst = 1`` that is 1.5× the CPU and ~10 µs less p50 latency on our
-    #: test machine (README, [daemon])
+    #: (``quatd.stream.wakeup``): a fraction of the wake-ups, for some latency (the trade
+    #: is measured in BENCHMARKS.md).  Off: a wake per frame.
     coalesce_wakeups: bool = True
 
 
@@ -175,6 +186,8 @@ class Config(Strict):
     assembler: AssemblerConfig = Field(default_factory=AssemblerConfig)
     daemon: DaemonConfig = Field(default_factory=DaemonConfig)
     source: list[DriverSection] = Field(min_length=1)
+    #: stages after the corrector, in order (``quatd.stream.plugins.Stage``)
+    stage: list[DriverSection] = Field(default_factory=list)
     sink: list[DriverSection] = Field(min_length=1)
 
 
@@ -200,11 +213,12 @@ def validate(data: dict[str, Any], source: str = "configuration",
              base_dir: str | Path | None = None) -> tuple[Config, dict]:
     """Validate a parsed configuration; returns it and the per-driver option models.
 
-    The second value maps ``("source" | "sink", index)`` to the driver's validated
+    The second value maps ``("source" | "stage" | "sink", index)`` to the driver's validated
     ``Config`` instance.  Relative paths in driver sections (a DBC file) are resolved
     against ``base_dir`` (the configuration file's folder).  Raises ``ConfigError`` with
     every problem found.
     """
+    from quatd.stream.channels import check_added, table_channels
     from quatd.stream.plugins import find_driver
 
     problems: list[str] = []
@@ -214,16 +228,16 @@ def validate(data: dict[str, Any], source: str = "configuration",
     except ValidationError as err:
         problems.extend(_format(err))
     options: dict[tuple[str, int], BaseModel] = {}
-    for kind in ("source", "sink"):
+    classes: dict[tuple[str, int], type] = {}
+    for kind in ("source", "stage", "sink"):
         sections = data.get(kind) if isinstance(data, dict) else None
         if not isinstance(sections, list):
             continue
         for idx, sec in enumerate(sections):
             if not isinstance(sec, dict) or not isinstance(sec.get("driver"), str):
                 continue  # already reported by the model above
-            name = sec["driver"]
             try:
-                cls = find_driver(kind, name)
+                cls = find_driver(kind, sec["driver"])
             except LookupError as exc:
                 problems.append(f"{kind}.{idx}.driver: {exc}")
                 continue
@@ -234,10 +248,16 @@ def validate(data: dict[str, Any], source: str = "configuration",
             except ValidationError as err:
                 problems.extend(_format(err, f"{kind}.{idx}."))
                 continue
-            check = getattr(cls, "check", None)
-            if check is not None and cfg is not None:  # driver checks that need the table
-                problems.extend(_prefixed(f"{kind}.{idx}", p)
-                                for p in check(options[(kind, idx)], cfg.table))
+            classes[(kind, idx)] = cls
+    if cfg is not None:  # checks that need the table and the pipeline's channels
+        added = [spec for (kind, idx), cls in classes.items() if kind == "stage"
+                 for spec in cls.channels(options[(kind, idx)], cfg.table)]
+        problems.extend(f"stage: {p}" for p in check_added(added))
+        channels = {c.name: c for c in [*table_channels(cfg.table.sensors, cfg.table.dtype),
+                                        *added]}
+        for (kind, idx), cls in classes.items():
+            problems.extend(_prefixed(f"{kind}.{idx}", p)
+                            for p in cls.check(options[(kind, idx)], cfg.table, channels))
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options

@@ -1,4 +1,4 @@
-"""The corrector: runs the Numba kernel over a Block, mounting rotation folded in.
+"""The corrector, the pipeline's first stage: the Numba kernel over a block, mounting folded in.
 
 Per sample: ``world = R(q · mount_k) · accel`` (article Eq. 13 / 15), then ``gravity`` is
 subtracted from world z.  Gravity convention: a DC-coupled accelerometer at rest measures the
@@ -17,42 +17,57 @@ import numpy as np
 from quatd.rotation import compiled, kernel
 from quatd.rotation.conventions import normalize_mount, parse_order
 from quatd.stream.block import Block
+from quatd.stream.config import AssemblerConfig, Strict, TableConfig
+from quatd.stream.metrics import Counters
+from quatd.stream.plugins import Stage
 
 
-class Corrector:
-    """Correct blocks in place: fills ``block.world`` and ORs status bits."""
+class Corrector(Stage):
+    """Correct blocks in place: fills ``world`` and ORs ``INVALID_INPUT`` into ``status``;
+    the invalid samples are counted in the pipeline's ``invalid``."""
 
-    def __init__(self, order: str, sensors: int, block_size: int,
-                 mount: np.ndarray | None = None, gravity: float = 0.0,
-                 accel_limit: float = np.inf, angle_limit: float = np.inf) -> None:
-        self.plan = kernel.make_plan(parse_order(order), sensors,
-                                     None if mount is None else normalize_mount(mount, sensors),
-                                     gravity=float(gravity), accel_limit=accel_limit,
-                                     angle_limit=angle_limit, passthrough=True)
-        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(block_size, kernel.CHUNK))
-        #: the block ``warm`` was given and its kernel, bound to its types
-        #: (``quatd.rotation.compiled``)
-        self._block: Block | None = None
-        self._kernel: Callable[..., int] | None = None
+    class Config(Strict):
+        pass
+
+    def __init__(self, table: TableConfig, assembler: AssemblerConfig,
+                 counters: Counters | None = None) -> None:
+        super().__init__(self.Config(), table)
+        self.plan = kernel.make_plan(
+            parse_order(table.order), table.sensors,
+            None if not table.mount else normalize_mount(table.mount_quaternions(),
+                                                         table.sensors),
+            gravity=float(table.gravity), accel_limit=assembler.accel_limit,
+            angle_limit=np.radians(assembler.angle_limit_deg), passthrough=True)
+        self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(table.block_size, kernel.CHUNK))
+        self.totals = counters or Counters()
+        #: per block slot: the kernel bound to that block's types (``quatd.rotation.compiled``)
+        self._kernels: list[Callable[..., int] | None] = []
+
+    def process(self, block: Block) -> None:
+        self.totals.invalid += self(block)
 
     def __call__(self, block: Block) -> int:
         """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
-        kern = self._kernel if block is self._block else None
+        kernels, slot = self._kernels, block.slot
+        kern = kernels[slot] if slot < len(kernels) else None
         return (kern or _dispatcher(block))(block.quat if block.use_quat else block.angles,
                                             block.accel, block.world, block.status, block.n,
                                             self.plan, self.scratch)
 
     def warm(self, block: Block) -> None:
-        """Load the kernel for this block's types and bind it to them (call before reporting
-        ready): later calls with this block skip Numba's per-call type dispatch."""
+        """Load the kernel for this block's types and bind it to them: later calls with this
+        block skip Numba's per-call type dispatch."""
         n, block.n = block.n, 1
         try:
-            self._kernel = compiled.bind(_dispatcher(block),
-                                         block.quat if block.use_quat else block.angles,
-                                         block.accel, block.world, block.status, block.n,
-                                         self.plan, self.scratch)
-            self._block = block
-            self(block)
+            kern = compiled.bind(_dispatcher(block),
+                                 block.quat if block.use_quat else block.angles,
+                                 block.accel, block.world, block.status, block.n,
+                                 self.plan, self.scratch)
+            kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
+                 block.status, block.n, self.plan, self.scratch)
+            while len(self._kernels) <= block.slot:
+                self._kernels.append(None)
+            self._kernels[block.slot] = kern
         finally:
             block.n = n
             block.status[:] = 0

@@ -34,6 +34,7 @@ class Counters:
     #: (yet) confirmed: a late duplicate, a corrupted counter, a restart's first readings
     unconfirmed: int = 0
     sink_errors: int = 0  #: exceptions raised by sinks (counted, never fatal)
+    stage_errors: int = 0  #: exceptions raised by stages (their channels NaN for the block)
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)

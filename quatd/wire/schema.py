@@ -28,21 +28,29 @@ key         type        meaning
 ``data``    bin         n × k × 3 of ``dtype``, C order (sample, sensor, axis): the vectors
 ==========  ==========  ==============================================================
 
+Optional, when a sink publishes channels a stage adds (``[[sink]] channels = ["dof"]``):
+``channels`` (a map: name → ``{"dtype": "<f8", "shape": [6]}``, before ``seq``) and, for
+each, a bin field of that name (n × shape of that dtype, C order), before ``data``.  A
+reader that does not know them ignores them.
+
 ``data`` is always the last key, so its bytes are the datagram's last ``n·k·3·itemsize``
-bytes: a reader can view them in place (``quatd.wire.client`` does).  A block that would exceed
+bytes: a reader can view them in place (``quatd.client`` does).  A block that would exceed
 ``MAX_DATAGRAM`` is refused when the configuration is checked.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import msgpack
 import numpy as np
 
 from quatd.rotation import compiled
 from quatd.stream.block import Block
+from quatd.stream.channels import ChannelSpec
 from quatd.wire import writer as wire_writer
 
 SCHEMA_VERSION = 1
@@ -52,10 +60,14 @@ _HEADER_ALLOWANCE = 400
 _DTYPES = {"float32": "<f4", "float64": "<f8"}
 
 
-def datagram_size(n: int, k: int, dtype: str, angles: bool = False) -> int:
+def datagram_size(n: int, k: int, dtype: str, angles: bool = False,
+                  channels: Sequence[ChannelSpec] = ()) -> int:
     """Upper bound of a block datagram's size in bytes."""
     item = np.dtype(_DTYPES.get(dtype, dtype)).itemsize
-    return _HEADER_ALLOWANCE + n * (8 + 8 + 2 + (24 if angles else 0)) + n * k * 3 * item
+    extra = sum(64 + len(c.name) + 5 + n * c.width * np.dtype(c.dtype).itemsize
+                for c in channels)
+    return (_HEADER_ALLOWANCE + extra + n * (8 + 8 + 2 + (24 if angles else 0))
+            + n * k * 3 * item)
 
 
 class Encoder:
@@ -68,20 +80,26 @@ class Encoder:
     """
 
     def __init__(self, table_id: str, rate: float, order: str, units: str, sensors: int,
-                 dtype: str, frame: str = "world", with_angles: bool = False) -> None:
+                 dtype: str, frame: str = "world", with_angles: bool = False,
+                 channels: Sequence[ChannelSpec] = ()) -> None:
         if not np.little_endian:
             raise NotImplementedError("the block datagram is written from the block's "
                                       "memory: a little-endian host is needed")
         self.frame = frame
         self.with_angles = with_angles
         self.k = sensors
+        self.extra = list(channels)
         pk = msgpack.Packer(use_bin_type=True)
         head = {"v": SCHEMA_VERSION, "table": table_id}
         mid = {"rate": float(rate)}
         self._dtype = np.dtype(_DTYPES.get(dtype, dtype)).newbyteorder("<")
         tail = {"k": sensors, "frame": frame, "order": order, "units": units,
                 "dtype": self._dtype.str}
-        self._names = ["seq", "t", "status", *(["angles"] if with_angles else []), "data"]
+        if self.extra:
+            tail["channels"] = {c.name: {"dtype": np.dtype(c.dtype).newbyteorder("<").str,
+                                         "shape": list(c.shape)} for c in self.extra}
+        self._names = ["seq", "t", "status", *(["angles"] if with_angles else []),
+                       *(c.name for c in self.extra), "data"]
         scalars = 6  # block, seq0, t0, n, recv_ns, sent_ns: see wire_writer.write_block
         entries = len(head) + len(mid) + len(tail) + scalars + len(self._names)
 
@@ -95,43 +113,55 @@ class Encoder:
         self._consts = np.frombuffer(b"".join(pieces), dtype=np.uint8)
         self._cuts = np.cumsum([0, *(len(x) for x in pieces)]).astype(np.int64)
         self._fbits = np.zeros(1)
-        self._write = wire_writer.write_block  # bound to a block's types by _bind
-        self._block: Block | None = None
+        #: per block slot: (the block, its fields' byte views, the bound writer)
+        self._bound: list[tuple[Block, tuple[np.ndarray, ...], Any] | None] = []
+        self._rows = np.zeros(0, dtype=np.int64)
+        self._out = np.zeros(0, dtype=np.uint8)
+        self._view = memoryview(self._out)
 
-    def _bind(self, block: Block) -> None:
-        """Byte views of the block's arrays and an output buffer, made once per block
-        object (it is reused)."""
+    def _bind(self, block: Block) -> tuple[Block, tuple[np.ndarray, ...], Any]:
+        """Byte views of the block's arrays (and, the first time, the output buffer and the
+        writer bound to their types), made once per block of the pool."""
         vec = block.world if self.frame == "world" else block.accel
         arrays = {"seq": block.seq, "t": block.t, "status": block.status,
                   "angles": block.angles, "data": vec}
+        for c in self.extra:
+            arrays[c.name] = block.channels[c.name]
         chosen = [arrays[name] for name in self._names]
         if not all(a.flags.c_contiguous for a in chosen):
             raise ValueError("the block's arrays must be C-contiguous")
         if vec.dtype != self._dtype or vec.shape[1] != self.k:
             raise ValueError(f"encoder for {self.k} sensors of {self._dtype.str}, block has "
                              f"{vec.shape[1]} of {vec.dtype.str}")
-        self._fields = tuple(a.reshape(-1).view(np.uint8) for a in chosen)
-        self._rows = np.array([a.nbytes // a.shape[0] for a in chosen], dtype=np.int64)
+        fields = tuple(a.reshape(-1).view(np.uint8) for a in chosen)
+        rows = np.array([a.nbytes // a.shape[0] for a in chosen], dtype=np.int64)
         # the largest datagram of this block: constants, six scalars of at most 9 bytes,
         # and per field a bin32 header and every row
-        most = len(self._consts) + 6 * 9 + sum(5 + block.size * int(r) for r in self._rows)
-        self._out = np.zeros(most, dtype=np.uint8)
-        self._view = memoryview(self._out)
+        most = len(self._consts) + 6 * 9 + sum(5 + block.size * int(r) for r in rows)
+        if len(self._out) < most or not np.array_equal(rows, self._rows):
+            self._out = np.zeros(most, dtype=np.uint8)
+            self._view = memoryview(self._out)
+            self._rows = rows
         # loaded or compiled now, for exactly these types (no per-call dispatch)
-        self._write = compiled.bind(wire_writer.write_block, self._out, self._consts,
-                                    self._cuts, block.index, block.seq, block.t,
-                                    block.recv_ns, 0, block.n, self._fields, self._rows,
-                                    self._fbits)
-        self._block = block
+        write = compiled.bind(wire_writer.write_block, self._out, self._consts, self._cuts,
+                              block.index, block.seq, block.t, block.recv_ns, 0, block.n,
+                              fields, self._rows, self._fbits)
+        entry = (block, fields, write)
+        while len(self._bound) <= block.slot:
+            self._bound.append(None)
+        self._bound[block.slot] = entry
+        return entry
 
     def encode_into(self, block: Block) -> memoryview:
         """The datagram for ``block`` (its first ``n`` rows), as a view of the encoder's
         buffer: valid until the next call."""
-        if block is not self._block:
-            self._bind(block)
-        size = self._write(self._out, self._consts, self._cuts, block.index, block.seq,
-                           block.t, block.recv_ns, time.monotonic_ns(), block.n,
-                           self._fields, self._rows, self._fbits)
+        bound, slot = self._bound, block.slot
+        entry = bound[slot] if slot < len(bound) else None
+        if entry is None or entry[0] is not block:
+            entry = self._bind(block)
+        size = entry[2](self._out, self._consts, self._cuts, block.index, block.seq,
+                        block.t, block.recv_ns, time.monotonic_ns(), block.n, entry[1],
+                        self._rows, self._fbits)
         return self._view[:size]
 
     def encode(self, block: Block) -> bytes:
@@ -161,8 +191,10 @@ class BlockMessage:
     status: np.ndarray
     data: np.ndarray  # (n, k, 3)
     angles: np.ndarray | None = None
-    #: blocks lost between the previous message and this one (set by ``quatd.wire.client``)
+    #: blocks lost between the previous message and this one (set by ``quatd.client``)
     missed_before: int = 0
+    #: channels a stage added, if the sender publishes them: name → (n, *shape) view
+    channels: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def block(self) -> int:
@@ -206,6 +238,12 @@ def decode(datagram: bytes) -> BlockMessage:
                             f"n={n}, got {len(raw) if isinstance(raw, bytes) else raw!r}")
         a = np.frombuffer(raw, dtype=dt)
         arrays[key] = a.reshape(n, 3) if width == 3 else a
+    chans: dict[str, np.ndarray] = {}
+    described = msg.get("channels", {})
+    if not isinstance(described, dict):
+        raise WireError(f"field 'channels': expected a map, got {type(described).__name__}")
+    for name, desc in described.items():
+        chans[name] = _channel(msg.pop(name, None), name, desc, n)
     raw = msg.pop("data", None)
     nbytes = n * k * 3 * dtype.itemsize
     if type(raw) is not bytes or len(raw) != nbytes:
@@ -215,4 +253,19 @@ def decode(datagram: bytes) -> BlockMessage:
     data = np.frombuffer(datagram, dtype=dtype, count=n * k * 3,
                          offset=len(datagram) - nbytes).reshape(n, k, 3)
     return BlockMessage(msg, arrays["seq"], arrays["t"], arrays["status"], data,
-                        arrays["angles"])
+                        arrays["angles"], channels=chans)
+
+
+def _channel(raw: object, name: object, desc: object, n: int) -> np.ndarray:
+    """The (n, *shape) view of a channel field described in the ``channels`` map."""
+    try:
+        dt = np.dtype(desc["dtype"])  # type: ignore[index]
+        shape = tuple(int(x) for x in desc["shape"])  # type: ignore[index]
+    except Exception:
+        raise WireError(f"channel {name!r}: bad description {desc!r}") from None
+    if dt.kind not in "iuf" or dt.byteorder == ">" or any(x < 0 for x in shape):
+        raise WireError(f"channel {name!r}: unsupported dtype or shape {desc!r}")
+    size = n * int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if type(raw) is not bytes or len(raw) != size:
+        raise WireError(f"channel {name!r}: expected {size} bytes for n={n}")
+    return np.frombuffer(raw, dtype=dt).reshape(n, *shape)

@@ -1,0 +1,62 @@
+"""The bench's CAN floor: a block of N input frames collected, then sent back unchanged.
+
+    python -m quatd.drivers.can.relay --channel 239.74.163.20 --port 43200 --block 8 \\
+        --in-id 0x100 --out-id 0x300
+
+CAN FD over python-can's udp_multicast, read and written through the same socket-level path
+quatd's CAN driver uses (``drivers.can.mcast``) and the same kernel filter, so the floor is
+not python-can's per-frame overhead.  Prints ``ready`` once listening; exits 0 on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+
+import can
+from quatd.drivers.can import kernel_filter as can_filter
+from quatd.drivers.can import mcast as can_mcast
+
+
+def _stop(*_: object) -> None:
+    raise SystemExit(0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m quatd.drivers.can.relay",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--channel", required=True)
+    ap.add_argument("--port", type=int, required=True)
+    ap.add_argument("--block", type=int, required=True)
+    ap.add_argument("--in-id", type=lambda x: int(x, 0), required=True)
+    ap.add_argument("--out-id", type=lambda x: int(x, 0), required=True)
+    args = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port, fd=True)
+    can_filter.attach(can_filter.bus_socket(bus), [args.in_id])
+    rx = can_mcast.reader(bus)
+    writers: dict[int, can_mcast.FastWriter] = {}  # by payload length
+    held: list[bytes] = []
+    print("ready", flush=True)
+    try:
+        while True:
+            frame = rx.recv(1.0)
+            if frame is None or frame.arbitration_id != args.in_id:
+                continue
+            held.append(frame.data)
+            if len(held) == args.block:
+                for data in held:
+                    w = writers.get(len(data))
+                    if w is None:
+                        w = writers[len(data)] = can_mcast.writer(bus, can.Message(
+                            arbitration_id=args.out_id, is_extended_id=False, is_fd=True,
+                            bitrate_switch=True, data=data))
+                    w.send(data)
+                held.clear()
+    finally:
+        bus.shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

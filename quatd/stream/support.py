@@ -1,0 +1,81 @@
+"""What every driver needs and should not write again: backoff, throttled logging, counters.
+
+* ``Backoff``: capped exponential backoff between attempts to reach something that failed
+  (a bus, a controller, a listener): never a busy loop, and back to the shortest delay
+  once it works.
+* ``throttled``: count a recurring problem and log it on its 1st, 2nd, 4th, 8th ...
+  occurrence, so a flood of bad frames costs a few log lines, not one per frame.
+* ``SeqUnwrapper``: a wrapping N-bit sample counter as a monotonically increasing number.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+
+class Backoff:
+    """Delays between attempts: ``min_s``, doubling after each failure up to ``max_s``."""
+
+    def __init__(self, min_s: float, max_s: float) -> None:
+        self.min_s = min_s
+        self.max_s = max(max_s, min_s)
+        self.delay = min_s
+        self.next_try = 0.0
+
+    def ready(self) -> bool:
+        """Whether an attempt may be made now."""
+        return time.monotonic() >= self.next_try
+
+    def failed(self) -> float:
+        """An attempt failed: the next is allowed after the current delay, which doubles.
+        Returns that delay (s)."""
+        delay = self.delay
+        self.next_try = time.monotonic() + delay
+        self.delay = min(delay * 2, self.max_s)
+        return delay
+
+    def succeeded(self) -> None:
+        self.delay = self.min_s
+        self.next_try = 0.0
+
+    def wait_s(self) -> float:
+        """Seconds until the next attempt is allowed (0: now)."""
+        return max(0.0, self.next_try - time.monotonic())
+
+
+def throttled(log: logging.Logger, counters: dict[str, int], key: str, msg: str,
+              *args: object, level: int = logging.WARNING, n: int = 1) -> int:
+    """Add ``n`` to ``counters[key]``; log ``msg % args`` with ``(N so far)`` appended when
+    the count has just reached a power of two.  Returns the new count."""
+    before = counters.get(key, 0)
+    count = counters[key] = before + n
+    if count.bit_length() > before.bit_length():  # crossed 1, 2, 4, 8 ...
+        log.log(level, msg + " (%d so far)", *args, count)
+    return count
+
+
+class SeqUnwrapper:
+    """Turns a wrapping ``bits``-wide counter into a monotonically increasing int.
+
+    A step backwards of less than half the range is taken as reordering (a smaller
+    unwrapped value); anything else as forward progress across the wrap.
+    """
+
+    def __init__(self, bits: int) -> None:
+        self.mod = 1 << bits
+        self.last: int | None = None
+        self.base = 0
+
+    def __call__(self, raw: int) -> int:
+        raw %= self.mod
+        if self.last is None:
+            self.last = raw
+            return raw
+        delta = (raw - self.last) % self.mod
+        if delta >= self.mod // 2:  # behind the newest: reordered or late
+            return self.base + self.last - (self.mod - delta)
+        if raw < self.last:
+            self.base += self.mod
+        self.last = raw
+        return self.base + raw
