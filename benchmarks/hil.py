@@ -151,7 +151,15 @@ def write_markdown(out: dict, quick: bool) -> None:
                      f"{late.get('p99', math.nan):.0f} | {r['cpu_percent']:.0f} |")
     lines += ["", "Kernel, pipeline, CAN codec and UDP micro-benchmarks: `make bench` "
               "(JSON in `benchmarks/results/`).", ""]
-    (ROOT / "BENCHMARKS.md").write_text("\n".join(lines))
+    path = ROOT / "BENCHMARKS.md"
+    old = path.read_text() if path.exists() else ""
+    if KEPT in old:  # the figures measured by hand, each with its commit, are kept
+        lines += [KEPT + old.split(KEPT, 1)[1].rstrip("\n"), ""]
+    path.write_text("\n".join(lines))
+
+
+#: the line after which BENCHMARKS.md holds figures measured by hand (kept by this script)
+KEPT = "<!-- measured by hand below: kept when this file is generated -->"
 
 
 if __name__ == "__main__":

@@ -1,8 +1,12 @@
 """``quatd.client``: the control loop's side of the UDP sink (``quatd.wire.client``).
 
-Kept at this name because users' scripts import ``quatd.client.Subscriber``.
+    from quatd.client import Subscriber     # in a script
+    python -m quatd.client 127.0.0.1:9100   # from a shell: a line a second
 """
 
-from quatd.wire.client import Subscriber
+from quatd.wire.client import Subscriber, main
 
-__all__ = ["Subscriber"]
+__all__ = ["Subscriber", "main"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -35,7 +35,8 @@ def scipy_apply(order: str, angles: np.ndarray, vectors: np.ndarray,
 
 @pytest.fixture(scope="session")
 def multicast_on_loopback():
-    """Route 239.0.0.0/8 to lo (DESIGN §6) for the test, and remove it if we added it."""
+    """Route 239.0.0.0/8 to lo for the test (CAN over udp_multicast must stay on this host),
+    and remove it if we added it."""
     route = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
     have = subprocess.run(["ip", "route", "get", "239.74.163.9"], capture_output=True,
                           text=True)

@@ -32,6 +32,9 @@ class UdpPeer(Peer):
                                frame="body", with_angles=True)
         self.tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.tx.connect(("127.0.0.1", self.in_port))
+        # load the datagram writer now: compiled at the first send, it made that send seconds
+        # late, and the controller's catch-up burst then looked like the daemon's latency
+        self.encoder.encode(self.block)
 
     def sections(self) -> dict[str, Any]:
         return {"source": [{"driver": "udp", "address": f"127.0.0.1:{self.in_port}",

@@ -90,3 +90,7 @@ def print_summary(res: dict) -> None:
           f"relay p50 {rl['p50']:.0f} µs  p99 {rl['p99']:.0f} µs   ratio p50 "
           f"{res['latency_ratio_p50']:.2f}  p99 {res['latency_ratio_p99']:.2f}")
     print(f"  cpu      quatd {res['cpu_percent']:.1f} %  relay {res['relay_cpu_percent']:.1f} %")
+    late = res.get("controller_late_us", {})
+    if late.get("p99", 0.0) > 1000.0:  # it sent in bursts: what queued is the bench's
+        print(f"  note     the controller sent up to {late['max'] / 1e3:.1f} ms late (p99 "
+              f"{late['p99'] / 1e3:.1f} ms): latency then includes its catching up")

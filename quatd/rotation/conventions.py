@@ -1,7 +1,7 @@
 """Public rotation API: Euler angles → quaternions, and body → world correction of vectors.
 
-Conventions (every function here follows them; see DESIGN.md §2)
------------------------------------------------------------------
+Conventions (every function here follows them; also in the README)
+-------------------------------------------------------------------
 * ``angles`` rows are ``(roll α about x, pitch β about y, yaw γ about z)`` in **radians**.
 * Quaternions are **scalar-first** ``(q1, q2, q3, q4) = (w, x, y, z)`` as in the article.
   (scipy's ``Rotation.as_quat()`` is scalar-last: convert at that boundary.)

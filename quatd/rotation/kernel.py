@@ -187,12 +187,10 @@ def rotation_matrix(q1: float, q2: float, q3: float, q4: float, conjugate: bool)
 #      sensors, so a bad value never reaches another sample or sensor.
 #
 # The scalars and mounting matrices a kernel needs come in one float64 ``plan`` array
-# (``make_plan``): numba's dispatch costs ~0.1 µs per argument, a third of a 64-sample
-# block's budget.  Measured per pass at N = 64, K = 4 (this 2 GHz Zen 1 VM, in a compiled
-# loop): sincos 0.45 µs, matrices 0.29, rotation 0.61, check 0.28.  Passing each pass its
-# chunk's views (start 0) instead of the block and an offset saved 0.25 µs per call, and
-# reading the coefficient runs through slices (not ``c[k * cap + t]``, whose index LLVM
-# cannot prove non-negative) 0.2 µs in the rotation.
+# (``make_plan``): numba's dispatch costs per argument, and a block's budget is small.
+# Each pass gets its chunk's own views (start 0), not the block and an offset, and reads
+# the coefficient runs through slices (not ``c[k * cap + t]``, whose index LLVM cannot
+# prove non-negative): both compile to tighter loops (per-pass figures: BENCHMARKS.md).
 
 #: float64 elements of kernel scratch per sample of a chunk: 3 half angles, 3 sines,
 #: 3 cosines and the 9 matrix coefficients.

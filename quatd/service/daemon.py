@@ -32,8 +32,9 @@ import time
 from pathlib import Path
 
 from quatd.service import rt
-from quatd.service.control import ControlServer, MetricsServer, default_socket_path
+from quatd.service.control import ControlServer, default_socket_path
 from quatd.service.notify import Notifier, watchdog_interval
+from quatd.service.prometheus import MetricsServer
 from quatd.stream.config import Config, ConfigError, load_config
 from quatd.stream.pipeline import Pipeline
 

@@ -1,6 +1,6 @@
 """Control-loop side: subscribe to quatd's block datagrams and get NumPy arrays.
 
-    from quatd.wire.client import Subscriber
+    from quatd.client import Subscriber
 
     with Subscriber("127.0.0.1:9100", timeout=0.5) as sub:
         for msg in sub:                 # stops after `timeout` s without data
@@ -13,18 +13,24 @@ is referenced.  Gap detection uses the block sequence number: ``missed_before`` 
 ``Subscriber.missed`` count lost blocks; a sender restart (block number going back) is
 counted in ``restarts``, not as a gap.  Malformed datagrams are counted in ``malformed`` and
 skipped.  The schema is documented in ``quatd.wire.schema``.
+
+From a shell, ``python -m quatd.client ADDRESS`` prints a line per second: blocks and
+samples received, the status bits seen, blocks missed, and the latest world sample.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import logging
 import os
 import select
 import socket
+import sys
 import time
 from collections.abc import Iterator
 
+from quatd.stream.status import Status
 from quatd.wire import schema as wire
 from quatd.wire.netaddr import bind_datagram, parse_address
 
@@ -107,3 +113,68 @@ class Subscriber:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class Watch:
+    """What ``python -m quatd.client`` prints: one line per interval of received blocks."""
+
+    def __init__(self) -> None:
+        self.blocks = self.samples = self.missed = 0
+        self.bits = {b: 0 for b in Status}
+        self.ok = 0
+        self.last: wire.BlockMessage | None = None
+
+    def add(self, msg: wire.BlockMessage) -> None:
+        self.blocks += 1
+        self.samples += msg.n
+        self.missed += msg.missed_before
+        st = msg.status
+        self.ok += int((st == 0).sum())
+        for b in self.bits:
+            self.bits[b] += int(((st & int(b)) != 0).sum())
+        self.last = msg
+
+    def line(self, seconds: float) -> str:
+        if self.last is None:
+            return "no data"
+        m = self.last
+        flagged = ", ".join(f"{b.name} {n}" for b, n in self.bits.items() if n)
+        w = m.data[-1, 0] if m.n else None
+        vec = "" if w is None else (f"  latest seq {int(m.seq[-1])} {m.header.get('frame')}"
+                                    f"[0] = ({w[0]:+.4f}, {w[1]:+.4f}, {w[2]:+.4f}) "
+                                    f"{m.header.get('units', '')}")
+        return (f"{self.blocks} blocks  {self.samples / seconds:.0f} samples/s  "
+                f"status ok {self.ok}{', ' + flagged if flagged else ''}  "
+                f"missed {self.missed} blocks{vec}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m quatd.client",
+                                 description="Watch a quatd udp sink's blocks: a line a second.")
+    ap.add_argument("address", help="where the udp sink sends: 127.0.0.1:9100, unix:PATH, ...")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="stop after this long (default: until interrupted)")
+    ap.add_argument("--interval", type=float, default=1.0, help="seconds per line")
+    args = ap.parse_args(argv)
+    try:
+        sub = Subscriber(args.address)
+    except (OSError, ValueError) as exc:
+        print(f"quatd.client: cannot listen on {args.address}: {exc}", file=sys.stderr)
+        return 1
+    end = None if args.seconds is None else time.monotonic() + args.seconds
+    print(f"listening on {sub.address}", flush=True)
+    try:
+        with sub:
+            while end is None or time.monotonic() < end:
+                watch = Watch()
+                t0 = time.monotonic()
+                stop = t0 + args.interval if end is None else min(t0 + args.interval, end)
+                while (left := stop - time.monotonic()) > 0:
+                    msg = sub.recv(timeout=left)
+                    if msg is not None:
+                        watch.add(msg)
+                print(f"{time.strftime('%H:%M:%S')}  {watch.line(time.monotonic() - t0)}",
+                      flush=True)
+    except KeyboardInterrupt:
+        pass
+    return 0

@@ -5,9 +5,9 @@ or none has for ``gap_s`` seconds (``SO_RCVTIMEO``), and returns them with their
 data in the form ``socket.recvmsg`` gives.  The pipeline uses it to let a block's first
 frames arrive without a Python-level wake-up per frame (each one costs more CPU than the
 frame's own work), while the frame that completes the block is still met in ``select`` and
-handled alone: the block's latency is still set by its last frame (though, measured, it is
-handled ~10 µs slower: ``quatd.stream.pipeline``), and unlike a timed sleep it cannot oversleep a
-frame that arrives early.
+handled alone: the block's latency is still set by its last frame (though that frame is
+handled somewhat slower than with a wake per frame: ``quatd.stream.wakeup``, BENCHMARKS.md),
+and unlike a timed sleep it cannot oversleep a frame that arrives early.
 
 Every buffer is allocated once (``capacity`` datagrams of ``max_datagram`` bytes and
 ``control`` bytes of ancillary data each); per call only the lengths are reset.  A signal
