@@ -18,11 +18,13 @@ controller's sending and receiving.
 from __future__ import annotations
 
 import abc
+import argparse
+import signal
 import socket
 from dataclasses import dataclass
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NoReturn
 
 import numpy as np
 
@@ -98,3 +100,20 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def relay_args(module: str, doc: str, argv: list[str] | None,
+               *options: tuple[str, dict[str, Any]]) -> argparse.Namespace:
+    """A relay's command line (``python -m module``, ``options`` as ``add_argument`` flags
+    and keywords), parsed; from then on SIGTERM and SIGINT end it with exit 0."""
+    ap = argparse.ArgumentParser(prog=f"python -m {module}", description=doc.splitlines()[0])
+    for flag, kw in options:
+        ap.add_argument(flag, **kw)
+    args = ap.parse_args(argv)
+
+    def stop(*_: object) -> NoReturn:
+        raise SystemExit(0)
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    return args

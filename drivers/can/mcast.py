@@ -37,6 +37,7 @@ import msgpack
 import numpy as np
 from can.interfaces.udp_multicast.utils import pack_message
 
+from quatd.stream.support import throttled
 from quatd.wire import mmsg
 
 log = logging.getLogger("quatd.can")
@@ -163,10 +164,8 @@ class FastReader:
                     and type(err) is bool and type(payload) is bytes):
                 raise TypeError("a field has the wrong type or range")
         except Exception as exc:  # msgpack raises many types; none may escape
-            n = self.counters["malformed"] = self.counters.get("malformed", 0) + 1
-            if n & (n - 1) == 0:
-                log.warning("can: udp_multicast datagram of %d bytes is not a CAN frame "
-                            "(%s: %s; %d so far)", len(data), type(exc).__name__, exc, n)
+            throttled(log, self.counters, "malformed", "can: udp_multicast datagram of %d "
+                      "bytes is not a CAN frame (%s: %s)", len(data), type(exc).__name__, exc)
             return None
         self._learn(data, fid, ext, err, len(payload))
         return Frame(fid, ext, err, payload, ts)

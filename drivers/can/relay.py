@@ -10,29 +10,19 @@ not python-can's per-frame overhead.  Prints ``ready`` once listening; exits 0 o
 
 from __future__ import annotations
 
-import argparse
-import signal
-
 import can
 from quatd.drivers.can import kernel_filter as can_filter
 from quatd.drivers.can import mcast as can_mcast
-
-
-def _stop(*_: object) -> None:
-    raise SystemExit(0)
+from quatd.drivers.peer import relay_args
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m quatd.drivers.can.relay",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--channel", required=True)
-    ap.add_argument("--port", type=int, required=True)
-    ap.add_argument("--block", type=int, required=True)
-    ap.add_argument("--in-id", type=lambda x: int(x, 0), required=True)
-    ap.add_argument("--out-id", type=lambda x: int(x, 0), required=True)
-    args = ap.parse_args(argv)
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    hexint = {"type": lambda x: int(x, 0), "required": True}
+    args = relay_args("quatd.drivers.can.relay", __doc__, argv,
+                      ("--channel", {"required": True}),
+                      ("--port", {"type": int, "required": True}),
+                      ("--block", {"type": int, "required": True}),
+                      ("--in-id", hexint), ("--out-id", hexint))
     bus = can.Bus(interface="udp_multicast", channel=args.channel, port=args.port, fd=True)
     can_filter.attach(can_filter.bus_socket(bus), [args.in_id])
     rx = can_mcast.reader(bus)

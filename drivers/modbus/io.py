@@ -79,33 +79,41 @@ class ClientIO:
     def wait_s(self) -> float:
         return self.backoff.wait_s()
 
+    def _request(self, what: str, call: Any, address: int, n: int) -> Any:
+        """One request, ``call()``: its response, or None when it failed (counted and logged
+        with the address; a transport failure drops the connection)."""
+        from pymodbus.exceptions import ModbusException
+
+        try:
+            rr = call()
+        except (ModbusException, OSError) as exc:
+            self._count("timeouts")
+            self._lost(f"{what} of {n} registers at {address} failed: {exc}")
+            return None
+        if rr.isError():
+            throttled(log, self.counters, "exceptions", "%s: exception response %s to a %s "
+                      "of %d registers at %d", self.name, getattr(rr, "exception_code", rr),
+                      what, n, address)
+            return None
+        return rr
+
     def read(self, table: str, address: int, count: int) -> np.ndarray | None:
         if not self.ensure():
             return None
-        from pymodbus.exceptions import ModbusException
-
         out = np.empty(count, dtype=np.uint16)
         done = 0
         fn = (self.client.read_holding_registers if table == "holding"
               else self.client.read_input_registers)
+        dev = self.cfg.device_id
         while done < count:
-            n = min(MAX_READ, count - done)
-            try:
-                rr = fn(address + done, count=n, device_id=self.cfg.device_id)
-            except (ModbusException, OSError) as exc:
-                self._count("timeouts")
-                self._lost(f"read of {n} registers at {address + done} failed: {exc}")
-                return None
-            if rr.isError():
-                throttled(log, self.counters, "exceptions", "%s: exception response %s "
-                          "reading %d registers at %d", self.name,
-                          getattr(rr, "exception_code", rr), n, address + done)
+            a, n = address + done, min(MAX_READ, count - done)
+            rr = self._request("read", lambda a=a, n=n: fn(a, count=n, device_id=dev), a, n)
+            if rr is None:
                 return None
             regs = getattr(rr, "registers", None)
             if regs is None or len(regs) != n:
                 throttled(log, self.counters, "short_responses", "%s: %s registers at %d, "
-                          "asked for %d", self.name, "no" if regs is None else len(regs),
-                          address + done, n)
+                          "asked for %d", self.name, "no" if regs is None else len(regs), a, n)
                 return None
             out[done:done + n] = regs
             done += n
@@ -114,23 +122,13 @@ class ClientIO:
     def write(self, address: int, regs: np.ndarray) -> bool:
         if not self.ensure():
             return False
-        from pymodbus.exceptions import ModbusException
-
         done = 0
+        dev = self.cfg.device_id
         while done < len(regs):
-            n = min(MAX_WRITE, len(regs) - done)
-            try:
-                rr = self.client.write_registers(address + done,
-                                                 [int(x) for x in regs[done:done + n]],
-                                                 device_id=self.cfg.device_id)
-            except (ModbusException, OSError) as exc:
-                self._count("timeouts")
-                self._lost(f"write of {n} registers at {address + done} failed: {exc}")
-                return False
-            if rr.isError():
-                throttled(log, self.counters, "exceptions", "%s: exception response %s "
-                          "writing %d registers at %d", self.name,
-                          getattr(rr, "exception_code", rr), n, address + done)
+            a, n = address + done, min(MAX_WRITE, len(regs) - done)
+            values = [int(x) for x in regs[done:done + n]]
+            if self._request("write", lambda a=a, v=values: self.client.write_registers(
+                    a, v, device_id=dev), a, n) is None:
                 return False
             done += n
         return True

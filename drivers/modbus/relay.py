@@ -9,30 +9,22 @@ counter.  Prints ``ready`` once connected; exits 0 on SIGTERM.
 
 from __future__ import annotations
 
-import argparse
-import signal
 import time
 
 from pymodbus.client import ModbusTcpClient
-
-
-def _stop(*_: object) -> None:
-    raise SystemExit(0)
+from quatd.drivers.peer import relay_args
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m quatd.drivers.modbus.relay",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--port", type=int, required=True)
-    ap.add_argument("--sensors", type=int, required=True)
-    ap.add_argument("--rate", type=float, required=True)
-    ap.add_argument("--slots", type=int, default=64, help="input ring slots")
-    ap.add_argument("--out-slots", type=int, default=64, help="output ring slots")
-    ap.add_argument("--out-address", type=int, default=4000,
-                    help="output ring: counter register (slots follow it)")
-    args = ap.parse_args(argv)
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    args = relay_args(
+        "quatd.drivers.modbus.relay", __doc__, argv,
+        ("--port", {"type": int, "required": True}),
+        ("--sensors", {"type": int, "required": True}),
+        ("--rate", {"type": float, "required": True}),
+        ("--slots", {"type": int, "default": 64, "help": "input ring slots"}),
+        ("--out-slots", {"type": int, "default": 64, "help": "output ring slots"}),
+        ("--out-address", {"type": int, "default": 4000,
+                           "help": "output ring: counter register (slots follow it)"}))
     vin, vals = (3 * args.sensors + 3) * 2, 3 * args.sensors * 2  # float32 registers
     vout = 2 + vals  # tag, status, world
     c = ModbusTcpClient("127.0.0.1", port=args.port, timeout=1, retries=0)

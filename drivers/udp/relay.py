@@ -7,26 +7,17 @@ Prints ``ready`` once listening; exits 0 on SIGTERM.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-import signal
 import socket
+
+from quatd.drivers.peer import relay_args
 
 from quatd.wire.netaddr import parse_address
 
 
-def _stop(*_: object) -> None:
-    raise SystemExit(0)
-
-
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m quatd.drivers.udp.relay",
-                                 description=__doc__.splitlines()[0])
-    ap.add_argument("--listen", required=True)
-    ap.add_argument("--to", required=True)
-    args = ap.parse_args(argv)
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
+    args = relay_args("quatd.drivers.udp.relay", __doc__, argv,
+                      ("--listen", {"required": True}), ("--to", {"required": True}))
     src, dst = parse_address(args.listen), parse_address(args.to)
     rx = socket.socket(src.family, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)

@@ -130,14 +130,12 @@ class Pipeline:
             try:
                 stage.process(b)
             except Exception as exc:  # a stage never takes the pipeline down
-                self.counters.stage_errors += 1
                 self._failed("stage", stage, b, exc)
                 _invalidate(b, type(stage).channels(stage.options, self.cfg.table))
         for sink in self.sinks:
             try:
                 sink.send(b)
-            except Exception as exc:  # a sink never takes the pipeline down
-                self.counters.sink_errors += 1
+            except Exception as exc:  # nor does a sink
                 self._failed("sink", sink, b, exc)
         self.counters.blocks += 1
         self.block_hist.add(time.perf_counter_ns() - t0)
@@ -147,6 +145,12 @@ class Pipeline:
         self.wake.published(b)
 
     def _failed(self, kind: str, driver: object, b: Block, exc: Exception) -> None:
+        """Count (``stage_errors`` / ``sink_errors``) and log a failure, throttled."""
+        c = self.counters
+        if kind == "stage":
+            c.stage_errors += 1
+        else:
+            c.sink_errors += 1
         name = type(driver).__name__
         throttled(log, self._errors, f"{kind} {name}", "%s %s failed on block %d: %s", kind,
                   name, b.index, exc)

@@ -31,6 +31,7 @@ import time
 from collections.abc import Iterator
 
 from quatd.stream.status import Status
+from quatd.stream.support import throttled
 from quatd.wire import schema as wire
 from quatd.wire.netaddr import bind_datagram, parse_address
 
@@ -50,7 +51,12 @@ class Subscriber:
         self.received = 0
         self.missed = 0
         self.restarts = 0
-        self.malformed = 0
+        self.counts: dict[str, int] = {}
+
+    @property
+    def malformed(self) -> int:
+        """Datagrams that were not block messages (skipped)."""
+        return self.counts.get("malformed", 0)
 
     @property
     def address(self) -> str:
@@ -78,8 +84,7 @@ class Subscriber:
             try:
                 msg = wire.decode(data)
             except wire.WireError as exc:
-                self.malformed += 1
-                log.warning("malformed datagram (%s); %d so far", exc, self.malformed)
+                throttled(log, self.counts, "malformed", "malformed datagram (%s)", exc)
                 continue
             self._track(msg)
             return msg

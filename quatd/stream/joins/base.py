@@ -15,6 +15,16 @@ from quatd.stream.block import Block
 from quatd.stream.config import AssemblerConfig, TableConfig
 from quatd.stream.metrics import Counters
 from quatd.stream.pool import BlockPool
+from quatd.stream.status import Status
+
+#: the status bits the joins set, as ints (a flag enum's ``|`` costs a call on this path)
+STALE = int(Status.STALE)
+HELD = int(Status.HELD)
+GAP = int(Status.GAP_BEFORE)
+PASS = int(Status.PASSTHROUGH)
+MISSING = int(Status.MISSING_SENSOR)
+INTERP = int(Status.INTERPOLATED)
+EXTRAP = int(Status.EXTRAPOLATED)
 
 
 class Join:

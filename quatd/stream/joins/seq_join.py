@@ -8,16 +8,9 @@ import numpy as np
 
 from quatd.stream.block import Block
 from quatd.stream.config import AssemblerConfig, TableConfig
-from quatd.stream.joins.base import Join, copy_rows
+from quatd.stream.joins.base import GAP, HELD, MISSING, PASS, STALE, Join, copy_rows
 from quatd.stream.metrics import Counters
 from quatd.stream.pool import BlockPool
-from quatd.stream.status import Status
-
-_STALE = int(Status.STALE)
-_HELD = int(Status.HELD)
-_GAP = int(Status.GAP_BEFORE)
-_PASS = int(Status.PASSTHROUGH)
-_MISSING = int(Status.MISSING_SENSOR)
 
 
 class SeqAssembler(Join):
@@ -224,7 +217,7 @@ class SeqAssembler(Join):
         t_row[r] = t
         recv_row[r] = recv_ns
         if self.pending_gap:
-            b.status[r] = _GAP
+            b.status[r] = GAP
             self.pending_gap = False
         b.n = r + 1
         if b.n < b.size:
@@ -274,7 +267,7 @@ class SeqAssembler(Join):
                 b.seq[to], b.t[to], b.recv_ns[to], b.accel[to] = seq[sl], t[sl], rn, accel[sl]
                 np.multiply(angles[sl], self.scale, out=b.angles[to])
             if self.pending_gap:
-                b.status[r] |= _GAP
+                b.status[r] |= GAP
                 self.pending_gap = False
             b.n = r + take
             done += take
@@ -329,14 +322,14 @@ class SeqAssembler(Join):
             return
         status = 0
         if self.mask[idx] != self.full_mask:
-            status |= _MISSING
+            status |= MISSING
             self.c.missing_sensor += 1
         if self.has_att[idx]:
             self._emit(idx, s, status)
             return
         if self.held is not None and self.t[idx] - self.held_t <= self.cfg.stale_timeout_s:
             self.c.held += 1
-            self._emit(idx, s, status | _HELD, self.held)
+            self._emit(idx, s, status | HELD, self.held)
             return
         self.c.stale += 1
         policy = self.cfg.stale_policy
@@ -346,10 +339,10 @@ class SeqAssembler(Join):
             self.done[idx] = True
             return
         if policy == "hold" and self.held is not None:
-            self._emit(idx, s, status | _STALE, self.held)
+            self._emit(idx, s, status | STALE, self.held)
             return
         self.c.passthrough += 1
-        self._emit(idx, s, status | _STALE | _PASS, (0.0, 0.0, 0.0))
+        self._emit(idx, s, status | STALE | PASS, (0.0, 0.0, 0.0))
 
     def _hold_from(self, idx: int) -> None:
         a = self.att[idx]
@@ -373,7 +366,7 @@ class SeqAssembler(Join):
             ang[1] = att[1]
             ang[2] = att[2]
         if self.pending_gap:
-            status |= _GAP
+            status |= GAP
             self.pending_gap = False
         b.status[r] = status
         self.done[idx] = True

@@ -11,19 +11,20 @@ import numpy as np
 from quatd.rotation import kernel
 from quatd.rotation.slerp import slerp
 from quatd.stream.config import AssemblerConfig, TableConfig
-from quatd.stream.joins.base import Join
+from quatd.stream.joins.base import (
+    EXTRAP,
+    GAP,
+    HELD,
+    INTERP,
+    MISSING,
+    PASS,
+    STALE,
+    Join,
+)
 from quatd.stream.metrics import Counters
 from quatd.stream.pool import BlockPool
-from quatd.stream.status import Status
 
 _NAN = float("nan")
-_STALE = int(Status.STALE)
-_HELD = int(Status.HELD)
-_GAP = int(Status.GAP_BEFORE)
-_PASS = int(Status.PASSTHROUGH)
-_MISSING = int(Status.MISSING_SENSOR)
-_INTERP = int(Status.INTERPOLATED)
-_EXTRAP = int(Status.EXTRAPOLATED)
 
 
 class TimeAssembler(Join):
@@ -125,7 +126,7 @@ class TimeAssembler(Join):
         self.p_recv[cur] = recv_ns or time.monotonic_ns()
         self.p_acc[cur] = np.nan
         self.p_mask[cur] = 0
-        self.p_status[cur] = _GAP if self.pending_gap else 0
+        self.p_status[cur] = GAP if self.pending_gap else 0
         self.pending_gap = False
         self.tail = (cur + 1) & (self.cap - 1)
         self.open = True
@@ -167,7 +168,7 @@ class TimeAssembler(Join):
     def _close(self) -> None:
         cur = (self.tail - 1) & (self.cap - 1)
         if self.p_mask[cur] != self.full_mask:
-            self.p_status[cur] |= _MISSING
+            self.p_status[cur] |= MISSING
             self.c.missing_sensor += 1
         self.open = False
         self._drain()
@@ -217,7 +218,7 @@ class TimeAssembler(Join):
                 if force <= 0:
                     break  # the open sample is still filling
                 self.open = False
-                self.p_status[self.head] |= _MISSING
+                self.p_status[self.head] |= MISSING
                 self.c.missing_sensor += 1
             h = self.head
             t = self.p_t[h]
@@ -249,22 +250,22 @@ class TimeAssembler(Join):
             elif len(att) >= 2:  # att[0].t < t < att[1].t
                 t1, q1 = att[1]
                 q = slerp(q0, q1, (t - t0) / (t1 - t0))
-                status |= _INTERP
+                status |= INTERP
                 self.c.interpolated += 1
             else:  # t beyond the newest attitude
                 age = t - t0
                 if age <= self.cfg.extrapolate_limit_s and self.prev is not None:
                     tp, qp = self.prev
                     q = slerp(qp, q0, (t - tp) / (t0 - tp))
-                    status |= _EXTRAP
+                    status |= EXTRAP
                     self.c.extrapolated += 1
                 elif age <= self.cfg.stale_timeout_s:
                     q = q0
-                    status |= _HELD
+                    status |= HELD
                     self.c.held += 1
         elif att and att[0][0] - t <= self.cfg.extrapolate_limit_s:
             q = att[0][1]  # sample slightly before the first attitude reading
-            status |= _EXTRAP
+            status |= EXTRAP
             self.c.extrapolated += 1
         if q is None:
             self.c.stale += 1
@@ -276,11 +277,11 @@ class TimeAssembler(Join):
                 return
             if policy == "hold" and newest is not None:
                 q = newest
-                status |= _STALE
+                status |= STALE
             else:
                 self.c.passthrough += 1
                 q = (1.0, 0.0, 0.0, 0.0)
-                status |= _STALE | _PASS
+                status |= STALE | PASS
         self._emit(h, q, status)
 
     def _emit(self, h: int, q: tuple[float, float, float, float], status: int) -> None:
@@ -296,7 +297,7 @@ class TimeAssembler(Join):
         bq[2] = q[2]
         bq[3] = q[3]
         if self.dropped_gap:  # a sample dropped by the stale policy just before this one
-            status |= _GAP
+            status |= GAP
             self.dropped_gap = False
         b.status[r] = status
         self._commit()
