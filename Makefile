@@ -34,12 +34,14 @@ bench: $(STAMP)
 	$(PY) benchmarks/pipeline.py
 	$(PY) benchmarks/can_codec.py
 	$(PY) benchmarks/udp.py
+	$(PY) benchmarks/metrics_flood.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
 	$(PY) benchmarks/pipeline.py --quick
 	$(PY) benchmarks/can_codec.py --quick
 	$(PY) benchmarks/udp.py --quick
+	$(PY) benchmarks/metrics_flood.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

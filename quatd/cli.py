@@ -25,15 +25,17 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _check_config(args: argparse.Namespace) -> int:
-    from quatd.stream.config import ConfigError, load_config
+    from quatd.stream.config import ConfigError, config_warnings, load_config
 
     try:
-        load_config(args.file)
+        cfg, _ = load_config(args.file)
     except ConfigError as exc:
         for p in exc.problems:
             print(p)
         print(f"{args.file}: {len(exc.problems)} problem(s)", file=sys.stderr)
         return 2
+    for w in config_warnings(cfg):
+        print(f"warning: {w}")
     print(f"{args.file}: OK")
     return 0
 

@@ -36,7 +36,8 @@ class QuatdProcess:
         self.log = tmp / f"{name}.log"
         self.proc: subprocess.Popen | None = None
 
-    def start(self, timeout: float = 90.0) -> QuatdProcess:
+    def start(self, timeout: float = 90.0, nofile: int | None = None) -> QuatdProcess:
+        """Start and wait for READY=1; ``nofile``: the daemon's open-file limit."""
         with contextlib.suppress(FileNotFoundError):
             self.notify_path.unlink()
         ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -45,9 +46,15 @@ class QuatdProcess:
         env = {k: v for k, v in os.environ.items() if k != "WATCHDOG_USEC"}
         env["NOTIFY_SOCKET"] = str(self.notify_path)
         self._logf = open(self.log, "a")  # noqa: SIM115 - closed in kill()
+        def limits() -> None:
+            if nofile is not None:
+                import resource
+
+                resource.setrlimit(resource.RLIMIT_NOFILE, (nofile, nofile))
+
         self.proc = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
                                       str(self.config)], cwd=ROOT, env=env,
-                                     stdout=self._logf, stderr=self._logf)
+                                     stdout=self._logf, stderr=self._logf, preexec_fn=limits)
         deadline = time.monotonic() + timeout
         try:
             while time.monotonic() < deadline:

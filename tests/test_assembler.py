@@ -20,7 +20,7 @@ from quatd.stream.pool import BlockPool
 from quatd.stream.status import Status
 from quatd.stream.support import SeqUnwrapper
 from tests.conftest import scipy_apply
-from tests.helpers import run_sim
+from tests.helpers import run_sim, sim_pipeline
 
 S = Status
 SINE = {"profile": "sine", "rotation_deg": 15.0}
@@ -255,15 +255,16 @@ def test_garbage_counters_never_publish_more_than_came_in():
 
 def test_far_jump_ahead_is_one_gap():
     """A far jump ahead (a link outage the controller counted through) is followed once the
-    next number follows it; the jump's first sample is part of the one gap."""
+    next number follows it; the jump's first sample, held back until then, is published."""
     a, b, c, _emitted = _seq_asm(window=1)
     for s in [0, 1, 1_000_000, 1_000_001, 1_000_002]:
-        a.accel_all(s, s / 1e3, np.ones((2, 3)))
+        a.accel_all(s, s / 1e3, np.full((2, 3), float(s)))
         a.attitude(s, s / 1e3, 0, 0, 0)
     a.flush()
-    assert c.gaps == 1_000_001 - 2 and c.gap_events == 1 and c.unconfirmed == 2
-    assert b.n == 4 and b.status[2] == S.GAP_BEFORE
-    np.testing.assert_array_equal(b.seq[:4], [0, 1, 1_000_001, 1_000_002])
+    assert c.gaps == 1_000_000 - 2 and c.gap_events == 1 and c.unconfirmed == 0
+    assert b.n == 5 and b.status[2] == S.GAP_BEFORE and not b.status[3:5].any()
+    np.testing.assert_array_equal(b.seq[:5], [0, 1, 1_000_000, 1_000_001, 1_000_002])
+    np.testing.assert_array_equal(b.accel[:5, 0, 0], b.seq[:5])  # each its own readings
 
 
 def test_frames_without_counter_in_seq_join_are_counted():
@@ -481,3 +482,31 @@ def test_bulk_intake_refuses_rows_that_do_not_fit_the_block():
     with pytest.raises(ValueError):
         a.samples(seq, seq / 1e3, np.zeros((4, 3, 3)), np.zeros((4, 3)))
     assert b.n == 0
+
+
+def test_a_sample_whose_time_is_not_finite_is_flagged_never_published_clean():
+    """Issue 24 finding 7: rows with time NaN were published with status 0 under the seq
+    join.  Every intake path now gives them NaN outputs and INVALID_INPUT (counted
+    ``bad_time``); the time join, which needs the time, drops them."""
+    p = sim_pipeline(table={"sensors": 2, "block_size": 8})
+    a = p.assembler
+    a.sample(0, 0.0, np.ones((2, 3)), 0, 0, 0)
+    a.sample(1, np.nan, np.ones((2, 3)), 0, 0, 0)  # the in-order path
+    t = np.array([2, np.inf, 4, 5]) / 1e3
+    a.samples(np.arange(2, 6), t, np.ones((4, 2, 3)), np.zeros((4, 3)))  # the bulk path
+    a.accel_all(7, np.nan, np.ones((2, 3)))  # reordered: the general path
+    a.attitude(7, np.nan, 0, 0, 0)
+    a.accel_all(6, 6e-3, np.ones((2, 3)))
+    a.attitude(6, 6e-3, 0, 0, 0)
+    p.flush()
+    out = p.sinks[0].arrays()
+    np.testing.assert_array_equal(out["seq"], np.arange(8))
+    bad = (out["status"] & S.INVALID_INPUT) != 0
+    np.testing.assert_array_equal(np.flatnonzero(bad), [1, 3, 7])
+    assert np.isnan(out["world"][bad]).all() and np.isfinite(out["world"][~bad]).all()
+    assert p.counters.bad_time == 3 and p.counters.invalid == 3
+    ta, tb, tc = _time_asm()
+    ta.attitude(None, np.nan, 0, 0, 0)
+    ta.accel_all(None, np.inf, np.array([[0.0, 0.0, 1.0]]))
+    ta.flush()
+    assert tb.n == 0 and tc.bad_time == 2

@@ -28,10 +28,11 @@ FUZZ = settings(max_examples=300, deadline=None,
 def _valid_datagram() -> bytes:
     b = Block(4, 2)
     b.n = 4
-    return wire.encode(b, "t", 100.0, "xyz", "g", frame="body", with_angles=True)
+    return wire.encode(b, "t1", 4096.0, "xyz", "g", frame="body", with_angles=True)
 
 
-_READER = BodyBlockReader(2, 64)
+_READER = BodyBlockReader(2, 64, "g", 4096.0)
+_READER.expect_table("t1")  # what ``oracle`` takes
 
 
 def _compiled_reader_agrees(datagram: bytes) -> None:

@@ -7,6 +7,7 @@ still alive and correct afterwards.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import signal
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from quatd.drivers.peer import free_port
 from quatd.drivers.sim.source import SimSource
 
@@ -494,3 +496,169 @@ def test_late_can_frame_and_restart_over_can(tmp_path, multicast_on_loopback):
     _every_sample_once(msgs, [np.arange(200), np.arange(400)])
     assert c["resyncs"] == 1 and c["samples_out"] <= c["samples_in"]
     assert c["unconfirmed"] >= 1
+
+
+_IDLE_CLIENTS = r"""
+import resource, socket, sys, time
+resource.setrlimit(resource.RLIMIT_NOFILE, (4096, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
+port, n, hold = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+socks, refused = [], 0
+for _ in range(n):  # each sends half a request and never finishes it
+    s = socket.socket()
+    try:
+        s.connect(("127.0.0.1", port))
+        s.send(b"GET /metr")
+        socks.append(s)
+    except OSError:
+        refused += 1
+        s.close()
+print(len(socks), refused, flush=True)
+time.sleep(hold)
+"""
+
+
+def _metrics_get(port: int) -> tuple[int, str]:
+    import http.client
+
+    c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+    try:
+        c.request("GET", "/metrics")
+        r = c.getresponse()
+        return r.status, r.read().decode()
+    finally:
+        c.close()
+
+
+def test_idle_metrics_clients_never_take_the_daemon_down(tmp_path):
+    """Issue 24 finding 2: 2 000 connections that send half a request and wait, against a
+    daemon limited to 1 024 open files (accept failed with EMFILE, uncaught, and the
+    process ended): it stays up, blocks keep flowing, idle clients are closed, and
+    /metrics answers afterwards."""
+    import sys
+
+    text = sim_config("127.0.0.1:9", rate=1024).replace(
+        "[[source]]", "[daemon]\nprometheus_port = 0\n\n[[source]]", 1)
+    with QuatdProcess(tmp_path, text) as q:
+        q.kill(signal.SIGTERM)
+        q.start(nofile=1024)
+        limit = next(ln for ln in Path(f"/proc/{q.proc.pid}/limits").read_text()
+                     .splitlines() if ln.startswith("Max open files"))
+        assert limit.split()[3] == "1024", limit
+        snap = q.status()
+        port = snap["metrics"]["port"]
+        before = snap["counters"]["samples_out"]
+        clients = subprocess.Popen([sys.executable, "-c", _IDLE_CLIENTS, str(port), "2000",
+                                    "4"], stdout=subprocess.PIPE, text=True)
+        try:
+            opened, refused = map(int, clients.stdout.readline().split())
+            mid = q.wait_for(lambda s: s["counters"]["samples_out"] > before + 1024, 10)
+            assert q.alive()
+            clients.wait(20)
+        finally:
+            clients.kill()
+        after = q.wait_for(lambda s: s["metrics"]["open"] == 0, 10)
+        code, body = _metrics_get(port)
+        assert q.alive()
+    m = after["metrics"]
+    assert opened + refused == 2000
+    assert mid["counters"]["samples_out"] > before + 1024  # blocks kept flowing
+    assert m["refused"] + m.get("accept_errors", 0) > 0 and m["timeouts"] > 0
+    assert code == 200 and 'quatd_samples_out_total{table="fault"}' in body
+    assert "Traceback" not in q.log.read_text()
+
+
+def test_a_second_daemon_of_the_same_table_refuses_to_start(tmp_path):
+    """Issue 24 finding 3: a second ``quatd run`` of a table unlinked the running one's
+    control socket as stale, both published, and when the second stopped the first was
+    unreachable.  Now it exits 1 naming the running daemon before it opens any transport;
+    the first keeps answering, and publishing alone."""
+    with Subscriber("127.0.0.1:0") as sub:
+        first = QuatdProcess(tmp_path, sim_config(sub.address), name="one").start()
+        try:
+            second = QuatdProcess(tmp_path, sim_config(sub.address), name="two")
+            second.config.write_text(first.config.read_text())  # the same control socket
+            with contextlib.suppress(AssertionError):
+                second.start(timeout=30)  # it must not become ready
+            assert second.proc.wait(30) == 1
+            second._logf.close()
+            log = second.log.read_text()
+            assert f"pid {first.proc.pid}" in log and "table 'fault'" in log, log
+            assert first.alive() and first.status()["pid"] == first.proc.pid
+            msgs = collect(sub, 1.0)
+            seq = np.concatenate([m.seq for m in msgs])
+            assert len(seq) > 512 and np.all(np.diff(seq) == 1)  # one publisher, in order
+        finally:
+            assert first.stop() == 0
+
+
+def test_a_stale_control_socket_is_replaced_and_a_foreign_folder_refused(tmp_path):
+    import os as _os
+
+    from quatd.service.control import ControlServer
+
+    stale = tmp_path / "s.sock"
+    s = socket.socket(socket.AF_UNIX)
+    s.bind(str(stale))
+    s.close()  # bound, never listening: nobody answers
+    c = ControlServer(str(stale), dict)
+    c.claim()
+    assert oct(stale.stat().st_mode & 0o777) == "0o600"
+    c.close()
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    _os.chmod(shared, 0o777)  # writable by anyone, no sticky bit
+    with pytest.raises(OSError, match="writable by others"):
+        ControlServer(str(shared / "x.sock"), dict).claim()
+
+
+def test_udp_blocks_of_other_units_tables_or_rates_are_dropped_not_relabelled(tmp_path):
+    """Issue 24 finding 5: a block in m/s² fed to a g table was published with status 0 and
+    labelled g; another table's blocks were mixed in; the rate was ignored.  Each is now
+    dropped and counted; the table's own blocks flow on."""
+    rx = Subscriber("127.0.0.1:0")
+    in_addr = rx.address
+    rx.close()
+    rate = 4096.0
+    with Subscriber("127.0.0.1:0") as sub:
+        text = f"""
+[table]
+sensors = 4
+sample_rate_hz = {rate}
+block_size = 8
+
+[[source]]
+driver = "udp"
+address = "{in_addr}"
+
+[[sink]]
+driver = "udp"
+address = "{sub.address}"
+"""
+        with QuatdProcess(tmp_path, text) as q:
+            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            host, p = in_addr.rsplit(":", 1)
+            b = Block(8, 4)
+            b.n = 8
+            b.accel[:] = 0.5
+
+            def send(first: int, table: str = "ctl", units: str = "g", r: float = rate):
+                b.seq[:] = np.arange(first, first + 8)
+                b.t[:] = b.seq / rate
+                enc = Encoder(table, r, "xyz", units, 4, "float64", frame="body",
+                              with_angles=True)
+                tx.sendto(enc.encode(b), (host, int(p)))
+                time.sleep(0.002)
+
+            send(0)  # the first block: this source takes table "ctl" from now on
+            send(8, units="m/s^2")
+            send(16, table="other")
+            send(24, r=1024.0)
+            send(32)
+            snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 16, timeout=10)
+            msgs = collect(sub, 0.5)
+            tx.close()
+    src = snap["sources"][0]
+    assert (src["wrong_units"], src["wrong_table"], src["wrong_rate"]) == (1, 1, 1)
+    seq = np.concatenate([m.seq for m in msgs])
+    np.testing.assert_array_equal(seq, [*range(8), *range(32, 40)])
+    assert all(m.header["units"] == "g" for m in msgs)

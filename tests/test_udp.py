@@ -294,7 +294,7 @@ host, port = p.sources[0].bound.rsplit(":", 1)
 tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 blk = Block(8, 4, sys.argv[1])
 blk.n = 8
-enc = wire.Encoder("t", 1.0, "xyz", "g", 4, sys.argv[1], frame="body", with_angles=True)
+enc = wire.Encoder("t", 4096.0, "xyz", "g", 4, sys.argv[1], frame="body", with_angles=True)
 datagrams = []
 for i in range(4):  # the test's controller encodes before the count: not quatd
     blk.seq[:] = np.arange(8) + 8 * i

@@ -41,15 +41,23 @@ def _fields(b: Block) -> dict:
 
 
 def oracle(datagram: bytes, sensors: int = K) -> tuple[np.ndarray, ...] | None:
-    """What the UDP source's general path takes from ``datagram`` (None: refused)."""
+    """What the UDP source's general path takes from ``datagram`` (None: refused), for a
+    table of ``sensors`` in g at 4096 Hz taking the blocks of table "t1"."""
     try:
         msg = wire.decode(datagram)
     except wire.WireError:
         return None
-    if msg.header.get("frame") != "body" or msg.angles is None or (
-            msg.data.shape[1] != sensors):
+    h = msg.header
+    if h.get("frame") != "body" or msg.angles is None or msg.data.shape[1] != sensors or (
+            h.get("table") != "t1" or h.get("units") != "g" or h.get("rate") != 4096.0):
         return None
     return msg.seq, msg.t, msg.data, msg.angles
+
+
+def new_reader(capacity: int) -> BodyBlockReader:
+    r = BodyBlockReader(K, capacity, "g", 4096.0)
+    r.expect_table("t1")
+    return r
 
 
 def fast(reader: BodyBlockReader, datagram: bytes) -> tuple[np.ndarray, ...] | None:
@@ -67,7 +75,7 @@ def same(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> bool:
 
 @pytest.fixture(scope="module")
 def reader() -> BodyBlockReader:
-    return BodyBlockReader(K, 400)
+    return new_reader(400)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
@@ -106,12 +114,15 @@ def _variants() -> list[tuple[str, bytes, bool]]:
     for key, value in (("v", 2), ("v", True), ("v", 1.0), ("n", 8.0), ("n", -1), ("n", -100),
                        ("n", -40000), ("n", 2**64 - 1), ("k", 3),
                        ("k", True), ("frame", "world"), ("dtype", "<f2"), ("dtype", ">f8"),
-                       ("seq", b"\x00" * 8), ("status", "x"), ("t", None)):
+                       ("seq", b"\x00" * 8), ("status", "x"), ("t", None),
+                       ("table", "t2"), ("table", "t"), ("units", "m/s^2"), ("rate", 1024.0),
+                       ("rate", 4096)):
         out.append((f"{key}={value!r}", pack({**base, key: value, "data": data}), False))
     for key, width in (("seq", 8), ("t", 8), ("status", 2), ("angles", 24)):
         out.append((f"{key} one sample short", pack({**base, key: base[key][:-width],
                                                      "data": data}), False))
-    for key in ("v", "n", "k", "dtype", "frame", "seq", "t", "status", "angles"):
+    for key in ("v", "n", "k", "dtype", "frame", "seq", "t", "status", "angles", "table",
+                "units", "rate"):
         rest = {k: v for k, v in base.items() if k != key}
         out.append((f"no {key}", pack({**rest, "data": data}), False))
     out.append(("no data", pack(base), False))
@@ -125,7 +136,7 @@ def _variants() -> list[tuple[str, bytes, bool]]:
     assert whole[0] == 0xDE  # 20 entries: a map16
     out.append(("map32", b"\xdf\x00\x00" + whole[1:], True))
     needed = {k: base[k] for k in ("v", "n", "k", "dtype", "frame", "seq", "t", "status",
-                                   "angles")}
+                                   "angles", "table", "units", "rate")}
     out.append(("fixmap of the needed keys", pack({**needed, "data": data}), True))
     return out
 
@@ -174,7 +185,19 @@ def test_a_size_beyond_the_buffer_is_never_read(reader):
 
 
 def test_a_block_larger_than_the_staging_arrays_is_left_to_msgpack():
-    small = BodyBlockReader(K, 4)
+    small = new_reader(4)
     d = _body(_block(5))
     assert fast(small, d) is None and oracle(d) is not None
     assert fast(small, _body(_block(4))) is not None
+
+
+def test_until_the_table_is_known_nothing_is_read_here():
+    """A source that has not yet seen its sender's table id leaves every datagram to
+    ``wire.decode`` (which learns it); another id than the one expected is left too."""
+    r = BodyBlockReader(K, 400, "g", 4096.0)
+    d = _body(_block(8))
+    assert fast(r, d) is None
+    r.expect_table("t1")
+    assert fast(r, d) is not None
+    r.expect_table("t10")
+    assert fast(r, d) is None

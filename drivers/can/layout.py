@@ -75,8 +75,11 @@ def compile_layouts(opts: CanConfig, k: int, direction: str, capacity: int = 1,
     element of ``channels`` (``dof.rx``), beyond world vectors, seq and status."""
     try:
         db = cantools.database.load_file(str(opts.dbc), strict=True)
-    except Exception as exc:
-        raise ValueError(f"dbc: cannot load {opts.dbc}: {exc}") from None
+    except Exception as exc:  # say what is wrong, not the file's bytes back (cantools does)
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if len(why) > 160:
+            why = why[:160] + " …"
+        raise ValueError(f"dbc: cannot load {opts.dbc}: {why}") from None
     cols = columns(k)
     prefix = "accel" if direction == "in" else "world"
     base = 3 * k + 6  # the fixed columns; an output frame's other elements follow
@@ -154,9 +157,13 @@ def layout_problems(options: CanConfig, table: TableConfig, direction: str,
                     channels: Mapping[str, ChannelSpec] | None = None) -> list[str]:
     """Configuration problems of a CAN source (``"in"``) or sink (``"out"``) section."""
     try:
-        compile_layouts(options, table.sensors, direction, channels=channels)
+        layouts, _ = compile_layouts(options, table.sensors, direction, channels=channels)
     except ValueError as exc:
         return str(exc).split("; ")
+    bus = options.bus
+    if bus.get("interface") != "virtual" and not bus.get("fd", False):
+        return [f"bus.fd: message {lay.name} is {lay.length} bytes, a CAN FD frame: the bus "
+                "needs fd = true" for lay in layouts if lay.fd]
     return []
 
 

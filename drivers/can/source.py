@@ -22,7 +22,7 @@ import numpy as np
 from quatd.drivers.can import codec as cc
 from quatd.drivers.can import mcast as can_mcast
 from quatd.drivers.can.bus import BusHandle
-from quatd.drivers.can.config import CanConfig
+from quatd.drivers.can.config import CanConfig, bus_endpoint
 from quatd.drivers.can.layout import Layout, compile_layouts, layout_problems
 
 from quatd.rotation import compiled
@@ -38,6 +38,10 @@ class CanSource(Source):
     """Decode accelerometer and attitude frames from a CAN / CAN FD bus."""
 
     Config = CanConfig
+
+    @classmethod
+    def endpoint(cls, options: CanConfig) -> str | None:
+        return bus_endpoint(options)
 
     @classmethod
     def check(cls, options: CanConfig, table: TableConfig, channels) -> list[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -41,8 +42,8 @@ class ModbusConfig(Strict):
     stopbits: Literal[1, 2] = 1
     device_id: int = Field(1, ge=0, le=247)
     timeout_s: float = Field(0.1, gt=0, le=10)
-    reconnect_min_s: float = Field(0.1, gt=0)
-    reconnect_max_s: float = Field(5.0, gt=0)
+    reconnect_min_s: float = Field(0.1, gt=0, le=3600)
+    reconnect_max_s: float = Field(5.0, gt=0, le=3600)
     #: polls per second; default: a ring when a quarter full, ``latest`` at the sample rate
     poll_hz: float | None = Field(None, gt=0)
     registers: RegisterMap = Field(default_factory=RegisterMap)
@@ -51,6 +52,17 @@ class ModbusConfig(Strict):
     def _serial(self) -> ModbusConfig:
         if self.transport == "rtu" and not self.serial_port:
             raise ValueError("transport 'rtu' needs serial_port")
+        if self.transport == "tcp" and self.mode == "server":
+            try:
+                ipaddress.ip_address(self.host)
+            except ValueError:
+                raise ValueError(f"host: a server listens on an IP address, not "
+                                 f"{self.host!r}") from None
+        if self.transport == "tcp" and self.mode == "client" and self.port == 0:
+            raise ValueError("port: a client needs the controller's port (0 is for a server: "
+                             "any free port)")
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError("reconnect_max_s: must not be below reconnect_min_s")
         return self
 
 
@@ -62,3 +74,12 @@ class ModbusSinkConfig(ModbusConfig):
     #: in ``registers.dtype`` (default: every world vector, ``world.0.x`` … ``world.K-1.z``;
     #: any channel a stage adds may be named, ``dof.rx``)
     values: list[str] | None = Field(None, min_length=1)
+
+
+def map_endpoint(options: ModbusConfig) -> str:
+    """The connection and the map a section reads or writes (for ``Driver.endpoint``)."""
+    where = (f"{options.host}:{options.port}" if options.transport == "tcp"
+             else str(options.serial_port))
+    r = options.registers
+    return (f"{options.mode} {where} unit {options.device_id}, {r.table} registers "
+            f"{r.counter_address} and {r.data_address}")

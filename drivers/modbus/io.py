@@ -223,7 +223,8 @@ class ServerIO:
                 fut.result(5)
             except Exception as exc:
                 log.debug("%s: shutdown: %s", self.name, exc)
-        self.thread.join(5)
+        if self.thread.is_alive():
+            self.thread.join(5)
 
 
 _CLIENTS: dict[tuple, list] = {}  # connection key → [ClientIO, users]

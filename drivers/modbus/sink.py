@@ -4,9 +4,16 @@ into the one quatd serves (server mode)."""
 from __future__ import annotations
 
 import numpy as np
-from quatd.drivers.modbus.config import ModbusSinkConfig
+from quatd.drivers.modbus.config import ModbusSinkConfig, map_endpoint
 from quatd.drivers.modbus.io import ServerIO, make_io
-from quatd.drivers.modbus.slots import MAX_WRITE, NO_SAMPLE, Counter, encode_out, slot_registers
+from quatd.drivers.modbus.slots import (
+    MAX_WRITE,
+    NO_SAMPLE,
+    Counter,
+    encode_out,
+    map_problems,
+    slot_registers,
+)
 
 from quatd.stream.block import Block
 from quatd.stream.channels import resolve
@@ -19,6 +26,10 @@ class ModbusSink(Sink):
     one quatd serves (server mode).  A failed write drops the block and counts it."""
 
     Config = ModbusSinkConfig
+
+    @classmethod
+    def endpoint(cls, options: ModbusSinkConfig) -> str | None:
+        return map_endpoint(options)
 
     @classmethod
     def check(cls, options: ModbusSinkConfig, table: TableConfig, channels) -> list[str]:
@@ -36,7 +47,8 @@ class ModbusSink(Sink):
         if options.registers.layout == "ring" and options.registers.slots <= table.block_size:
             problems.append(f"registers.slots: the ring must hold a whole block and more "
                             f"(> {table.block_size} slots; 4 blocks leave the reader time)")
-        return problems
+        values = len(options.values) if options.values else None
+        return problems + map_problems(options.registers, table.sensors, "out", values)
 
     def __init__(self, options: ModbusSinkConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)

@@ -84,3 +84,13 @@ class Counter:
     def encode(self, value: int) -> np.ndarray:
         return mr.encode(np.array([value % (1 << 32)], dtype=np.float64), "uint32",
                          self.regs.word_order)[0]
+
+
+def map_problems(regs: RegisterMap, k: int, direction: str,
+                 values: int | None = None) -> list[str]:
+    """A map that does not fit the 65536 registers of a table."""
+    end = map_size(regs, k, direction, values)
+    if end > 65536:
+        return [f"registers: the map ends at register {end - 1}, past 65535 (fewer slots, or "
+                "lower addresses)"]
+    return []

@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 from quatd.drivers.modbus import registers as mr
-from quatd.drivers.modbus.config import ModbusConfig
+from quatd.drivers.modbus.config import ModbusConfig, map_endpoint
 from quatd.drivers.modbus.io import ServerIO, make_io
-from quatd.drivers.modbus.slots import MAX_READ, Counter, slot_values
+from quatd.drivers.modbus.slots import MAX_READ, Counter, map_problems, slot_values
 
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Readings, Source
@@ -24,12 +24,16 @@ class ModbusSource(Source):
     Config = ModbusConfig
 
     @classmethod
+    def endpoint(cls, options: ModbusConfig) -> str | None:
+        return map_endpoint(options)
+
+    @classmethod
     def check(cls, options: ModbusConfig, table: TableConfig, channels) -> list[str]:
         regs = options.registers
         if regs.layout == "ring" and regs.write_ahead >= regs.slots:
             return [f"registers.write_ahead: must be below slots ({regs.slots}) so some "
                     f"slot is always safe to read, got {regs.write_ahead}"]
-        return []
+        return map_problems(regs, table.sensors, "in")
 
     def __init__(self, options: ModbusConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)

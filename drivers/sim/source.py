@@ -43,7 +43,7 @@ class SimSource(Source):
 
     class Config(Strict):
         profile: Literal["sine", "sweep", "random", "seismic"] = "seismic"
-        seed: int = 0
+        seed: int = Field(0, ge=0, le=2**63 - 1)
         #: seconds of sample time to produce; 0 = endless
         duration_s: float = Field(10.0, ge=0)
         #: pace at the table's sample rate (False: as fast as the pipeline reads)

@@ -29,6 +29,10 @@ class UdpSink(Sink):
     Config = UdpSinkConfig
 
     @classmethod
+    def endpoint(cls, options: UdpSinkConfig) -> str | None:
+        return f"{parse_address(options.address)} {options.publish}"
+
+    @classmethod
     def check(cls, options: UdpSinkConfig, table: TableConfig, channels) -> list[str]:
         problems = []
         for i, name in enumerate(options.channels):

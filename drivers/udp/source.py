@@ -40,6 +40,11 @@ class UdpSource(Source):
 
     Config = UdpSourceConfig
 
+    @classmethod
+    def endpoint(cls, options: UdpSourceConfig) -> str | None:
+        a = parse_address(options.address)
+        return None if a.port == 0 and a.family != socket.AF_UNIX else str(a)
+
     def __init__(self, options: UdpSourceConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         self.addr = parse_address(options.address)
@@ -51,7 +56,11 @@ class UdpSource(Source):
         # every sample costs at least 42 bytes of counters, time, status and angles plus
         # 12 bytes per sensor (float32): no datagram holds more samples than this
         self.reader = BodyBlockReader(table.sensors, len(self._rx) // (42 + 12 * table.sensors)
-                                      + 1)
+                                      + 1, table.units, table.sample_rate_hz)
+        #: the sending table's id (None: the first block received says it)
+        self.sender = options.table
+        if self.sender is not None:
+            self.reader.expect_table(self.sender)
 
     def open(self) -> None:
         self.sock = bind_datagram(self.addr, self.options.rcvbuf, self.options.interface)
@@ -109,6 +118,24 @@ class UdpSource(Source):
         if msg.data.shape[1] != self.table.sensors:
             self._bad("wrong_shape", f"{msg.data.shape[1]} sensors, table has "
                       f"{self.table.sensors}")
+            return
+        t = self.table
+        if h.get("units") != t.units:
+            self._bad("wrong_units", f"units {h.get('units')!r}, the table's are {t.units!r}")
+            return
+        rate = h.get("rate")
+        if not isinstance(rate, int | float) or abs(rate - t.sample_rate_hz) > (
+                1e-6 * t.sample_rate_hz):
+            self._bad("wrong_rate", f"rate {rate!r} Hz, the table's is {t.sample_rate_hz:g}")
+            return
+        sender = h.get("table")
+        if self.sender is None and isinstance(sender, str):
+            self.sender = sender  # the first block names the table this source takes
+            self.reader.expect_table(sender)
+            log.info("udp source %s: taking the blocks of table %r (others are dropped)",
+                     self.addr, sender)
+        if sender != self.sender:
+            self._bad("wrong_table", f"table {sender!r}, this source takes {self.sender!r}")
             return
         angles = msg.angles if self.to_table_units == 1.0 else (
             msg.angles * self.to_table_units)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import logging
+import os
 import signal
 import socket
 import time
@@ -35,7 +36,7 @@ from quatd.service import rt
 from quatd.service.control import ControlServer, default_socket_path
 from quatd.service.notify import Notifier, watchdog_interval
 from quatd.service.prometheus import MetricsServer
-from quatd.stream.config import Config, ConfigError, load_config
+from quatd.stream.config import Config, ConfigError, config_warnings, load_config
 from quatd.stream.pipeline import Pipeline
 
 log = logging.getLogger("quatd.service.daemon")
@@ -58,10 +59,15 @@ class Daemon:
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self.started = time.monotonic()
+        #: why ``start`` failed, in one line (None: it did not)
+        self.startup_error: str | None = None
 
     # -- start-up -------------------------------------------------------------------------
 
-    def run(self) -> int:
+    def start(self) -> int | None:
+        """Validate the configuration and open everything it names: None when the daemon
+        is ready to run, else the exit code (2: the file; 1: start-up failed, said in one
+        line naming the section)."""
         try:
             self._config_text = self.config_path.read_text(encoding="utf-8")
             cfg, options = load_config(self.config_path)
@@ -73,6 +79,8 @@ class Daemon:
             log.error("%s: cannot read file: %s", self.config_path, exc)
             return 2
         self.cfg = cfg
+        for w in config_warnings(cfg):
+            log.warning("%s: %s", self.config_path, w)
         d = cfg.daemon
         rt.set_affinity(d.cpu_affinity)
         rt.set_fifo(d.sched_fifo_priority)
@@ -80,18 +88,40 @@ class Daemon:
             rt.lock_memory()
         try:
             self.pipeline = Pipeline.from_config(cfg, options)
+            # the control socket first: a second daemon of this table must not open (and
+            # publish on) any transport before it finds the first one running
+            self.control = ControlServer(d.control_socket or default_socket_path(cfg.table.id),
+                                         self.snapshot)
+            try:
+                self.control.claim()
+            except OSError as exc:
+                raise OSError(f"daemon.control_socket: {exc}") from exc
             self.pipeline.open()
-            self._open_control(d.control_socket or default_socket_path(cfg.table.id))
+            self.control.start(self.pipeline.add_reader, self.pipeline.remove_reader)
             if d.prometheus_port is not None:
-                self.metrics = MetricsServer(d.prometheus_address, d.prometheus_port,
-                                             self.snapshot, cfg.table.id)
+                p = self.pipeline
+                try:
+                    self.metrics = MetricsServer(d.prometheus_address, d.prometheus_port,
+                                                 self.snapshot, cfg.table.id, p.add_reader,
+                                                 p.remove_reader)
+                except OSError as exc:
+                    raise OSError(f"daemon.prometheus_port {d.prometheus_port}: "
+                                  f"{exc.strerror or exc}") from exc
                 self.metrics.start()
                 log.info("metrics on http://%s:%d/metrics", d.prometheus_address,
                          self.metrics.port)
         except Exception as exc:
+            self.startup_error = str(exc)
             log.error("start-up failed: %s", exc)
             self._shutdown()
             return 1
+        return None
+
+    def run(self) -> int:
+        rc = self.start()
+        if rc is not None:
+            return rc
+        cfg, d = self.cfg, self.cfg.daemon
         self._install_signals()
         gc.collect()
         if d.gc_freeze:
@@ -111,11 +141,6 @@ class Daemon:
         log.info("stopped: %d samples in, %d out in %d blocks", c.samples_in, c.samples_out,
                  c.blocks)
         return 0
-
-    def _open_control(self, path: str) -> None:
-        self.control = ControlServer(path, self.snapshot)
-        self.control.open()
-        self.pipeline.add_reader(self.control.fileno(), self.control.handle)
 
     def _install_signals(self) -> None:
         self._wake_r, self._wake_w = socket.socketpair()
@@ -165,6 +190,9 @@ class Daemon:
                 next_wd = now + wd
             if now >= next_status:
                 self.notifier.status(self.status_line())
+                self.control.tick()
+                if self.metrics is not None:
+                    self.metrics.tick()
                 next_status = now + STATUS_INTERVAL_S
             if p.finished:
                 log.info("every source is finished")
@@ -207,8 +235,12 @@ class Daemon:
     def snapshot(self) -> dict:
         snap = self.pipeline.snapshot() if self.pipeline else {}
         snap["table"] = self.cfg.table.id if self.cfg else ""
+        snap["pid"] = os.getpid()
         snap["uptime_s"] = time.monotonic() - self.started
         snap["notify"] = {"sent": self.notifier.sent, "dropped": self.notifier.dropped}
+        if self.metrics is not None:
+            snap["metrics"] = dict(self.metrics.counters, port=self.metrics.port,
+                                   open=len(self.metrics.conns))
         return snap
 
     def status_line(self) -> str:

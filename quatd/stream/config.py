@@ -17,7 +17,9 @@ strings, all of them.
 
 from __future__ import annotations
 
+import ipaddress
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -38,9 +40,16 @@ class ConfigError(ValueError):
 
 
 class Strict(BaseModel):
-    """Base for every section: unknown keys are errors (a typo never passes silently)."""
+    """Base for every section: unknown keys are errors (a typo never passes silently), and
+    values are taken as written: ``sensors = "4"`` or ``sensors = true`` is not 4, a float
+    must be finite (``nan`` and ``inf`` are refused where a number is meant)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+
+def as_tuple(v: Any) -> Any:
+    """A TOML array (a list) for a tuple field (its items are still checked strictly)."""
+    return tuple(v) if isinstance(v, list) else v
 
 
 class Mount(Strict):
@@ -53,6 +62,8 @@ class Mount(Strict):
     quaternion: tuple[float, float, float, float] | None = None
     euler_deg: tuple[float, float, float] | None = None
     order: str = "body"
+
+    _arrays = field_validator("quaternion", "euler_deg", mode="before")(as_tuple)
 
     @model_validator(mode="after")
     def _one_form(self) -> Mount:
@@ -81,6 +92,7 @@ FiniteMetres = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)]
 class TableConfig(Strict):
     """The table: its sensors and how their data is to be corrected."""
 
+    #: names the control socket file and labels the metrics: letters, digits, ``_ . -``
     id: str = Field("table", min_length=1, max_length=64)
     sensors: int = Field(4, ge=1, le=64)
     sample_rate_hz: float = Field(4096.0, gt=0, le=1e6)
@@ -97,6 +109,19 @@ class TableConfig(Strict):
     #: ``[[x, y, z], ...]``, one per sensor (for stages that need the geometry)
     position: list[tuple[FiniteMetres, FiniteMetres, FiniteMetres]] = Field(
         default_factory=list)
+
+    @field_validator("position", mode="before")
+    @classmethod
+    def _points(cls, v: Any) -> Any:
+        return [as_tuple(p) for p in v] if isinstance(v, list) else v
+
+    @field_validator("id")
+    @classmethod
+    def _id(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", v):
+            raise ValueError(f"{v!r}: use letters, digits, '_', '.' and '-', starting with a "
+                             "letter or digit (the id names the control socket's file)")
+        return v
 
     @field_validator("order")
     @classmethod
@@ -155,12 +180,14 @@ class AssemblerConfig(Strict):
 class DaemonConfig(Strict):
     """Service options (see ``quatd.service.daemon``)."""
 
-    control_socket: str | None = None
-    cpu_affinity: list[int] = Field(default_factory=list)
+    control_socket: str | None = Field(None, min_length=1)
+    cpu_affinity: list[Annotated[int, Field(ge=0, le=4095)]] = Field(default_factory=list)
     sched_fifo_priority: int = Field(0, ge=0, le=99)
     mlockall: bool = False
     gc_freeze: bool = True
     prometheus_port: int | None = Field(None, ge=0, le=65535)
+    #: where the metrics endpoint listens; it has no authentication: anything but a
+    #: loopback address makes check-config warn
     prometheus_address: str = "127.0.0.1"
     #: seconds without any reading after which pending samples are flushed.
     idle_flush_s: float = Field(0.1, gt=0, le=60)
@@ -169,6 +196,23 @@ class DaemonConfig(Strict):
     #: (``quatd.stream.wakeup``): a fraction of the wake-ups, for some latency (the trade
     #: is measured in BENCHMARKS.md).  Off: a wake per frame.
     coalesce_wakeups: bool = True
+
+
+    @field_validator("control_socket")
+    @classmethod
+    def _path(cls, v: str | None) -> str | None:
+        if v is not None and len(v.encode()) > 107:
+            raise ValueError(f"{len(v.encode())} bytes: a Unix socket path holds at most 107")
+        return v
+
+    @field_validator("prometheus_address")
+    @classmethod
+    def _ip(cls, v: str) -> str:
+        try:
+            ipaddress.ip_address(v)
+        except ValueError:
+            raise ValueError(f"{v!r} is not an IP address") from None
+        return v
 
 
 class DriverSection(BaseModel):
@@ -249,6 +293,16 @@ def validate(data: dict[str, Any], source: str = "configuration",
                 problems.extend(_format(err, f"{kind}.{idx}."))
                 continue
             classes[(kind, idx)] = cls
+    seen: dict[tuple[str, str, str], int] = {}
+    for (kind, idx), cls in classes.items():
+        if kind == "stage" or (where := cls.endpoint(options[(kind, idx)])) is None:
+            continue
+        first = seen.setdefault((kind, sec_driver(data, kind, idx), where), idx)
+        if first != idx:
+            what = "every frame would be taken twice" if kind == "source" else (
+                "every block would be sent twice")
+            problems.append(f"{kind}.{idx}: {'reads' if kind == 'source' else 'writes'} what "
+                            f"{kind}.{first} does ({where}): {what}")
     if cfg is not None:  # checks that need the table and the pipeline's channels
         added = [spec for (kind, idx), cls in classes.items() if kind == "stage"
                  for spec in cls.channels(options[(kind, idx)], cfg.table)]
@@ -261,6 +315,22 @@ def validate(data: dict[str, Any], source: str = "configuration",
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options
+
+
+def config_warnings(cfg: Config) -> list[str]:
+    """What is valid but deserves a word (``check-config`` prints it, the daemon logs it)."""
+    out = []
+    d = cfg.daemon
+    if d.prometheus_port is not None and not ipaddress.ip_address(
+            d.prometheus_address).is_loopback:
+        out.append(f"daemon.prometheus_address: {d.prometheus_address} is not a loopback "
+                   "address, and the metrics endpoint has no authentication: anyone who can "
+                   "reach it reads the counters")
+    return out
+
+
+def sec_driver(data: dict[str, Any], kind: str, idx: int) -> str:
+    return str(data[kind][idx]["driver"])
 
 
 def load_config(path: str | Path) -> tuple[Config, dict]:

@@ -29,6 +29,9 @@ class Counters:
     passthrough: int = 0  #: samples published uncorrected (``stale_policy = "passthrough"``)
     missing_sensor: int = 0  #: samples published with at least one sensor missing
     time_backwards: int = 0  #: samples dropped because their timestamp went backwards
+    #: readings whose time was NaN or infinite (seq join: published ``INVALID_INPUT`` with
+    #: NaN outputs; time join: dropped)
+    bad_time: int = 0
     resyncs: int = 0  #: sequence restarts (controller restarted / counter reset)
     #: readings dropped because their counter left the reorder window and the jump was not
     #: (yet) confirmed: a late duplicate, a corrupted counter, a restart's first readings

@@ -105,7 +105,19 @@ class Pipeline:
             for b in self.blocks:
                 d.warm(b)
         for d in drivers:
-            d.open()
+            try:
+                d.open()
+            except Exception as exc:  # say which section could not open, in one line
+                raise RuntimeError(f"{self.section(d)}: {exc}") from exc
+
+    def section(self, driver: object) -> str:
+        """The configuration section of ``driver``: ``source.0 (UdpSource)``."""
+        for kind, group in (("source", self.sources), ("stage", self.stages[1:]),
+                            ("sink", self.sinks)):
+            for i, d in enumerate(group):
+                if d is driver:
+                    return f"{kind}.{i} ({type(d).__name__})"
+        return type(driver).__name__
 
     def close(self) -> None:
         """Deliver what is pending (a possibly short last block), then close everything."""
@@ -158,8 +170,13 @@ class Pipeline:
     # -- the loop -------------------------------------------------------------------------
 
     def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
-        """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable."""
+        """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable (the
+        callback must not raise: the service's own descriptors handle their errors)."""
         self._selector.register(fd, selectors.EVENT_READ, (callback, None))
+
+    def remove_reader(self, fd: int) -> None:
+        """Stop waiting on ``fd`` (before it is closed)."""
+        self._selector.unregister(fd)
 
     def step(self, timeout: float) -> int:
         """Wait at most ``timeout`` s for input, handle it; returns the source frames read.

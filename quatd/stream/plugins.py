@@ -113,6 +113,13 @@ class Driver(abc.ABC):
         """Problems of ``options`` that need the table or the pipeline's ``channels``."""
         return []
 
+    @classmethod
+    def endpoint(cls, options: BaseModel) -> str | None:
+        """What this section reads or writes, said so that two sections of one kind naming
+        the same are refused (a frame taken twice, a block sent twice); None: nothing to
+        compare (the simulator, memory)."""
+        return None
+
     def warm(self, block: Block) -> None:
         """Load every compiled call this driver makes with ``block``'s arrays (called for
         each block of the pipeline before ``open``)."""

@@ -44,6 +44,7 @@ def parse_address(text: str) -> Address:
             path = path[1:]
         if not path:
             raise ValueError(f"{text!r}: unix address needs a path")
+        check_unix_path(path)
         return Address(socket.AF_UNIX, path=path)
     s = s.removeprefix("udp://")
     host, sep, port_s = s.rpartition(":")
@@ -60,6 +61,19 @@ def parse_address(text: str) -> Address:
         raise ValueError(f"{text!r}: {host!r} is not an IP address") from None
     fam = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
     return Address(fam, host=str(ip), port=port)
+
+
+#: the longest path a Unix socket address holds (``sun_path``, less its NUL)
+MAX_UNIX_PATH = 107
+
+
+def check_unix_path(path: str) -> str:
+    """``ValueError`` if ``path`` cannot be a Unix socket's address (too long, a NUL)."""
+    size = len(path.encode())
+    if size > MAX_UNIX_PATH or "\0" in path:
+        raise ValueError(f"{path!r}: a Unix socket path holds at most {MAX_UNIX_PATH} bytes "
+                         f"and no NUL ({size} bytes)")
+    return path
 
 
 def join_multicast(sock: socket.socket, addr: Address, interface: str | None = None) -> None:

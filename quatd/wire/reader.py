@@ -9,7 +9,9 @@ into preallocated staging arrays (a few hundred bytes for a block).
 It accepts only a datagram it can prove ``wire.decode`` accepts with the same values: a
 msgpack map with string keys and no duplicate of a known key, scalar, string or binary
 values, ASCII strings, schema version 1, ``frame = "body"``, the angles present, ``k`` the
-table's sensors, every array field of exactly its length and ``data`` the last bytes.
+table's sensors, ``table``, ``units`` and ``rate`` the ones expected (byte for byte: a rate
+sent as float64, ``expect``), every array field of exactly its length and ``data`` the last
+bytes.
 Anything else returns a non-zero code and the caller hands the datagram to ``wire.decode``,
 which raises the ``WireError`` that names the problem (or, for a valid message this reader
 does not handle — a nested value, a non-ASCII table id — decodes it).  ``tests/test_udp.py``
@@ -29,10 +31,11 @@ NOT_HANDLED = 1  # not proven valid here: ask ``wire.decode``
 TOO_LONG = 2  # valid as far as read, but more samples than the staging arrays hold
 
 # known keys, by id
-_V, _N, _K, _DTYPE, _FRAME, _SEQ, _T, _STATUS, _ANGLES, _DATA, _OTHER = range(11)
+(_V, _N, _K, _DTYPE, _FRAME, _SEQ, _T, _STATUS, _ANGLES, _DATA, _TABLE, _UNITS, _RATE,
+ _OTHER) = range(14)
 #: info slots written by ``read_body_block``
 INFO_N, INFO_ITEMSIZE = 0, 1
-INFO_SIZE = 38  # with the work space
+INFO_SIZE = 5 + 3 * 14  # with the work space
 
 
 @nb.njit(cache=True, inline="always")
@@ -77,6 +80,12 @@ def _key_id(buf, p, ln):  # pragma: no cover - compiled
         return _STATUS
     if _is(buf, p, ln, (97, 110, 103, 108, 101, 115)):  # angles
         return _ANGLES
+    if _is(buf, p, ln, (116, 97, 98, 108, 101)):  # table
+        return _TABLE
+    if _is(buf, p, ln, (117, 110, 105, 116, 115)):  # units
+        return _UNITS
+    if _is(buf, p, ln, (114, 97, 116, 101)):  # rate
+        return _RATE
     return _OTHER
 
 
@@ -84,9 +93,9 @@ def _key_id(buf, p, ln):  # pragma: no cover - compiled
 def _value(buf, p, size, out):  # pragma: no cover - compiled
     """Parse the msgpack value at ``p``: ``out`` = (kind, a, b) with kind 1 int (a = value),
     2 str (a = start, b = length; ASCII only), 3 bin (start, length), 4 other scalar
-    (nil, bool, float, an unsigned beyond int64).  Returns the position after it, or -1
-    for anything this reader does not handle (nested containers, ext, non-ASCII strings,
-    truncation)."""
+    (nil, bool, an unsigned beyond int64; a float: a = start of its bytes, b = 4 or 8).
+    Returns the position after it, or -1 for anything this reader does not handle (nested
+    containers, ext, non-ASCII strings, truncation)."""
     if p >= size:
         return -1
     c = buf[p]
@@ -113,13 +122,13 @@ def _value(buf, p, size, out):  # pragma: no cover - compiled
             return -1
         start, ln, kind = p + 4, np.int64(_be(buf, p, 4)), 2 if c == 0xDB else 3
     elif c == 0xC0 or c == 0xC2 or c == 0xC3:
-        out[0] = 4
+        out[0], out[2] = 4, 0
         return p
     elif c == 0xCA or c == 0xCB:
         w = 4 if c == 0xCA else 8
         if p + w > size:
             return -1
-        out[0] = 4
+        out[0], out[1], out[2] = 4, p, w
         return p + w
     elif 0xCC <= c <= 0xD3:  # uint8 .. uint64, int8 .. int64
         signed = c >= 0xD0
@@ -129,7 +138,7 @@ def _value(buf, p, size, out):  # pragma: no cover - compiled
         x = _be(buf, p, w)
         bits = 8 * w
         if not signed and x > np.uint64(0x7FFFFFFFFFFFFFFF):
-            out[0] = 4  # beyond int64: no count or version, but skipped like a float
+            out[0], out[2] = 4, 0  # beyond int64: no count or version, skipped
         elif signed and bits < 64 and x >> np.uint64(bits - 1):
             out[0], out[1] = 1, np.int64(x) - (np.int64(1) << bits)  # negative
         else:
@@ -154,12 +163,14 @@ def _copy(buf, start, dst):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def read_body_block(buf, size, sensors, seq, t, angles, data4, data8,
-                    info):  # pragma: no cover - compiled
+def read_body_block(buf, size, sensors, seq, t, angles, data4, data8, info, table,
+                    table_len, units, rate):  # pragma: no cover - compiled
     """Read the block datagram ``buf[:size]`` (uint8) into the staging arrays, as bytes:
     ``seq`` (int64 ×C), ``t`` (float64 ×C), ``angles`` (float64 ×3C), ``data4`` / ``data8``
     (float32 / float64 × C·K·3), each viewed as uint8.  ``info`` (int64 × ``INFO_SIZE``) is
-    also the work space (nothing is allocated).  On ``OK``, ``info[INFO_N]`` is the sample
+    also the work space (nothing is allocated).  ``table[:table_len]``, ``units`` and
+    ``rate`` (the float64's 8 big-endian bytes) are what the datagram must say (``table_len``
+    -1: not known yet, nothing is handled).  On ``OK``, ``info[INFO_N]`` is the sample
     count and ``info[INFO_ITEMSIZE]`` the data's item size (4: in ``data4``)."""
     p = 0
     if size < 1 or size > buf.shape[0]:  # compiled code does not check indices: nor past it
@@ -174,9 +185,9 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8,
     else:
         return NOT_HANDLED
     val = info[2:5]  # (kind, a, b) of the value just read
-    seen = info[5:16]  # per key id: the kind of its value, 0 while not seen
-    a = info[16:27]
-    b = info[27:38]
+    seen = info[5:19]  # per key id: the kind of its value, 0 while not seen
+    a = info[19:33]
+    b = info[33:47]
     seen[:] = 0
     for _ in range(entries):
         q = _value(buf, p, size, val)
@@ -208,6 +219,18 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8,
     item = 4 if buf[d + 2] == 52 else 8
     if not _is(buf, a[_FRAME], b[_FRAME], (98, 111, 100, 121)):  # "body"
         return NOT_HANDLED
+    if (table_len < 0 or seen[_TABLE] != 2 or seen[_UNITS] != 2 or seen[_RATE] != 4
+            or b[_TABLE] != table_len or b[_UNITS] != units.shape[0] or b[_RATE] != 8):
+        return NOT_HANDLED  # another table's, other units or rate: wire.decode says which
+    for i in range(table_len):
+        if buf[a[_TABLE] + i] != table[i]:
+            return NOT_HANDLED
+    for i in range(units.shape[0]):
+        if buf[a[_UNITS] + i] != units[i]:
+            return NOT_HANDLED
+    for i in range(8):
+        if buf[a[_RATE] + i] != rate[i]:
+            return NOT_HANDLED
     n, k = a[_N], a[_K]
     if a[_V] != 1 or n < 0 or k != sensors:
         return NOT_HANDLED
@@ -226,13 +249,19 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8,
 
 
 class BodyBlockReader:
-    """Staging arrays for ``read_body_block`` and its call, for one table's sensor count.
+    """Staging arrays for ``read_body_block`` and its call, for one table's sensor count,
+    units and rate, and the sending table's id once known (``expect_table``).
 
     ``read(buf, size)`` → ``(seq, t, data, angles)`` views of the staged block, or None when
     the datagram must go to ``wire.decode``.  The views are reused by the next ``read``."""
 
-    def __init__(self, sensors: int, capacity: int) -> None:
+    def __init__(self, sensors: int, capacity: int, units: str, rate: float) -> None:
         self.sensors = sensors
+        self.units = np.frombuffer(units.encode("ascii"), dtype=np.uint8).copy()
+        self.rate = np.frombuffer(np.array([rate], dtype=">f8").tobytes(), dtype=np.uint8)
+        self.rate = self.rate.copy()
+        self.table = np.zeros(256, dtype=np.uint8)
+        self.table_len = -1
         self.seq = np.zeros(capacity, dtype=np.int64)
         self.t = np.zeros(capacity)
         self.angles = np.zeros((capacity, 3))
@@ -243,11 +272,22 @@ class BodyBlockReader:
             self.seq, self.t, self.angles, self.data4, self.data8))
         # loaded (or compiled) now, for the receive buffer's type: writable uint8
         self._read = compiled.bind(read_body_block, np.zeros(1, dtype=np.uint8), 0,
-                                   sensors, *self._bytes, self.info)
+                                   sensors, *self._bytes, self.info, self.table, 0,
+                                   self.units, self.rate)
+
+    def expect_table(self, table_id: str) -> None:
+        """Take only blocks of table ``table_id`` (an ASCII id; any other: ``wire.decode``)."""
+        raw = table_id.encode("utf-8")
+        if len(raw) > len(self.table) or not table_id.isascii():
+            self.table_len = -1  # never handled here: the general path takes it
+            return
+        self.table[:len(raw)] = np.frombuffer(raw, dtype=np.uint8)
+        self.table_len = len(raw)
 
     def read(self, buf: np.ndarray, size: int) -> tuple[np.ndarray, ...] | None:
         """``buf`` must be a writable, C-contiguous uint8 array (the bound type)."""
-        if self._read(buf, size, self.sensors, *self._bytes, self.info) != OK:
+        if self._read(buf, size, self.sensors, *self._bytes, self.info, self.table,
+                      self.table_len, self.units, self.rate) != OK:
             return None
         n = int(self.info[INFO_N])
         data = self.data4 if self.info[INFO_ITEMSIZE] == 4 else self.data8

@@ -61,6 +61,13 @@ class Join:
         """None: this join takes no sample written by its source (see ``Readings.in_order``)."""
         return None
 
+    def _bad_time(self, b: Block, r: int) -> None:
+        """Row ``r``'s time is NaN or infinite: its accelerations become NaN, so the kernel
+        publishes it ``INVALID_INPUT`` with NaN outputs (never a sample with a wrong time and
+        status 0)."""
+        b.accel[r] = np.nan
+        self.c.bad_time += 1
+
     def _commit(self) -> None:
         b = self.block
         b.n += 1
@@ -107,7 +114,7 @@ def _copy_rows_signatures() -> list:
     sigs = []
     for acc_in in (nbt.float32, nbt.float64):
         for acc_out in (nbt.float32, nbt.float64):
-            sigs.append(nbt.void(src(nbt.int64, 1), src(nbt.float64, 1), src(acc_in, 3),
+            sigs.append(nbt.int64(src(nbt.int64, 1), src(nbt.float64, 1), src(acc_in, 3),
                                  src(nbt.float64, 2), nbt.float64, nbt.int64, nbt.int64,
                                  nbt.int64, nbt.int64[::1], nbt.float64[::1], nbt.int64[::1],
                                  acc_out[:, :, ::1], nbt.float64[:, ::1], nbt.int64))
@@ -121,20 +128,26 @@ def copy_rows(seq, t, accel, angles, scale, recv_ns, src, count, b_seq, b_t, b_r
     counters, times, ``recv_ns``, accelerations as they are (converted to the block's
     dtype) and angles times ``scale`` (table units → radians).  One compiled call instead
     of five NumPy slice assignments (~2 µs each after the loop has slept).  Shapes are
-    checked here (compiled code does not check indices): ``ValueError`` if they disagree."""
+    checked here (compiled code does not check indices): ``ValueError`` if they disagree.
+    A row whose time is not finite gets NaN accelerations (the kernel then flags it
+    ``INVALID_INPUT``); returns how many rows had one."""
     if (accel.shape[1] != b_accel.shape[1] or accel.shape[2] != 3 or angles.shape[1] != 3
             or min(seq.shape[0], t.shape[0], accel.shape[0], angles.shape[0]) < src + count
             or b_seq.shape[0] < dst + count or b_accel.shape[0] < dst + count
             or b_angles.shape[0] < dst + count or b_t.shape[0] < dst + count
             or b_recv.shape[0] < dst + count or src < 0 or dst < 0):
         raise ValueError("copy_rows: the rows or shapes do not fit the block")
+    bad = 0
     for i in range(count):
         s, d = src + i, dst + i
         b_seq[d] = seq[s]
         b_t[d] = t[s]
         b_recv[d] = recv_ns
+        ok = np.isfinite(t[s])
+        bad += not ok
         for m in range(accel.shape[1]):
             for a in range(3):
-                b_accel[d, m, a] = accel[s, m, a]
+                b_accel[d, m, a] = accel[s, m, a] if ok else np.nan
         for a in range(3):
             b_angles[d, a] = angles[s, a] * scale
+    return bad

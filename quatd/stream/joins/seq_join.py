@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -11,6 +13,9 @@ from quatd.stream.config import AssemblerConfig, TableConfig
 from quatd.stream.joins.base import GAP, HELD, MISSING, PASS, STALE, Join, copy_rows
 from quatd.stream.metrics import Counters
 from quatd.stream.pool import BlockPool
+
+#: a finite time lies strictly between these (NaN compares false)
+_FINITE_LO, _FINITE_HI = -math.inf, math.inf
 
 
 class SeqAssembler(Join):
@@ -43,6 +48,12 @@ class SeqAssembler(Join):
         #: first, backward) (see ``_jump_confirmed``)
         self._jump: tuple[int, int, int, bool] | None = None
         self._confirm_ns = int(cfg.restart_confirm_s * 1e9)
+        #: the readings of a forward jump's first sample, kept until the jump is followed
+        #: (then placed) or not (then counted in ``unconfirmed``): (method, arguments)
+        self._kept: list[tuple[Callable[..., None], tuple]] = []
+        self._keep_max = 4 * (self.k + 1)
+        #: set by ``_slot`` when it held a reading back as a forward jump's first sample
+        self._held_back = False
 
     # -- intake ---------------------------------------------------------------------------
 
@@ -71,18 +82,24 @@ class SeqAssembler(Join):
             self.max_seq = seq - 1
             self.pending_gap = True
         elif seq >= self.next_seq + self.ring:
+            jump = self._jump
             if not self._jump_confirmed(seq, recv_ns, backward=False):
+                self._held_back = self._jump is not None and self._jump[0] == seq
                 return -1
+            first = jump[0]  # the jump's first sample, held back until now
             self._drain(force_until=self.max_seq)  # resolve what is pending, then jump
-            if seq >= self.next_seq + self.ring:
-                missing = seq - self.next_seq
+            if first >= self.next_seq + self.ring:
+                missing = first - self.next_seq
                 self.c.gaps += missing
                 self.c.gap_events += 1
                 self.pending_gap = True
-                self.next_seq = seq
-                self.max_seq = max(self.max_seq, seq - 1)
+                self.next_seq = first
+                self.max_seq = max(self.max_seq, first - 1)
+            kept, self._kept = self._kept, []
+            for fn, args in kept:  # now in the window: placed as if they had just come
+                fn(*args)
         elif self._jump is not None:
-            self._jump = None  # the count goes on: the jump was a stray reading
+            self._abandon()  # the count goes on: the jump was a stray reading
         idx = seq & self.rmask
         if self.tag[idx] != seq:
             self.tag[idx] = seq
@@ -117,9 +134,25 @@ class SeqAssembler(Join):
                 self._jump = None
                 return True
         else:  # a new candidate (replacing any other: that one did not go on)
+            self._abandon()
             self._jump = (seq, seq, now, backward)
-        self.c.unconfirmed += 1
+        if backward or seq != self._jump[0]:
+            self.c.unconfirmed += 1  # a forward jump's first readings are kept (``_keep``)
         return False
+
+    def _keep(self, fn: Callable[..., None], args: tuple) -> None:
+        """Keep a reading ``_slot`` held back as a forward jump's first sample."""
+        self._held_back = False
+        if len(self._kept) >= self._keep_max:
+            self.c.unconfirmed += 1
+            return
+        self._kept.append((fn, args))
+
+    def _abandon(self) -> None:
+        """The candidate jump did not go on: its readings are dropped (counted)."""
+        self._jump = None
+        self.c.unconfirmed += len(self._kept)
+        self._kept.clear()
 
     def _clear_ring(self) -> None:
         for i in range(self.ring):
@@ -130,6 +163,9 @@ class SeqAssembler(Join):
               recv_ns: int = 0) -> None:
         idx = self._slot(seq, recv_ns)
         if idx < 0:
+            if self._held_back:
+                self._keep(self.accel, (seq, t, sensor, x, y, z,
+                                        recv_ns or time.monotonic_ns()))
             return
         bit = 1 << sensor
         if self.mask[idx] & bit:
@@ -150,6 +186,9 @@ class SeqAssembler(Join):
         """All K sensors of one sample in one reading (a duplicate frame counts once)."""
         idx = self._slot(seq, recv_ns)
         if idx < 0:
+            if self._held_back:  # a copy: a source reuses its arrays
+                self._keep(self.accel_all, (seq, t, np.array(values, dtype=np.float64),
+                                            recv_ns or time.monotonic_ns()))
             return
         if self.mask[idx]:
             if self.mask[idx] == self.full_mask:
@@ -171,6 +210,9 @@ class SeqAssembler(Join):
                  recv_ns: int = 0) -> None:
         idx = self._slot(seq, recv_ns)
         if idx < 0:
+            if self._held_back:
+                self._keep(self.attitude, (seq, t, roll, pitch, yaw,
+                                           recv_ns or time.monotonic_ns()))
             return
         if self.has_att[idx]:
             self.c.duplicates += 1
@@ -216,6 +258,8 @@ class SeqAssembler(Join):
         seq_row[r] = seq  # through memoryviews: half the cost of NumPy's scalar setitem
         t_row[r] = t
         recv_row[r] = recv_ns
+        if not _FINITE_LO < t < _FINITE_HI:
+            self._bad_time(b, r)
         if self.pending_gap:
             b.status[r] = GAP
             self.pending_gap = False
@@ -260,12 +304,16 @@ class SeqAssembler(Join):
             r = b.n
             take = min(n - done, b.size - r)
             try:
-                copy_rows(seq, t, accel, angles, self.scale, rn, done, take, b.seq, b.t,
-                          b.recv_ns, b.accel, b.angles, r)
+                bad = copy_rows(seq, t, accel, angles, self.scale, rn, done, take, b.seq, b.t,
+                                b.recv_ns, b.accel, b.angles, r)
             except TypeError:  # a plugin's arrays of other types: NumPy does the same
                 sl, to = slice(done, done + take), slice(r, r + take)
                 b.seq[to], b.t[to], b.recv_ns[to], b.accel[to] = seq[sl], t[sl], rn, accel[sl]
                 np.multiply(angles[sl], self.scale, out=b.angles[to])
+                rows = ~np.isfinite(b.t[to])
+                b.accel[to][rows] = np.nan
+                bad = int(rows.sum())
+            self.c.bad_time += bad
             if self.pending_gap:
                 b.status[r] |= GAP
                 self.pending_gap = False
@@ -357,6 +405,8 @@ class SeqAssembler(Join):
         b.t[r] = self.t[idx]
         b.recv_ns[r] = self.recv[idx]
         b.accel[r] = self.acc[idx]
+        if not _FINITE_LO < self.t[idx] < _FINITE_HI:
+            self._bad_time(b, r)
         if att is None:
             b.angles[r] = self.att[idx]
             self._hold_from(idx)

@@ -95,6 +95,9 @@ class TimeAssembler(Join):
 
     def _start(self, seq: int | None, t: float, recv_ns: int) -> bool:
         """Open a new pending sample at time ``t``; False if it must be dropped."""
+        if not -math.inf < t < math.inf:  # no place in time: dropped, counted
+            self.c.bad_time += 1
+            return False
         if self.last_t is not None:
             if t < self.last_t or (seq is not None and self.last_seq is not None
                                    and seq <= self.last_seq):
@@ -175,6 +178,9 @@ class TimeAssembler(Join):
 
     def attitude(self, seq: int | None, t: float, roll: float, pitch: float, yaw: float,
                  recv_ns: int = 0) -> None:
+        if not -math.inf < t < math.inf:
+            self.c.bad_time += 1
+            return
         if self.att and t <= self.att[-1][0]:
             if t == self.att[-1][0]:
                 self.c.duplicates += 1
