@@ -4,6 +4,8 @@ Public API::
 
     quatd.euler_to_quaternion(angles, order="body")      # (..., 4) scalar-first
     quatd.correct(vectors, angles, order="body", inverse=False, out=None, mount=None)
+    quatd.rigid_body(vectors, angles, positions, order="body", rate_hz=4096.0)
+                                                          # dof, omega, lever, residual
     quatd.warmup()                                        # compile every kernel signature
     quatd.Status                                          # per-sample status bits
 
@@ -11,7 +13,9 @@ Angles are (roll, pitch, yaw) in radians; see ``quatd.rotation.conventions`` for
 """
 
 from quatd.rotation.conventions import ORDERS, correct, euler_to_quaternion, parse_order, warmup
+from quatd.rotation.rigid import RigidBody, rigid_body
 from quatd.stream.status import Status
 
-__all__ = ["ORDERS", "Status", "correct", "euler_to_quaternion", "parse_order", "warmup"]
+__all__ = ["ORDERS", "RigidBody", "Status", "correct", "euler_to_quaternion", "parse_order",
+           "rigid_body", "warmup"]
 __version__ = "0.1.0"

@@ -25,7 +25,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _check_config(args: argparse.Namespace) -> int:
-    from quatd.stream.config import ConfigError, config_warnings, load_config
+    from quatd.stream.config import ConfigError, config_notes, config_warnings, load_config
 
     try:
         cfg, _ = load_config(args.file)
@@ -36,6 +36,8 @@ def _check_config(args: argparse.Namespace) -> int:
         return 2
     for w in config_warnings(cfg):
         print(f"warning: {w}")
+    for note in config_notes(cfg):
+        print(note)
     print(f"{args.file}: OK")
     return 0
 

@@ -48,12 +48,13 @@ def quaternion_matrix(q: np.ndarray) -> np.ndarray:
 
 
 class Motion:
-    """Six normalised DOF signals in [-1, 1] as a function of time (seconds)."""
+    """Six normalised DOF signals in [-1, 1] as a function of time (seconds), and their
+    time derivatives (``rate``), both analytic."""
 
     COMPONENTS = 24
 
     def __init__(self, profile: str, seed: int, f_low: float, f_high: float,
-                 period: float) -> None:
+                 period: float, rotation_f_high: float | None = None) -> None:
         rng = np.random.default_rng(seed)
         self.profile = profile
         self.period = period
@@ -61,26 +62,55 @@ class Motion:
         self.phase = rng.uniform(0, 2 * np.pi, 6)
         self.freqs = rng.uniform(f_low, f_high, (6, self.COMPONENTS))
         self.phases = rng.uniform(0, 2 * np.pi, (6, self.COMPONENTS))
+        self.base = _BASE_FREQS.copy()
+        if rotation_f_high is not None:  # the rotations in a narrower band, same draws
+            squeeze = (rotation_f_high - f_low) / (f_high - f_low)
+            self.freqs[3:] = f_low + (self.freqs[3:] - f_low) * squeeze
+            self.base[3:] = np.minimum(self.base[3:], rotation_f_high)
 
-    def _random(self, t: np.ndarray) -> np.ndarray:
-        arg = 2 * np.pi * self.freqs[:, :, None] * t[None, None, :] + self.phases[:, :, None]
-        y = np.sin(arg).sum(axis=1) / math.sqrt(self.COMPONENTS)  # rms 1/√2
-        return np.tanh(y)  # soft limit: |x| < 1 always
+    def _sum(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The random profile's Σ sin / √C and its derivative, (6, n) each."""
+        w = 2 * np.pi * self.freqs[:, :, None]
+        arg = w * t[None, None, :] + self.phases[:, :, None]
+        c = math.sqrt(self.COMPONENTS)
+        return np.sin(arg).sum(axis=1) / c, (w * np.cos(arg)).sum(axis=1) / c
 
-    def __call__(self, t: np.ndarray) -> np.ndarray:
-        """(6, n): x, y, z translation then roll, pitch, yaw, each in [-1, 1]."""
+    def _envelope(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The seismic envelope (rise, strong motion, decay) and its derivative."""
+        p = self.period
+        tau = np.mod(t, p) / p
+        env = np.where(tau < 0.1, (tau / 0.1) ** 2,
+                       np.where(tau < 0.4, 1.0, np.exp(-6.0 * (tau - 0.4))))
+        denv = np.where(tau < 0.1, 2 * tau / 0.01,
+                        np.where(tau < 0.4, 0.0, -6.0 * np.exp(-6.0 * (tau - 0.4)))) / p
+        return env, denv
+
+    def both(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(6, n) values and (6, n) time derivatives (per second)."""
         if self.profile == "sine":
-            return np.sin(2 * np.pi * _BASE_FREQS[:, None] * t[None, :] + self.phase[:, None])
+            w = 2 * np.pi * self.base[:, None]
+            arg = w * t[None, :] + self.phase[:, None]
+            return np.sin(arg), w * np.cos(arg)
         if self.profile == "sweep":
             k = self.f_high / self.f_low
             tau = np.mod(t, self.period)
             ph = 2 * np.pi * self.f_low * self.period / math.log(k) * (
                 k ** (tau / self.period) - 1.0)
-            return np.sin(ph[None, :] + self.phase[:, None])
-        x = self._random(t)
+            dph = 2 * np.pi * self.f_low * k ** (tau / self.period)
+            arg = ph[None, :] + self.phase[:, None]
+            return np.sin(arg), np.cos(arg) * dph[None, :]
+        y, dy = self._sum(t)
+        x = np.tanh(y)  # soft limit: |x| < 1 always
+        dx = (1.0 - x * x) * dy
         if self.profile == "seismic":
-            tau = np.mod(t, self.period) / self.period
-            env = np.where(tau < 0.1, (tau / 0.1) ** 2,
-                           np.where(tau < 0.4, 1.0, np.exp(-6.0 * (tau - 0.4))))
-            x = x * env[None, :]
-        return x
+            env, denv = self._envelope(t)
+            return x * env[None, :], dx * env[None, :] + x * denv[None, :]
+        return x, dx
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """(6, n): x, y, z translation then roll, pitch, yaw, each in [-1, 1]."""
+        return self.both(t)[0]
+
+    def rate(self, t: np.ndarray) -> np.ndarray:
+        """(6, n): the time derivative of ``self(t)``, per second."""
+        return self.both(t)[1]

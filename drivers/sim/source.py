@@ -11,7 +11,11 @@ the same stream):
   rise / strong-motion / decay envelope, one event every ``period_s``);
 * sensor k's world-frame truth is the table's acceleration scaled by ``1 + 0.1·k`` (so a
   sensor mix-up is visible) plus ``gravity`` along world +z (a DC-coupled sensor at rest
-  measures +1 g up);
+  measures +1 g up); or, with ``rigid = true``, each sensor is a point of a rigid table at
+  its ``[table] position`` r_k and reads ``a_O + α × r_k + ω × (ω × r_k)`` (plus gravity),
+  with ω from the angles' analytic rates (ω_b = (R_b R_c)ᵀ e_a θ̇_a + R_cᵀ e_b θ̇_b + e_c θ̇_c
+  for order "abc") and α its derivative (a 4th-order central difference of that analytic
+  ω, step 10 µs); the truth then has ``dof``, ``omega`` and ``lever`` too;
 * body-frame readings are computed from the truth with *rotation matrices* built from the
   elementary rotations (article Eq. 1; not quaternions, so the simulator is independent of
   the kernel it checks): ``body_k = M_kᵀ · Rᵀ · world_k`` with ``R = R_a R_b R_c`` for
@@ -32,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 from pydantic import Field, model_validator
-from quatd.drivers.sim.motion import Motion, quaternion_matrix, table_matrices
+from quatd.drivers.sim.motion import Motion, elementary, quaternion_matrix, table_matrices
 
 from quatd.stream.config import Strict, TableConfig
 from quatd.stream.plugins import Readings, Source
@@ -70,6 +74,11 @@ class SimSource(Source):
         attitude_delay_samples: int = Field(0, ge=0, le=1000)
         #: the attitude stream stops after this many seconds of sample time
         attitude_stop_s: float | None = Field(None, ge=0)
+        #: the sensors are points of a rigid table at ``[table] position`` (module doc)
+        rigid: bool = False
+        #: the rotations' highest frequency (default ``f_high_hz``): a table rotating at
+        #: 20 Hz by 12° would spin its sensors 1 m out at hundreds of g
+        rotation_f_high_hz: float | None = Field(None, gt=0)
 
         @model_validator(mode="after")
         def _band(self):
@@ -77,12 +86,26 @@ class SimSource(Source):
                 raise ValueError("f_high_hz must be above f_low_hz")
             return self
 
+    @classmethod
+    def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
+        if options.rigid and len(table.position) != table.sensors:
+            return ["rigid: needs every sensor's [table] position"]
+        if options.rotation_f_high_hz is not None and not (
+                options.f_low_hz < options.rotation_f_high_hz <= options.f_high_hz):
+            return ["rotation_f_high_hz: must lie in (f_low_hz, f_high_hz]"]
+        return []
+
     def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         o = options
         self.rate = table.sample_rate_hz
         self.k = table.sensors
-        self.motion = Motion(o.profile, o.seed, o.f_low_hz, o.f_high_hz, o.period_s)
+        self.motion = Motion(o.profile, o.seed, o.f_low_hz, o.f_high_hz, o.period_s,
+                             o.rotation_f_high_hz)
+        self.positions = (np.asarray(table.position, dtype=np.float64) if o.rigid
+                          else np.zeros((self.k, 3)))
+        #: the lever-arm terms are in m/s²: a table in g divides them by standard gravity
+        self.lever_scale = 1.0 / 9.80665 if table.units == "g" else 1.0
         mq = table.mount_quaternions()
         self.mount_m = (np.stack([quaternion_matrix(q) for q in mq]) if mq is not None
                         else np.tile(np.eye(3), (self.k, 1, 1)))
@@ -117,14 +140,44 @@ class SimSource(Source):
         x = self.motion(t)
         acc = self.options.accel_amplitude * x[:3].T  # (n, 3)
         ang = math.radians(self.options.rotation_deg) * x[3:].T
-        motion = acc[:, None, :] * self.scale_k[None, :, None]
+        r = table_matrices(self.table.order, ang)
+        out: dict[str, np.ndarray] = {"angles": ang}
+        if self.options.rigid:
+            w_b = self.body_rate(t)
+            h = 1e-5
+            a_b = (-self.body_rate(t + 2 * h) + 8 * self.body_rate(t + h)
+                   - 8 * self.body_rate(t - h) + self.body_rate(t - 2 * h)) / (12 * h)
+            p = self.positions
+            lever_b = (np.cross(a_b[:, None, :], p[None]) + np.cross(
+                w_b[:, None, :], np.cross(w_b[:, None, :], p[None]))) * self.lever_scale
+            motion = acc[:, None, :] + np.einsum("nij,nkj->nki", r, lever_b)
+            ref = acc.copy()
+            ref[:, 2] += self.options.gravity
+            out |= {"dof": np.concatenate([ref, np.einsum("nij,nj->ni", r, a_b)], axis=1),
+                    "omega": np.einsum("nij,nj->ni", r, w_b),
+                    "lever": np.repeat(ref[:, None, :], self.k, axis=1)}
+        else:
+            motion = acc[:, None, :] * self.scale_k[None, :, None]
         world = motion.copy()
         world[:, :, 2] += self.options.gravity
-        r = table_matrices(self.table.order, ang)
         # body_k = M_kᵀ Rᵀ world_k
         table_frame = np.einsum("nji,nkj->nki", r, world)
         body = np.einsum("kji,nkj->nki", self.mount_m, table_frame)
-        return {"world": world, "motion": motion, "angles": ang, "body": body}
+        return out | {"world": world, "motion": motion, "body": body}
+
+    def body_rate(self, t: np.ndarray) -> np.ndarray:
+        """ω_b (n, 3) rad/s of the attitude at times ``t``, from the angles' analytic
+        rates (module doc)."""
+        amp = math.radians(self.options.rotation_deg)
+        ang = amp * self.motion(t)[3:].T
+        rates = amp * self.motion.rate(t)[3:].T
+        o = {"body": "xyz", "world": "zyx"}.get(self.table.order, self.table.order)
+        a, b, c = ("xyz".index(ch) for ch in o)
+        rb, rc = elementary(b, ang[:, b]), elementary(c, ang[:, c])
+        e = np.eye(3)
+        first = np.einsum("nji,j->ni", rb @ rc, e[a]) * rates[:, a:a + 1]
+        second = np.einsum("nji,j->ni", rc, e[b]) * rates[:, b:b + 1]
+        return first + second + e[c] * rates[:, c:c + 1]
 
     # -- Source ---------------------------------------------------------------------------
 

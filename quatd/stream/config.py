@@ -177,6 +177,27 @@ class AssemblerConfig(Strict):
     angle_limit_deg: float = Field(360.0, gt=0, le=1e6)
 
 
+class RigidBodyConfig(Strict):
+    """The rigid-body stage (``quatd.stream.rigid``): the table's 6-DOF motion from the
+    sensors at their ``[table] position``."""
+
+    enabled: bool = False
+    #: the point whose motion ``dof`` is, metres, table frame (positions are measured from
+    #: the same origin)
+    reference: tuple[FiniteMetres, FiniteMetres, FiniteMetres] = (0.0, 0.0, 0.0)
+    #: where ω comes from: the attitude track (consecutive quaternions)
+    omega: Literal["attitude"] = "attitude"
+    #: beyond this residual (table units) a sensor is inconsistent (default: 0.02 g)
+    residual_limit: float | None = Field(None, gt=0)
+    #: a sensor found inconsistent stays flagged until it has been consistent this long
+    hold_s: float = Field(1.0, ge=0, le=3600)
+    #: the channels published besides ``inconsistent`` (the flagged sensors' bitmask)
+    channels: list[Literal["dof", "omega", "lever", "residual"]] = Field(
+        default_factory=lambda: ["dof", "omega", "lever", "residual"])
+
+    _point = field_validator("reference", mode="before")(as_tuple)
+
+
 class DaemonConfig(Strict):
     """Service options (see ``quatd.service.daemon``)."""
 
@@ -228,11 +249,26 @@ class DriverSection(BaseModel):
 class Config(Strict):
     table: TableConfig = Field(default_factory=TableConfig)
     assembler: AssemblerConfig = Field(default_factory=AssemblerConfig)
+    rigid_body: RigidBodyConfig = Field(default_factory=RigidBodyConfig)
     daemon: DaemonConfig = Field(default_factory=DaemonConfig)
     source: list[DriverSection] = Field(min_length=1)
     #: stages after the corrector, in order (``quatd.stream.plugins.Stage``)
     stage: list[DriverSection] = Field(default_factory=list)
     sink: list[DriverSection] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _geometry(self) -> Config:
+        rb = self.rigid_body
+        if not rb.enabled:
+            return self
+        if not self.table.position:
+            raise ValueError("rigid_body: give every sensor's [table] position (metres)")
+        from quatd.rotation.rigid import geometry_problem
+
+        why = geometry_problem(np.asarray(self.table.position) - np.asarray(rb.reference))
+        if why is not None:
+            raise ValueError(f"rigid_body: {why}")
+        return self
 
 
 def _format(err: ValidationError, prefix: str = "") -> list[str]:
@@ -304,8 +340,12 @@ def validate(data: dict[str, Any], source: str = "configuration",
             problems.append(f"{kind}.{idx}: {'reads' if kind == 'source' else 'writes'} what "
                             f"{kind}.{first} does ({where}): {what}")
     if cfg is not None:  # checks that need the table and the pipeline's channels
+        from quatd.stream.rigid import RigidBodyStage
+
         added = [spec for (kind, idx), cls in classes.items() if kind == "stage"
                  for spec in cls.channels(options[(kind, idx)], cfg.table)]
+        if cfg.rigid_body.enabled:
+            added = [*RigidBodyStage.channels(cfg.rigid_body, cfg.table), *added]
         problems.extend(f"stage: {p}" for p in check_added(added))
         channels = {c.name: c for c in [*table_channels(cfg.table.sensors, cfg.table.dtype),
                                         *added]}
@@ -315,6 +355,19 @@ def validate(data: dict[str, Any], source: str = "configuration",
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options
+
+
+def config_notes(cfg: Config) -> list[str]:
+    """What ``check-config`` reports beside OK: facts of the configuration worth seeing."""
+    out = []
+    if cfg.rigid_body.enabled:
+        from quatd.rotation.rigid import make_geometry
+
+        geo = make_geometry(np.asarray(cfg.table.position) - np.asarray(
+            cfg.rigid_body.reference), cfg.table.units)
+        out.append(f"rigid_body: {len(geo.positions)} sensors, the geometry's condition "
+                   f"number {geo.condition:.3g}")
+    return out
 
 
 def config_warnings(cfg: Config) -> list[str]:

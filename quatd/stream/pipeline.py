@@ -81,6 +81,10 @@ class Pipeline:
         t = cfg.table
         stages = [find_driver("stage", s.driver)(options[("stage", i)], t)
                   for i, s in enumerate(cfg.stage)]
+        if cfg.rigid_body.enabled:  # right after the corrector: it reads the attitude
+            from quatd.stream.rigid import RigidBodyStage
+
+            stages.insert(0, RigidBodyStage(cfg.rigid_body, t))
         added = [spec for st in stages for spec in type(st).channels(st.options, t)]
         channels = {c.name: c for c in [*table_channels(t.sensors, t.dtype), *added]}
         sources = [find_driver("source", s.driver)(options[("source", i)], t, channels)
@@ -88,6 +92,12 @@ class Pipeline:
         sinks = [find_driver("sink", s.driver)(options[("sink", i)], t, channels)
                  for i, s in enumerate(cfg.sink)]
         return cls(cfg, sources, sinks, stages)
+
+    def _section_stages(self) -> list[Stage]:
+        """The stages of ``[[stage]]`` sections, in order (not the built-in ones)."""
+        from quatd.stream.rigid import RigidBodyStage
+
+        return [st for st in self.stages[1:] if not isinstance(st, RigidBodyStage)]
 
     @property
     def block(self) -> Block:
@@ -112,7 +122,7 @@ class Pipeline:
 
     def section(self, driver: object) -> str:
         """The configuration section of ``driver``: ``source.0 (UdpSource)``."""
-        for kind, group in (("source", self.sources), ("stage", self.stages[1:]),
+        for kind, group in (("source", self.sources), ("stage", self._section_stages()),
                             ("sink", self.sinks)):
             for i, d in enumerate(group):
                 if d is driver:

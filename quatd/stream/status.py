@@ -34,6 +34,9 @@ class Status(enum.IntFlag):
     HELD = 1 << 6
     #: At least one sensor's reading for this sample never arrived; its outputs are NaN.
     MISSING_SENSOR = 1 << 7
+    #: The rigid-body fit found a sensor that disagrees with the others beyond
+    #: ``rigid_body.residual_limit`` (which one: the ``inconsistent`` channel).
+    SENSOR_INCONSISTENT = 1 << 8
 
 
 def describe(word: int) -> str:
