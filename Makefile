@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/can_codec.py
 	$(PY) benchmarks/udp.py
 	$(PY) benchmarks/metrics_flood.py
+	$(PY) benchmarks/rigid.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
@@ -42,6 +43,7 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/can_codec.py --quick
 	$(PY) benchmarks/udp.py --quick
 	$(PY) benchmarks/metrics_flood.py --quick
+	$(PY) benchmarks/rigid.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

@@ -40,6 +40,8 @@ class PeerSettings:
     block: int
     #: the daemon woken by every frame (a CAN source also takes one frame per read)
     wake_per_frame: bool = False
+    #: the rigid-body stage on: a peer that can carries ``dof`` back too
+    rigid: bool = False
 
 
 class Peer(abc.ABC):
@@ -73,7 +75,8 @@ class Peer(abc.ABC):
     @abc.abstractmethod
     def poll(self, timeout: float, sink: list) -> None:
         """Receive for up to ``timeout`` s: append ``(seq, receive time, world (K, 3) or
-        None)`` per sample received (None: the relay's copy, not a corrected value)."""
+        None, dof (6,) or None)`` per sample received (world None: the relay's copy, not a
+        corrected value; dof None: not carried)."""
 
     def close(self) -> None:
         """Release sockets, buses and servers."""

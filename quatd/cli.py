@@ -91,7 +91,7 @@ def _bench_hil(args: argparse.Namespace) -> int:
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
                   with_relay=not args.no_relay, progress=args.progress, pin=not args.no_pin,
-                  wake_per_frame=args.wake_per_frame)
+                  wake_per_frame=args.wake_per_frame, rigid=args.rigid_body)
     res = hil(st, json_path=Path(args.json) if args.json else None,
               report=Path(args.report) if args.report else None)
     print_summary(res)
@@ -151,6 +151,10 @@ def main(argv: list[str] | None = None) -> int:
     h.add_argument("--wake-per-frame", action="store_true",
                    help="run the daemon woken by every frame (coalesce_wakeups = false; a "
                         "CAN source takes one frame per read): lower latency, more CPU")
+    h.add_argument("--rigid-body", action="store_true",
+                   help="the rigid-body stage on (the sensors on a 1.5 m square 0.5 m below "
+                        "the reference point, the motion rigid): its dof checked where the "
+                        "transport carries it (udp)")
     h.set_defaults(fn=_bench_hil)
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")

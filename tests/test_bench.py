@@ -41,4 +41,25 @@ def test_demo_runs_and_writes_its_report(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "every sample corrected" in r.stdout and "lost 0" in r.stdout
     assert (tmp_path / "out" / "demo.png").stat().st_size > 10_000
-    assert json.loads((tmp_path / "out" / "demo.json").read_text())["samples_lost"] == 0
+    res = json.loads((tmp_path / "out" / "demo.json").read_text())
+    assert res["samples_lost"] == 0 and res["rigid_body"] is True
+    assert res["dof_max_error"] <= 1e-4  # the demo's dof is checked: a number, and small
+    assert "dof      max error" in r.stdout
+
+
+@pytest.mark.parametrize(("transport", "carries_dof"), [("udp", True), ("can", False)])
+def test_hil_with_the_rigid_body_stage(transport, carries_dof, tmp_path):
+    """The stage on the daemon's block path over a real transport: the world values stay
+    exact; where the transport carries ``dof`` back it matches the simulator's rigid truth
+    (its angular part to 1 % of the peak; the linear to 1e-4 g)."""
+    st = Settings(transport=transport, rate=2048, sensors=4, block=8, seconds=1.5, rounds=1,
+                  with_relay=False, rigid=True)
+    res = hil(st, json_path=tmp_path / "r.json")
+    assert res["samples_lost"] == 0 and res["rigid_body"] is True
+    assert res["max_error"] <= (1e-9 if transport == "udp" else 1e-5)
+    assert res["peak_angular_acceleration"] > 1.0  # the motion turns: α is not nothing
+    if carries_dof:
+        assert res["dof_max_error"] <= 1e-4
+        assert res["dof_angular_max_error"] <= 0.01 * res["peak_angular_acceleration"]
+    else:
+        assert res["dof_max_error"] != res["dof_max_error"]  # NaN: not carried, not faked

@@ -241,11 +241,15 @@ def _demo(sc: Scenario, argv: list[str], command: str) -> None:
 
 
 def _client(sc: Scenario, argv: list[str], command: str) -> None:
-    sc.daemon("config/sim.toml")  # the documented stream it watches: config/sim.toml's
+    # the stream it watches: the daemon this document started, else config/sim.toml's
+    config = next(reversed(sc.daemons), "config/sim.toml")
+    sc.daemon(config)
     r = sc.run_once([*argv, "--seconds", "3"], timeout=30)
     assert r.returncode == 0, (command, r.stdout, r.stderr)
     counts = [int(m) for m in re.findall(r"(\d+) blocks ", r.stdout)]
     assert counts and max(counts) > 0, (command, r.stdout)
+    if "rigid" in config:  # its sink carries the dof channel: the client shows it
+        assert "dof = (" in r.stdout, (command, r.stdout)
 
 
 def _modbus_controller(sc: Scenario, argv: list[str], command: str) -> None:

@@ -270,3 +270,67 @@ def test_check_config_refuses_a_geometry_without_six_dof_and_notes_its_condition
     r = check(SQUARE_CFG)
     assert r.returncode == 0, r.stdout
     assert "rigid_body: 4 sensors, the geometry's condition number" in r.stdout
+
+
+def test_the_block_passes_agree_with_the_scalar_rows():
+    """The stage's vectorised passes (``rigid_kernel``) against the library's scalar rows on
+    the same readings: clean blocks, a reading missing mid-block, then a sensor's polarity
+    flipped (the passes hand over from that row on, and every block after while it is
+    held).  Same flags; values to a few roundings."""
+    p = _rigid_pipeline(block=64)
+    src = p.sources[0]
+    seq = np.arange(4096)
+    tr = src.truth(seq)
+    body = tr["body"].copy()
+    body[1000, 2, 1] = np.nan
+    body[3000:, 1, 0] *= -1
+    for i in range(0, len(seq), 64):
+        p.assembler.samples(seq[i:i + 64], seq[i:i + 64] / RATE, body[i:i + 64],
+                            tr["angles"][i:i + 64])
+        p.pool.drain()
+    p.flush()
+    out = p.sinks[0].arrays()
+    stage = p.stages[1]
+    whole, finished = stage.scalar_blocks
+    # the first block (no history), the blocks from the flip on: the rest on the passes
+    assert whole == 1 + (4096 - 3008) // 64 and finished == 2
+    ref = quatd.rigid_body(body, tr["angles"], SQUARE, rate_hz=RATE, gravity=1.0, units="g",
+                           hold_samples=stage.hold)
+    np.testing.assert_array_equal(out["inconsistent"], ref.inconsistent)
+    for name in ("dof", "omega", "lever", "residual"):
+        np.testing.assert_allclose(out[name], getattr(ref, name), rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
+    assert np.isnan(out["residual"][1000, 2]) and np.isfinite(out["dof"][1000]).all()
+
+
+def test_the_passes_take_the_attitude_as_quaternions_too():
+    """The time join hands the stage quaternions (slerped) instead of angles: the same
+    motion as scipy quaternions gives the same outputs as the angles do."""
+    from quatd.rotation import rigid_kernel
+    from quatd.rotation.conventions import parse_order
+    from quatd.rotation.rigid import mount_matrices
+
+    tr = Trajectory(0.5, seed=7)
+    tt = truth(tr, SQUARE, 0.5)
+    n, k = 64, 4
+    geo = make_geometry(SQUARE, "g")
+    quats = Rotation.from_euler("XYZ", tt["angles"]).as_quat()[:, [3, 0, 1, 2]]
+    got = {}
+    for use_quat, att in ((False, tt["angles"]), (True, quats)):
+        plan = rigid_kernel.make_plan(geo, mount_matrices(None, k), parse_order("body"),
+                                      1 / RATE, 1.0, 0.02, 0, 0, 0, 256, use_quat)
+        work, iwork = rigid_kernel.make_work(k, n)
+        outs = [np.zeros((len(att), 6)), np.zeros((len(att), 3)), np.zeros((len(att), k, 3)),
+                np.zeros((len(att), k))]
+        inc = np.zeros(len(att), dtype=np.uint64)
+        for i in range(0, len(att) - n + 1, n):
+            s = slice(i, i + n)
+            rigid_kernel.rigid_block_packed(
+                np.ascontiguousarray(att[s]), np.ascontiguousarray(tt["body"][s]),
+                np.zeros(n, dtype=np.uint16), n, plan, work, iwork, *(o[s] for o in outs),
+                inc[s])
+        assert iwork[2 * k + rigid_kernel.SCALAR_BLOCKS] == 1  # the first block only
+        got[use_quat] = outs
+    for a, b in zip(got[False], got[True], strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    assert np.abs(got[True][0][3:, :3] - (tt["spec"][3:] - [0, 0, 1])).max() < 1e-6

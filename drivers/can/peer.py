@@ -142,10 +142,10 @@ class CanPeer(Peer):
                 self.decode(lay.payloads, 1, lay.length, lay.sigs, self.bits, lay.values)
                 row = lay.values[0]
                 seq = self.unwrap(int(row[k3 + 3]))
-                sink.append((seq, msg.timestamp, row[:k3].reshape(-1, 3).copy()))
+                sink.append((seq, msg.timestamp, row[:k3].reshape(-1, 3).copy(), None))
             elif aid == RELAY_ID:
                 seq = self.unwrap(int.from_bytes(msg.data[0:2], "little"))
-                sink.append((seq, msg.timestamp, None))
+                sink.append((seq, msg.timestamp, None, None))
             msg = recv(0.0)
 
     def close(self) -> None:

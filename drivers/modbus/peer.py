@@ -87,7 +87,7 @@ class ModbusPeer(Peer):
         seq, _, world = self.ctl.pull()
         t = time.time()
         for i, s in enumerate(seq):
-            sink.append((int(s), t, world[i].copy()))
+            sink.append((int(s), t, world[i].copy(), None))
 
     def close(self) -> None:
         self.ctl.close()

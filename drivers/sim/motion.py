@@ -47,6 +47,17 @@ def quaternion_matrix(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def _smooth(s: np.ndarray) -> np.ndarray:
+    """The quintic smoothstep 6s⁵ − 15s⁴ + 10s³: 0 → 1 on [0, 1], first and second
+    derivatives zero at both ends."""
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+def _smooth_rate(s: np.ndarray) -> np.ndarray:
+    """d/ds of ``_smooth``: 30 s² (1 − s)²."""
+    return 30.0 * s * s * (1.0 - s) * (1.0 - s)
+
+
 class Motion:
     """Six normalised DOF signals in [-1, 1] as a function of time (seconds), and their
     time derivatives (``rate``), both analytic."""
@@ -76,13 +87,16 @@ class Motion:
         return np.sin(arg).sum(axis=1) / c, (w * np.cos(arg)).sum(axis=1) / c
 
     def _envelope(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The seismic envelope (rise, strong motion, decay) and its derivative."""
+        """The seismic envelope (rise over the first 10 % of the period, strong motion to
+        40 %, decay to zero at its end) and its derivative.  Rise and decay are quintic
+        smoothsteps, so the envelope is twice continuously differentiable, across the
+        period's wrap too: the rigid-body truth's angular acceleration has no spike."""
         p = self.period
         tau = np.mod(t, p) / p
-        env = np.where(tau < 0.1, (tau / 0.1) ** 2,
-                       np.where(tau < 0.4, 1.0, np.exp(-6.0 * (tau - 0.4))))
-        denv = np.where(tau < 0.1, 2 * tau / 0.01,
-                        np.where(tau < 0.4, 0.0, -6.0 * np.exp(-6.0 * (tau - 0.4)))) / p
+        rise = np.clip(tau / 0.1, 0.0, 1.0)
+        fall = np.clip((tau - 0.4) / 0.6, 0.0, 1.0)
+        env = np.where(tau < 0.1, _smooth(rise), 1.0 - _smooth(fall))
+        denv = np.where(tau < 0.1, _smooth_rate(rise) / 0.1, -_smooth_rate(fall) / 0.6) / p
         return env, denv
 
     def both(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -90,6 +90,10 @@ class SimSource(Source):
     def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
         if options.rigid and len(table.position) != table.sensors:
             return ["rigid: needs every sensor's [table] position"]
+        if options.rigid and options.profile == "sweep":
+            # the sweep starts over every period_s: a jump in the attitude, so no α there
+            return ["rigid: the sweep restarts every period_s (a jump in the attitude, an "
+                    "infinite angular acceleration); use seismic, random or sine"]
         if options.rotation_f_high_hz is not None and not (
                 options.f_low_hz < options.rotation_f_high_hz <= options.f_high_hz):
             return ["rotation_f_high_hz: must lie in (f_low_hz, f_high_hz]"]

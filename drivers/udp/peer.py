@@ -37,9 +37,11 @@ class UdpPeer(Peer):
         self.encoder.encode(self.block)
 
     def sections(self) -> dict[str, Any]:
+        sink = {"driver": "udp", "address": self.sub.address}
+        if self.st.rigid:
+            sink["channels"] = ["dof"]
         return {"source": [{"driver": "udp", "address": f"127.0.0.1:{self.in_port}",
-                            "rcvbuf": 16 << 20}],
-                "sink": [{"driver": "udp", "address": self.sub.address}]}
+                            "rcvbuf": 16 << 20}], "sink": [sink]}
 
     def relay_cmd(self) -> list[str]:
         return [sys.executable, "-m", "quatd.drivers.udp.relay", "--listen",
@@ -82,8 +84,10 @@ class UdpPeer(Peer):
             except WireError:
                 continue
             world = msg.header.get("frame") == "world"
+            dof = msg.channels.get("dof")
             for i, seq in enumerate(msg.seq):
-                sink.append((int(seq), t, msg.data[i].copy() if world else None))
+                sink.append((int(seq), t, msg.data[i].copy() if world else None,
+                             None if dof is None else dof[i].copy()))
 
     def close(self) -> None:
         self.sub.close()

@@ -70,15 +70,34 @@ class Settings:
     #: the daemon woken by every frame (``daemon.coalesce_wakeups = false``; a CAN source
     #: takes one frame per read, ``burst = 1``): lower latency for more CPU
     wake_per_frame: bool = False
+    #: the rigid-body stage on, the sensors on a 1.5 m square (a ring for K ≠ 4) 0.5 m
+    #: below the reference point, the simulator's motion rigid (rotations to 2 Hz);
+    #: ``dof`` checked where it comes back
+    rigid: bool = False
+
+
+def positions(k: int) -> list[list[float]]:
+    """Where the bench's sensors are with ``--rigid-body``, metres from the reference point:
+    on the table top, a 1.5 m square for four (else evenly on a ring of 0.75 m), and the
+    reference point (the specimen's centre, say) 0.5 m above their plane, so the sensors'
+    plain average is not its motion."""
+    if k == 4:
+        return [[0.75, 0.75, -0.5], [-0.75, 0.75, -0.5], [-0.75, -0.75, -0.5],
+                [0.75, -0.75, -0.5]]
+    a = 2 * np.pi * np.arange(k) / k
+    return np.stack([0.75 * np.cos(a), 0.75 * np.sin(a), np.full(k, -0.5)], axis=1).tolist()
 
 
 def daemon_config(st: Settings, peer: Peer, tmp: Path) -> dict[str, Any]:
     """The daemon's whole configuration as data: the bench's table and daemon sections and
     the peer's sources and sinks; validated (``ConfigError`` if the peer's is wrong)."""
     sec = peer.sections()
+    table = {"id": f"hil-{st.transport}", "sensors": st.sensors, "sample_rate_hz": st.rate,
+             "block_size": st.block, **sec.get("table", {})}
+    if st.rigid:
+        table["position"] = positions(st.sensors)
     data: dict[str, Any] = {
-        "table": {"id": f"hil-{st.transport}", "sensors": st.sensors,
-                  "sample_rate_hz": st.rate, "block_size": st.block, **sec.get("table", {})},
+        "table": table, **({"rigid_body": {"enabled": True}} if st.rigid else {}),
         "daemon": {"control_socket": str(tmp / "ctl.sock"),
                    **({"coalesce_wakeups": False} if st.wake_per_frame else {})},
         "source": sec["source"], "sink": sec["sink"]}
@@ -89,7 +108,7 @@ def daemon_config(st: Settings, peer: Peer, tmp: Path) -> dict[str, Any]:
 def open_peer(st: Settings, tmp: Path) -> tuple[Peer, Path]:
     """The transport's peer and the daemon's configuration file written for it."""
     peer = find_peer(st.transport)(PeerSettings(st.rate, st.sensors, st.block,
-                                                st.wake_per_frame), tmp)
+                                                st.wake_per_frame, st.rigid), tmp)
     try:
         path = tmp / "quatd.toml"
         path.write_text(tomli_w.dumps(daemon_config(st, peer, tmp)))
@@ -111,6 +130,11 @@ class RoundResult:
     latency_us: np.ndarray
     cpu_percent: float
     max_error: float = math.nan
+    #: the largest error of the ``dof`` that came back against the truth (NaN: none did):
+    #: x, y, z in table units, rx, ry, rz in rad/s²
+    dof_error: float = math.nan
+    dof_angular_error: float = math.nan
+    dof: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
     world: dict[int, np.ndarray] = field(default_factory=dict, repr=False)
     #: stream time (s) of each latency figure's block
     latency_t: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
@@ -122,7 +146,9 @@ class RoundResult:
         return {"kind": self.kind, "samples_sent": self.sent, "samples_received": self.received,
                 "samples_lost": self.sent - self.received, "blocks_timed": len(self.latency_us),
                 "latency_us": pooled([self.latency_us]),
-                "cpu_percent": self.cpu_percent, "max_error": self.max_error}
+                "cpu_percent": self.cpu_percent, "max_error": self.max_error,
+                "dof_max_error": self.dof_error,
+                "dof_angular_max_error": self.dof_angular_error}
 
 
 def run_round(kind: str, st: Settings, tr: Peer, config: Path, truth: dict,
@@ -183,21 +209,31 @@ def run_round(kind: str, st: Settings, tr: Peer, config: Path, truth: dict,
         proc.log.close()  # type: ignore[attr-defined]
     recv_at = np.full(n, np.nan)
     world: dict[int, np.ndarray] = {}
-    for seq, t, w in got:
+    dof: dict[int, np.ndarray] = {}
+    for seq, t, w, d in got:
         if 0 <= seq < n and math.isnan(recv_at[seq]):
             recv_at[seq] = t
             if w is not None:
                 world[seq] = w
+            if d is not None:
+                dof[seq] = d
     last = np.arange(st.block - 1, n, st.block)  # each block's last sample
     lat = (recv_at[last] - sent_at[last]) * 1e6
     timed = np.isfinite(lat)
     late = (sent_at[last] - start_wall - last / st.rate) * 1e6  # against the schedule
     res = RoundResult(kind, n, int(np.sum(np.isfinite(recv_at))), lat[timed], cpu,
-                      world=world, latency_t=last[timed] / st.rate, send_late_us=late[timed])
+                      world=world, dof=dof, latency_t=last[timed] / st.rate,
+                      send_late_us=late[timed])
     if world:
         seqs = np.fromiter(world, dtype=np.int64)
         w = np.stack([world[s] for s in seqs])
         res.max_error = float(np.max(np.abs(w - truth["world"][seqs])))
+    if dof and "dof" in truth:
+        seqs = np.fromiter(dof, dtype=np.int64)
+        d = np.stack([dof[s] for s in seqs])
+        err = np.abs(d - truth["dof"][seqs])
+        res.dof_error = float(np.nanmax(err[:, :3]))
+        res.dof_angular_error = float(np.nanmax(err[:, 3:]))
     return res
 
 
@@ -207,10 +243,13 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
     tmp = Path(tempfile.mkdtemp(prefix="quatd-hil-"))
     try:
         tr, config = open_peer(st, tmp)
-        cfg, opts = validate({"table": {"sensors": st.sensors, "sample_rate_hz": st.rate},
+        rigid = {"rigid": True, "rotation_f_high_hz": 2.0} if st.rigid else {}
+        table = {"sensors": st.sensors, "sample_rate_hz": st.rate,
+                 **({"position": positions(st.sensors)} if st.rigid else {})}
+        cfg, opts = validate({"table": table,
                               "source": [{"driver": "sim", "profile": "seismic",
                                           "rotation_deg": st.rotation_deg,
-                                          "period_s": max(st.seconds, 4.0)}],
+                                          "period_s": max(st.seconds, 4.0), **rigid}],
                               "sink": [{"driver": "memory"}]})
         sim = SimSource(opts[("source", 0)], cfg.table)
         n = int(st.seconds * st.rate)
@@ -237,6 +276,12 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _worst(values: list[float]) -> float:
+    """The largest of ``values`` that are numbers (NaN when none is)."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(max(finite)) if finite else math.nan
+
+
 def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
     q = [r for r in rounds if r.kind == "quatd"]
     rl = [r for r in rounds if r.kind == "relay"]
@@ -256,6 +301,11 @@ def summarise(st: Settings, rounds: list[RoundResult], truth: dict) -> dict:
         "relay_latency_us": pooled([r.latency_us for r in rl]),
         "latency_ratio_p50": ratio(50), "latency_ratio_p99": ratio(99),
         "max_error": float(np.nanmax([r.max_error for r in q])) if q else math.nan,
+        "rigid_body": st.rigid,
+        "dof_max_error": _worst([r.dof_error for r in q]),
+        "dof_angular_max_error": _worst([r.dof_angular_error for r in q]),
+        "peak_angular_acceleration": float(np.abs(truth["dof"][:, 3:]).max())
+        if "dof" in truth else math.nan,
         "max_distortion": float(np.max(np.abs(truth["body"] - truth["world"]))),
         "cpu_percent": float(np.median([r.cpu_percent for r in q])) if q else math.nan,
         "relay_cpu_percent": float(np.median([r.cpu_percent for r in rl])) if rl else math.nan,

@@ -30,7 +30,7 @@ def printer(st: Settings, truth: dict):
     """A progress line for the rounds, ``show(i, elapsed, got)``."""
     def show(i: int, elapsed: float, got: list) -> None:
         err = 0.0
-        for seq, _, w in got[-256:]:
+        for seq, _, w, _ in got[-256:]:
             if w is not None and seq < len(truth["world"]):
                 err = max(err, float(np.max(np.abs(w - truth["world"][seq]))))
         print(f"\r  {elapsed:5.1f} s  {i:7d} samples sent  {received(got):7d} corrected  "
@@ -49,7 +49,9 @@ def write_report(path: Path, st: Settings, rounds: list[RoundResult], truth: dic
     except ImportError:
         return "matplotlib not installed (pip install 'quatd[report]'): no report"
     q = next((r for r in rounds if r.kind == "quatd" and r.world), None)
-    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 7))
+    rigid = "dof" in truth
+    fig, axes = plt.subplots(3 if rigid else 2, 1, figsize=(10, 10 if rigid else 7))
+    ax1, ax2 = axes[0], axes[-1]
     n = len(truth["world"])
     t = np.arange(n) / st.rate
     ax1.plot(t, truth["body"][:, 0, 0], color="tab:red", lw=0.8, label="uncorrected (body x)")
@@ -62,6 +64,19 @@ def write_report(path: Path, st: Settings, rounds: list[RoundResult], truth: dic
     ax1.set_ylabel(f"acceleration ({'g'})")
     ax1.set_title(f"sensor 0, world x: {st.transport}, {st.rate:g} Hz, block {st.block}")
     ax1.legend(loc="upper right", fontsize=8)
+    if rigid:  # the reference point: its truth, the naive average of the sensors, dof
+        ax = axes[1]
+        ax.plot(t, truth["dof"][:, 0], color="black", lw=1.6, label="truth (reference x)")
+        ax.plot(t, truth["world"][:, :, 0].mean(axis=1), color="tab:orange", lw=0.8,
+                label="average of the sensors' world x")
+        if q is not None and q.dof:
+            seqs = np.array(sorted(q.dof))
+            ax.plot(seqs / st.rate, [q.dof[s][0] for s in seqs], color="tab:green", lw=0.8,
+                    ls="--", label="quatd dof x")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("acceleration (g)")
+        ax.set_title("the reference point: a rigid table's translation, lever arms removed")
+        ax.legend(loc="upper right", fontsize=8)
     bins = np.geomspace(10, 1e5, 80)
     for kind, color in (("quatd", "tab:blue"), ("relay", "tab:gray")):
         lat = [r.latency_us for r in rounds if r.kind == kind]
@@ -86,6 +101,12 @@ def print_summary(res: dict) -> None:
           f"lost {res['samples_lost']}")
     print(f"  accuracy max error {res['max_error']:.2e}  (uncorrected distortion "
           f"{res['max_distortion']:.3f})")
+    if res.get("rigid_body"):
+        d = res.get("dof_max_error", math.nan)
+        a, peak = res.get("dof_angular_max_error", math.nan), res["peak_angular_acceleration"]
+        print(f"  dof      max error {d:.2e} (x, y, z), {a:.2e} rad/s² ({a / peak:.1e} of the "
+              f"peak {peak:.0f} rad/s²)" if np.isfinite(d) else
+              "  dof      computed by the rigid-body stage, not carried by this transport")
     print(f"  latency  quatd p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs   "
           f"relay p50 {rl['p50']:.0f} µs  p99 {rl['p99']:.0f} µs   ratio p50 "
           f"{res['latency_ratio_p50']:.2f}  p99 {res['latency_ratio_p99']:.2f}")

@@ -61,8 +61,8 @@ from quatd.rotation.kernel import euler_quat, rotation_matrix
 
 #: standard gravity, m/s² (the lever-arm terms are in m/s²; a table in g divides by it)
 G0 = 9.80665
-#: samples the ω history keeps: (w, x, y, z) of the two latest, their count
-STATE_SIZE = 9
+#: the ω history across blocks: the latest quaternion, the latest midpoint rate, a count
+STATE_SIZE = 8
 
 
 @dataclass(frozen=True)
@@ -135,67 +135,78 @@ def _qmul_conj(a0, a1, a2, a3, b0, b1, b2, b3):
             a0 * b3 - a1 * b2 + a2 * b1 - a3 * b0)
 
 
-@nb.njit(cache=True)
-def _rate(qa, qb, dt):  # pragma: no cover - compiled
-    """Body angular velocity at the midpoint of unit quaternions ``qa``, ``qb`` (4,), Δt
-    apart: ``2·log(qa* ⊗ qb) / Δt``, along the shorter arc."""
-    d0, d1, d2, d3 = _qmul_conj(qa[0], qa[1], qa[2], qa[3], qb[0], qb[1], qb[2], qb[3])
+@nb.njit(cache=True, inline="always")
+def _rate(a0, a1, a2, a3, b0, b1, b2, b3, dt):
+    """Body angular velocity at the midpoint of unit quaternions ``a``, ``b``, Δt apart:
+    ``2·log(a* ⊗ b) / Δt`` along the shorter arc.  For the small turns between samples
+    ``atan(z) / z`` is its series (to z⁶: exact to rounding for z² < 1e-4)."""
+    d0, d1, d2, d3 = _qmul_conj(a0, a1, a2, a3, b0, b1, b2, b3)
     if d0 < 0.0:
         d0, d1, d2, d3 = -d0, -d1, -d2, -d3
-    v = math.sqrt(d1 * d1 + d2 * d2 + d3 * d3)
-    f = 2.0 / dt if v < 1e-300 else 2.0 * math.atan2(v, d0) / (v * dt)
+    v2 = d1 * d1 + d2 * d2 + d3 * d3
+    if v2 < 1e-4 * d0 * d0:
+        z2 = v2 / (d0 * d0)
+        f = 2.0 / (d0 * dt) * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0))))
+    else:
+        v = math.sqrt(v2)
+        f = 2.0 * math.atan2(v, d0) / (v * dt)
     return d1 * f, d2 * f, d3 * f
 
 
 @nb.njit(cache=True)
 def body_rates(q, valid, gap, dt, state, out):  # pragma: no cover - compiled
     """ω_b (N, 3) of the attitude ``q`` (N, 4) (see the module doc), ``valid`` / ``gap``
-    per row; ``state`` carries the two latest quaternions across blocks (``STATE_SIZE``).
-    Rows whose ω cannot be had are NaN."""
+    per row; ``state`` (``STATE_SIZE``) carries across blocks the latest quaternion (0:4),
+    the latest midpoint rate (4:7) and how many samples of history there are (7).  Rows
+    whose ω cannot be had are NaN."""
     n = q.shape[0]
+    p0, p1, p2, p3 = state[0], state[1], state[2], state[3]
+    m0, m1, m2 = state[4], state[5], state[6]
+    h = int(state[7])
     for i in range(n):
-        if gap[i]:
-            state[8] = 0.0
+        if gap[i] or not valid[i]:
+            h = 0
         if not valid[i]:
-            state[8] = 0.0
             out[i, 0] = out[i, 1] = out[i, 2] = np.nan
             continue
-        h = int(state[8])
-        if h >= 2:
-            w1 = _rate(state[0:4], q[i], dt)
-            w0 = _rate(state[4:8], state[0:4], dt)
-            for a in range(3):
-                out[i, a] = 1.5 * w1[a] - 0.5 * w0[a]
-        elif h == 1:
-            w1 = _rate(state[0:4], q[i], dt)
-            j = i + 1
-            if j < n and valid[j] and not gap[j]:  # the midpoints around i: central
-                w2 = _rate(q[i], q[j], dt)
-                for a in range(3):
-                    out[i, a] = 0.5 * (w1[a] + w2[a])
+        c0, c1, c2, c3 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        if h >= 1:
+            r0, r1, r2 = _rate(p0, p1, p2, p3, c0, c1, c2, c3, dt)  # midpoint i - ½
+            if h >= 2:  # the two latest midpoints, extrapolated to i
+                out[i, 0] = 1.5 * r0 - 0.5 * m0
+                out[i, 1] = 1.5 * r1 - 0.5 * m1
+                out[i, 2] = 1.5 * r2 - 0.5 * m2
+            elif i + 1 < n and valid[i + 1] and not gap[i + 1]:  # around i: central
+                s0, s1, s2 = _rate(c0, c1, c2, c3, q[i + 1, 0], q[i + 1, 1], q[i + 1, 2],
+                                   q[i + 1, 3], dt)
+                out[i, 0] = 0.5 * (r0 + s0)
+                out[i, 1] = 0.5 * (r1 + s1)
+                out[i, 2] = 0.5 * (r2 + s2)
             else:
-                for a in range(3):
-                    out[i, a] = w1[a]
+                out[i, 0], out[i, 1], out[i, 2] = r0, r1, r2
+            m0, m1, m2 = r0, r1, r2
         else:  # the first after a gap: from the samples after it, extrapolated back
-            j, jj = i + 1, i + 2
-            if jj < n and valid[j] and valid[jj] and not gap[j] and not gap[jj]:
-                w1 = _rate(q[i], q[j], dt)
-                w2 = _rate(q[j], q[jj], dt)
-                for a in range(3):
-                    out[i, a] = 1.5 * w1[a] - 0.5 * w2[a]
-            elif j < n and valid[j] and not gap[j]:
-                w1 = _rate(q[i], q[j], dt)
-                for a in range(3):
-                    out[i, a] = w1[a]
+            j = i + 1
+            if j < n and valid[j] and not gap[j]:
+                s0, s1, s2 = _rate(c0, c1, c2, c3, q[j, 0], q[j, 1], q[j, 2], q[j, 3], dt)
+                if j + 1 < n and valid[j + 1] and not gap[j + 1]:
+                    t0, t1, t2 = _rate(q[j, 0], q[j, 1], q[j, 2], q[j, 3], q[j + 1, 0],
+                                       q[j + 1, 1], q[j + 1, 2], q[j + 1, 3], dt)
+                    out[i, 0] = 1.5 * s0 - 0.5 * t0
+                    out[i, 1] = 1.5 * s1 - 0.5 * t1
+                    out[i, 2] = 1.5 * s2 - 0.5 * t2
+                else:
+                    out[i, 0], out[i, 1], out[i, 2] = s0, s1, s2
             else:
                 out[i, 0] = out[i, 1] = out[i, 2] = np.nan
-        for a in range(4):
-            state[4 + a] = state[a]
-            state[a] = q[i, a]
-        state[8] = min(h + 1, 2)
+        p0, p1, p2, p3 = c0, c1, c2, c3
+        h = min(h + 1, 2)
+    state[0], state[1], state[2], state[3] = p0, p1, p2, p3
+    state[4], state[5], state[6] = m0, m1, m2
+    state[7] = h
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _fit(pmat, y, x):  # pragma: no cover - compiled
     for r in range(6):
         acc = 0.0
@@ -209,7 +220,7 @@ def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _misfit(y, x, pos, inv_s, j):  # pragma: no cover - compiled
     """``|y_j − G_j x|``: sensor j's part of the fit's error."""
     ax, ay, az = _cross(x[3], x[4], x[5], pos[j, 0], pos[j, 1], pos[j, 2])
@@ -229,28 +240,36 @@ def rigid_rows(q, accel, mount, omega_b, pos, pinv, loo, loo_ok, inv_s, gravity,
     for (carried across blocks; ``hold`` when isolated); ``counts`` (K) adds the samples
     each sensor was flagged in.  Returns the number of samples with a sensor flagged."""
     n, k = accel.shape[0], accel.shape[1]
+    mounted = False
+    for m in range(k):
+        for a in range(3):
+            for b in range(3):
+                mounted = mounted or mount[m, a, b] != (1.0 if a == b else 0.0)
     flagged = 0
     for i in range(n):
         w0, w1, w2 = omega_b[i, 0], omega_b[i, 1], omega_b[i, 2]
+        ww = w0 * w0 + w1 * w1 + w2 * w2
         missing = 0
         gone = -1
         for m in range(k):  # table-frame readings less the centripetal terms
-            a0 = np.float64(accel[i, m, 0])
-            a1 = np.float64(accel[i, m, 1])
-            a2 = np.float64(accel[i, m, 2])
-            f0 = mount[m, 0, 0] * a0 + mount[m, 0, 1] * a1 + mount[m, 0, 2] * a2
-            f1 = mount[m, 1, 0] * a0 + mount[m, 1, 1] * a1 + mount[m, 1, 2] * a2
-            f2 = mount[m, 2, 0] * a0 + mount[m, 2, 1] * a1 + mount[m, 2, 2] * a2
-            v0, v1, v2 = _cross(w0, w1, w2, pos[m, 0], pos[m, 1], pos[m, 2])
-            c0, c1, c2 = _cross(w0, w1, w2, v0, v1, v2)
-            y[3 * m] = f0 - c0 * inv_s
-            y[3 * m + 1] = f1 - c1 * inv_s
-            y[3 * m + 2] = f2 - c2 * inv_s
-            if not (math.isfinite(y[3 * m]) and math.isfinite(y[3 * m + 1])
-                    and math.isfinite(y[3 * m + 2])):
+            f0 = np.float64(accel[i, m, 0])
+            f1 = np.float64(accel[i, m, 1])
+            f2 = np.float64(accel[i, m, 2])
+            if mounted:
+                f0, f1, f2 = (mount[m, 0, 0] * f0 + mount[m, 0, 1] * f1 + mount[m, 0, 2] * f2,
+                              mount[m, 1, 0] * f0 + mount[m, 1, 1] * f1 + mount[m, 1, 2] * f2,
+                              mount[m, 2, 0] * f0 + mount[m, 2, 1] * f1 + mount[m, 2, 2] * f2)
+            # ω × (ω × r) / s = ω (ω·r') − r' |ω|², r' = r / s
+            p0, p1, p2 = pos[m, 0] * inv_s, pos[m, 1] * inv_s, pos[m, 2] * inv_s
+            dot = w0 * p0 + w1 * p1 + w2 * p2
+            y0 = f0 - (w0 * dot - p0 * ww)
+            y1 = f1 - (w1 * dot - p1 * ww)
+            y2 = f2 - (w2 * dot - p2 * ww)
+            if (y0 + y1 + y2) - (y0 + y1 + y2) != 0.0:  # NaN or Inf somewhere in it
                 missing += 1
                 gone = m
-                y[3 * m] = y[3 * m + 1] = y[3 * m + 2] = 0.0  # its columns are not used
+                y0 = y1 = y2 = 0.0  # its columns are not used
+            y[3 * m], y[3 * m + 1], y[3 * m + 2] = y0, y1, y2
         q0, q1, q2, q3 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
         usable = (math.isfinite(w0) and math.isfinite(q0) and math.isfinite(q1)
                   and math.isfinite(q2) and math.isfinite(q3)

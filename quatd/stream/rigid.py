@@ -5,7 +5,8 @@ runs right after the corrector and adds the channels ``dof`` (x, y, z, rx, ry, r
 ``omega``, ``lever``, ``residual`` (those ``[rigid_body] channels`` names) and
 ``inconsistent`` (a bitmask of the sensors that disagree with the others), all in the
 world frame; the math, its conventions and what it can and cannot tell apart are in
-``quatd.rotation.rigid``.  A sample with a sensor flagged gets ``SENSOR_INCONSISTENT``.
+``quatd.rotation.rigid``, its block path in ``quatd.rotation.rigid_kernel``.  A sample
+with a sensor flagged gets ``SENSOR_INCONSISTENT``.
 
 Counted (``quatd status``, Prometheus): ``inconsistent`` (samples with a sensor flagged),
 ``sensor_K_inconsistent`` per sensor.  One compiled call per block, nothing allocated.
@@ -17,7 +18,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from quatd.rotation import compiled, rigid
+from quatd.rotation import compiled, rigid, rigid_kernel
 from quatd.rotation.conventions import normalize_mount, parse_order
 from quatd.stream.block import Block
 from quatd.stream.channels import AXES, ChannelSpec, sensors
@@ -66,37 +67,40 @@ class RigidBodyStage(Stage):
         self.limit = (rigid.default_limit(table.units) if options.residual_limit is None
                       else options.residual_limit)
         self.hold = round(options.hold_s * table.sample_rate_hz)
-        self.state = np.zeros(rigid.STATE_SIZE)
-        self.held = np.zeros(k, dtype=np.int64)
-        self.totals = np.zeros(k, dtype=np.int64)
-        self.q = np.zeros((size, 4))
-        self.valid = np.zeros(size, dtype=np.bool_)
-        self.gap = np.zeros(size, dtype=np.bool_)
-        self.omega_b = np.zeros((size, 3))
-        self.y = np.zeros(3 * k)
-        self.x = np.zeros(6)
+        self.plans = {use_quat: rigid_kernel.make_plan(
+            self.geo, self.mount, self.signs, self.dt, float(table.gravity),
+            float(self.limit), self.hold, _NO_ATTITUDE, int(Status.GAP_BEFORE),
+            int(Status.SENSOR_INCONSISTENT), use_quat) for use_quat in (False, True)}
+        self.work, self.iwork = rigid_kernel.make_work(k, size)
         #: outputs of the channels not published (computed all the same)
         self.spare = {"dof": np.zeros((size, 6)), "omega": np.zeros((size, 3)),
                       "lever": np.zeros((size, k, 3)), "residual": np.zeros((size, k))}
         self._calls: list[tuple[Block, tuple, Callable[..., int]] | None] = []
 
+    @property
+    def totals(self) -> np.ndarray:
+        """Samples each sensor has been flagged in (a view of the work array)."""
+        k = self.table.sensors
+        return self.iwork[k:2 * k]
+
+    @property
+    def scalar_blocks(self) -> tuple[int, int]:
+        """Blocks the scalar rows took whole, and blocks they finished from a row on
+        (``quatd.rotation.rigid_kernel``): the rest ran on the vectorised passes alone."""
+        o = 2 * self.table.sensors + rigid_kernel.SCALAR_BLOCKS
+        return int(self.iwork[o]), int(self.iwork[o + 1])
+
     def _args(self, block: Block) -> tuple:
         ch = block.channels
         out = {name: ch.get(name, self.spare[name]) for name in self.spare}
-        g = self.geo
-        e, gx, gy, gz = self.signs
-        return (block.quat if block.use_quat else block.angles, block.use_quat, block.accel,
-                block.status, block.n, e, gx, gy, gz, _NO_ATTITUDE, int(Status.GAP_BEFORE),
-                int(Status.SENSOR_INCONSISTENT), self.dt, self.state, self.q, self.valid,
-                self.gap, self.omega_b, self.mount, g.positions, g.pinv, g.loo, g.loo_ok,
-                1.0 / g.scale, float(self.table.gravity), float(self.limit), self.hold,
-                self.held, out["dof"], out["omega"], out["lever"], out["residual"],
-                ch["inconsistent"], self.y, self.x, self.totals)
+        return (block.quat if block.use_quat else block.angles, block.accel, block.status,
+                block.n, self.plans[block.use_quat], self.work, self.iwork, out["dof"],
+                out["omega"], out["lever"], out["residual"], ch["inconsistent"])
 
     def warm(self, block: Block) -> None:
         """Bind the block's arrays and load the compiled call for their types."""
         args = self._args(block)
-        fn = compiled.bind(rigid.rigid_block, *args)
+        fn = compiled.bind(rigid_kernel.rigid_block_packed, *args)
         while len(self._calls) <= block.slot:
             self._calls.append(None)
         self._calls[block.slot] = (block, args, fn)
@@ -108,7 +112,7 @@ class RigidBodyStage(Stage):
             self.warm(block)
             entry = calls[slot]
         _, args, fn = entry
-        flagged = fn(*args[:4], block.n, *args[5:])
+        flagged = fn(*args[:3], block.n, *args[4:])
         if flagged:
             c = self.counters
             c["inconsistent"] = c.get("inconsistent", 0) + flagged

@@ -148,6 +148,9 @@ class Watch:
         vec = "" if w is None else (f"  latest seq {int(m.seq[-1])} {m.header.get('frame')}"
                                     f"[0] = ({w[0]:+.4f}, {w[1]:+.4f}, {w[2]:+.4f}) "
                                     f"{m.header.get('units', '')}")
+        dof = m.channels.get("dof") if m.n else None
+        if dof is not None:  # the rigid-body stage's 6-DOF channel, when the sink carries it
+            vec += "  dof = (" + ", ".join(f"{v:+.4f}" for v in dof[-1]) + ")"
         return (f"{self.blocks} blocks  {self.samples / seconds:.0f} samples/s  "
                 f"status ok {self.ok}{', ' + flagged if flagged else ''}  "
                 f"missed {self.missed} blocks{vec}")
