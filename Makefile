@@ -36,6 +36,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/udp.py
 	$(PY) benchmarks/metrics_flood.py
 	$(PY) benchmarks/rigid.py
+	$(PY) benchmarks/modbus_framing.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
@@ -44,6 +45,7 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/udp.py --quick
 	$(PY) benchmarks/metrics_flood.py --quick
 	$(PY) benchmarks/rigid.py --quick
+	$(PY) benchmarks/modbus_framing.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

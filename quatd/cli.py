@@ -1,7 +1,8 @@
 """Command line.
 
     quatd run --config FILE        run the service for one table
-    quatd check-config FILE        exit 0 if valid, else 2 and every problem as key.path: msg
+    quatd check-config FILE [--explain]
+                                   exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
     quatd bench hil --transport {can,modbus,udp} --rate HZ --sensors K --block N
                     --seconds S --rounds R --json PATH [--report PNG]
@@ -25,10 +26,16 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _check_config(args: argparse.Namespace) -> int:
-    from quatd.stream.config import ConfigError, config_notes, config_warnings, load_config
+    from quatd.stream.config import (
+        ConfigError,
+        config_notes,
+        config_warnings,
+        explain_config,
+        load_config,
+    )
 
     try:
-        cfg, _ = load_config(args.file)
+        cfg, options = load_config(args.file)
     except ConfigError as exc:
         for p in exc.problems:
             print(p)
@@ -38,6 +45,9 @@ def _check_config(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     for note in config_notes(cfg):
         print(note)
+    if args.explain:
+        for line in explain_config(cfg, options):
+            print(line)
     print(f"{args.file}: OK")
     return 0
 
@@ -124,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
 
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file")
+    p.add_argument("--explain", action="store_true",
+                   help="say how each section will work (a Modbus map's requests, their "
+                        "bus time)")
     p.set_defaults(fn=_check_config)
 
     p = sub.add_parser("status", help="show a running daemon's counters")

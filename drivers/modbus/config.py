@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import ipaddress
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
+from quatd.drivers.modbus.fields import FieldSpec
 
 from quatd.stream.config import Strict
 
+#: the keys of the ``ring`` / ``latest`` presets (a ``fields`` map names each field instead)
+PRESET_KEYS = ("table", "dtype", "word_order", "scale", "offset", "counter_address",
+               "data_address")
+
 
 class RegisterMap(Strict):
-    layout: Literal["ring", "latest"] = "ring"
+    #: ``ring`` / ``latest``: quatd's own slot layout (a preset of fields); ``fields``: the
+    #: ``fields`` list, one slot, or a ring of ``slots`` every ``stride`` registers
+    layout: Literal["ring", "latest", "fields"] = "ring"
     table: Literal["holding", "input"] = "holding"
     dtype: Literal["int16", "uint16", "int32", "uint32", "float32", "float64"] = "float32"
     word_order: Literal["ABCD", "CDAB", "BADC", "DCBA"] = "ABCD"
@@ -19,15 +26,45 @@ class RegisterMap(Strict):
     offset: float = 0.0
     counter_address: int = Field(0, ge=0, le=65533)
     data_address: int = Field(2, ge=0, le=65535)
-    slots: int = Field(64, ge=2, le=4096)
+    slots: int = Field(64, ge=1, le=4096)
     #: ring source: most samples the writer fills before it advances the counter; the
     #: slots those may overwrite are never trusted (quatd's own sink writes tagged slots)
     write_ahead: int = Field(8, ge=1, le=4095)
+    #: ``layout = "fields"``: the map, field by field (``README.md`` beside this file)
+    fields: list[FieldSpec] | None = Field(None, min_length=1)
+    #: ``layout = "fields"`` with ``slots`` > 1: registers from one slot to the next
+    stride: int | None = Field(None, ge=1, le=65535)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_slot(cls, data: Any) -> Any:
+        """A ``fields`` map is one slot unless a ring is asked for."""
+        if isinstance(data, dict) and data.get("layout") == "fields" and "slots" not in data:
+            data = {**data, "slots": 1}
+        return data
 
     @model_validator(mode="after")
     def _scale(self) -> RegisterMap:
         if self.scale == 0:
             raise ValueError("scale must not be 0")
+        if self.layout == "ring" and self.slots < 2:
+            raise ValueError("slots: a ring has at least 2 slots")
+        if self.layout != "fields":
+            for key in ("fields", "stride"):
+                if key in self.model_fields_set:
+                    raise ValueError(f"{key}: only with layout = \"fields\" (the "
+                                     f"{self.layout!r} preset lays out its own slots)")
+            return self
+        if self.fields is None:
+            raise ValueError('fields: layout = "fields" needs its list of fields')
+        given = [k for k in PRESET_KEYS if k in self.model_fields_set]
+        if given:
+            raise ValueError(f"{given[0]}: a key of the ring/latest presets; with layout = "
+                             "\"fields\" each field gives its own table, type, order, "
+                             "scale, offset and address")
+        if self.slots > 1 and self.stride is None:
+            raise ValueError(f"stride: a ring of {self.slots} slots needs the registers "
+                             "from one slot to the next")
         return self
 
 
@@ -44,8 +81,19 @@ class ModbusConfig(Strict):
     timeout_s: float = Field(0.1, gt=0, le=10)
     reconnect_min_s: float = Field(0.1, gt=0, le=3600)
     reconnect_max_s: float = Field(5.0, gt=0, le=3600)
-    #: polls per second; default: a ring when a quarter full, ``latest`` at the sample rate
+    #: polls per second at most; default: continuous (the next poll as soon as the last
+    #: returns), bounded at ``DEFAULT_POLL_HZ``
     poll_hz: float | None = Field(None, gt=0)
+    #: registers per request at most (devices that cannot serve Modbus' 125 / 123)
+    max_registers: int | None = Field(None, ge=1, le=125)
+    #: reads: unused registers between two fields read anyway to save a request (writes
+    #: never fill: they would overwrite registers the map does not own)
+    max_fill: int = Field(0, ge=0, le=124)
+    #: RTU: the device's turnaround (request received → reply starts), ms, for the line's
+    #: capacity check
+    turnaround_ms: float = Field(0.0, ge=0, le=1000)
+    #: RTU: run a map the serial line cannot carry at the table's rate anyway
+    allow_overload: bool = False
     registers: RegisterMap = Field(default_factory=RegisterMap)
 
     @model_validator(mode="after")

@@ -24,6 +24,7 @@ import numpy as np
 from quatd.drivers.modbus import registers as mr
 from quatd.drivers.modbus.config import ModbusConfig, RegisterMap
 from quatd.drivers.modbus.io import ServerIO
+from quatd.drivers.modbus.server import RegisterServer
 from quatd.drivers.modbus.slots import (
     NO_SAMPLE,
     Counter,
@@ -37,13 +38,37 @@ INPUT = RegisterMap(counter_address=0, data_address=2, slots=64)
 OUTPUT = RegisterMap(counter_address=4000, data_address=4002, slots=64)
 
 
+class FastIO:
+    """``server.RegisterServer`` with ``ServerIO``'s calls: the controller's own reads and
+    writes go to the image directly, under the server's lock."""
+
+    def __init__(self, size: int, host: str, port: int) -> None:
+        self.server = RegisterServer(size, host, port)
+        self.port = self.server.port
+
+    def open(self) -> None:
+        self.server.start()
+
+    def read(self, table: str, address: int, count: int) -> np.ndarray:
+        with self.server.lock:
+            return self.server.regs[address:address + count].copy()
+
+    def write(self, address: int, regs: np.ndarray) -> bool:
+        with self.server.lock:
+            self.server.regs[address:address + len(regs)] = regs
+        return True
+
+    def close(self) -> None:
+        self.server.close()
+
+
 class ModbusController:
     """Server-side register map plus the controller's writes and reads of it."""
 
     def __init__(self, sensors: int, rate: float, transport: str = "tcp",
                  host: str = "127.0.0.1", port: int = 0, serial_port: str | None = None,
                  baudrate: int = 115200, inputs: RegisterMap = INPUT,
-                 outputs: RegisterMap = OUTPUT) -> None:
+                 outputs: RegisterMap = OUTPUT, server: str = "pymodbus") -> None:
         self.k = sensors
         self.rate = rate
         self.inp, self.out = inputs, outputs
@@ -51,7 +76,10 @@ class ModbusController:
         cfg = ModbusConfig(mode="server", transport=transport, host=host, port=port,
                            serial_port=serial_port, baudrate=baudrate)
         self.counters: dict[str, int] = {}
-        self.io = ServerIO(cfg, size, self.counters, "simulated controller")
+        if server == "quatd" and transport == "tcp":
+            self.io: ServerIO | FastIO = FastIO(size, host, port)
+        else:
+            self.io = ServerIO(cfg, size, self.counters, "simulated controller")
         self.written = 0
         self.read_upto = 0
         #: output slots whose tag was not the sample expected there (a late write landed)
@@ -126,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sensors", type=int, default=4)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--epoch", type=float, default=None)
+    ap.add_argument("--server", choices=["pymodbus", "quatd"], default="pymodbus",
+                    help="pymodbus' server, or the bench's own (server.py: much faster)")
     args = ap.parse_args(argv)
     from quatd.drivers.sim.source import SimSource
 
@@ -136,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
                                       "rotation_deg": 15.0}],
                           "sink": [{"driver": "memory"}]})
     sim = SimSource(opts[("source", 0)], cfg.table)
-    ctl = ModbusController(args.sensors, args.rate, host=args.host, port=args.port)
+    ctl = ModbusController(args.sensors, args.rate, host=args.host, port=args.port,
+                           server=args.server)
     ctl.open()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     epoch = args.epoch if args.epoch is not None else time.time()

@@ -1,4 +1,4 @@
-"""Register access: a pymodbus client (shared per connection, reconnecting with backoff) or
+"""Register access: a client link (shared per connection, reconnecting with backoff) or
 quatd's own register map served by a pymodbus server."""
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ from typing import Any
 
 import numpy as np
 from quatd.drivers.modbus.config import ModbusConfig
-from quatd.drivers.modbus.slots import MAX_READ, MAX_WRITE, map_size
+from quatd.drivers.modbus.link import Fault, PymodbusLink, TcpLink
+from quatd.drivers.modbus.plan import MAX_READ, MAX_WRITE
 
 from quatd.stream.support import Backoff, throttled
 
@@ -18,7 +19,7 @@ log = logging.getLogger("quatd.modbus")
 
 
 class ClientIO:
-    """pymodbus client with reconnect / backoff, counting every failure.
+    """A client link (``link.py``) with reconnect / backoff, counting every failure.
 
     One per controller connection: a source and a sink that talk to the same controller
     share it (``shared_client``), which an RTU line requires (one master per serial port).
@@ -29,22 +30,21 @@ class ClientIO:
         self.cfg = cfg
         self.counters = counters
         self.name = name
-        self.client: Any = None
+        self.link: Any = None
         self.backoff = Backoff(cfg.reconnect_min_s, cfg.reconnect_max_s)
         self.connected = False
         self.ever_connected = False
 
     def _make(self) -> Any:
-        from pymodbus import FramerType
-        from pymodbus.client import ModbusSerialClient, ModbusTcpClient
-
         c = self.cfg
         if c.transport == "tcp":
-            return ModbusTcpClient(c.host, port=c.port, timeout=c.timeout_s, retries=0,
-                                   reconnect_delay=0)
-        return ModbusSerialClient(c.serial_port, framer=FramerType.RTU, baudrate=c.baudrate,
-                                  parity=c.parity, stopbits=c.stopbits, timeout=c.timeout_s,
-                                  retries=0, reconnect_delay=0)
+            return TcpLink(c.host, c.port, c.timeout_s)
+        from pymodbus import FramerType
+        from pymodbus.client import ModbusSerialClient
+
+        return PymodbusLink(ModbusSerialClient(
+            c.serial_port, framer=FramerType.RTU, baudrate=c.baudrate, parity=c.parity,
+            stopbits=c.stopbits, timeout=c.timeout_s, retries=0, reconnect_delay=0))
 
     def _count(self, key: str) -> int:
         self.counters[key] = self.counters.get(key, 0) + 1
@@ -55,9 +55,9 @@ class ClientIO:
             return True
         if not self.backoff.ready():
             return False
-        if self.client is None:
-            self.client = self._make()
-        if self.client.connect():
+        if self.link is None:
+            self.link = self._make()
+        if self.link.connect():
             self.connected = True
             if self.ever_connected:
                 self._count("reconnects")
@@ -71,71 +71,69 @@ class ClientIO:
     def _lost(self, why: str) -> None:
         key = "disconnects" if self.connected else "connect_failures"
         self.connected = False
-        if self.client is not None:
-            self.client.close()
+        if self.link is not None:
+            self.link.close()
         delay = self.backoff.failed()
         throttled(log, self.counters, key, "%s: %s; retrying in %.1f s", self.name, why, delay)
 
     def wait_s(self) -> float:
         return self.backoff.wait_s()
 
-    def _request(self, what: str, call: Any, address: int, n: int) -> Any:
-        """One request, ``call()``: its response, or None when it failed (counted and logged
-        with the address; a transport failure drops the connection)."""
-        from pymodbus.exceptions import ModbusException
-
+    def _request(self, what: str, call: Any, address: int, n: int) -> bool:
+        """One request, ``call()``: False when it failed (counted and logged with the
+        address; a transport failure or a reply out of step drops the connection)."""
         try:
-            rr = call()
-        except (ModbusException, OSError) as exc:
-            self._count("timeouts")
+            call()
+        except Fault as exc:
+            throttled(log, self.counters, exc.kind, "%s: %s to a %s of %d registers at %d",
+                      self.name, exc, what, n, address)
+            if exc.drop:
+                self._lost("the replies are out of step")
+            return False
+        except OSError as exc:
+            if isinstance(exc, TimeoutError):
+                self._count("timeouts")
             self._lost(f"{what} of {n} registers at {address} failed: {exc}")
-            return None
-        if rr.isError():
-            throttled(log, self.counters, "exceptions", "%s: exception response %s to a %s "
-                      "of %d registers at %d", self.name, getattr(rr, "exception_code", rr),
-                      what, n, address)
-            return None
-        return rr
+            return False
+        return True
+
+    def _unit(self, unit: int) -> int:
+        return self.cfg.device_id if unit < 0 else unit
+
+    def read_into(self, table: str, unit: int, address: int, count: int,
+                  out: np.ndarray) -> bool:
+        """``count`` (≤ 125) registers from ``address`` into ``out``."""
+        if not self.ensure():
+            return False
+        u = self._unit(unit)
+        return self._request("read", lambda: self.link.read(table, u, address, count, out),
+                             address, count)
+
+    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
+        """``regs`` (≤ 123) into holding registers from ``address``."""
+        if not self.ensure():
+            return False
+        u = self._unit(unit)
+        return self._request("write", lambda: self.link.write(u, address, regs), address,
+                             len(regs))
 
     def read(self, table: str, address: int, count: int) -> np.ndarray | None:
-        if not self.ensure():
-            return None
+        """Any number of registers (in requests of at most 125)."""
         out = np.empty(count, dtype=np.uint16)
-        done = 0
-        fn = (self.client.read_holding_registers if table == "holding"
-              else self.client.read_input_registers)
-        dev = self.cfg.device_id
-        while done < count:
-            a, n = address + done, min(MAX_READ, count - done)
-            rr = self._request("read", lambda a=a, n=n: fn(a, count=n, device_id=dev), a, n)
-            if rr is None:
+        for a in range(0, count, MAX_READ):
+            n = min(MAX_READ, count - a)
+            if not self.read_into(table, -1, address + a, n, out[a:a + n]):
                 return None
-            regs = getattr(rr, "registers", None)
-            if regs is None or len(regs) != n:
-                throttled(log, self.counters, "short_responses", "%s: %s registers at %d, "
-                          "asked for %d", self.name, "no" if regs is None else len(regs), a, n)
-                return None
-            out[done:done + n] = regs
-            done += n
         return out
 
     def write(self, address: int, regs: np.ndarray) -> bool:
-        if not self.ensure():
-            return False
-        done = 0
-        dev = self.cfg.device_id
-        while done < len(regs):
-            a, n = address + done, min(MAX_WRITE, len(regs) - done)
-            values = [int(x) for x in regs[done:done + n]]
-            if self._request("write", lambda a=a, v=values: self.client.write_registers(
-                    a, v, device_id=dev), a, n) is None:
-                return False
-            done += n
-        return True
+        """Any number of registers (in requests of at most 123)."""
+        return all(self.write_from(-1, address + a, regs[a:a + MAX_WRITE])
+                   for a in range(0, len(regs), MAX_WRITE))
 
     def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
+        if self.link is not None:
+            self.link.close()
         self.connected = False
 
 
@@ -216,6 +214,14 @@ class ServerIO:
                                                [int(x) for x in regs]))
         return True
 
+    def read_into(self, table: str, unit: int, address: int, count: int,
+                  out: np.ndarray) -> bool:
+        out[:count] = self.read(table, address, count)
+        return True
+
+    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
+        return self.write(address, regs)
+
     def close(self) -> None:
         if self.server is not None and self.loop.is_running():
             fut = asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop)
@@ -262,6 +268,15 @@ class ClientUse:
         self.io.counters = self.counters
         return self.io.read(table, address, count)
 
+    def read_into(self, table: str, unit: int, address: int, count: int,
+                  out: np.ndarray) -> bool:
+        self.io.counters = self.counters
+        return self.io.read_into(table, unit, address, count, out)
+
+    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
+        self.io.counters = self.counters
+        return self.io.write_from(unit, address, regs)
+
     def write(self, address: int, regs: np.ndarray) -> bool:
         self.io.counters = self.counters
         return self.io.write(address, regs)
@@ -276,10 +291,10 @@ class ClientUse:
             del _CLIENTS[self.key]
 
 
-def make_io(cfg: ModbusConfig, k: int, direction: str, counters: dict[str, int],
-            name: str, values: int | None = None) -> ClientUse | ServerIO:
-    """The register access for a source (``"in"``) or sink (``"out"``, slots of ``values``
-    values) section."""
+def make_io(cfg: ModbusConfig, size: int, counters: dict[str, int],
+            name: str) -> ClientUse | ServerIO:
+    """The register access of a section whose map ends before register ``size`` (what a
+    server serves)."""
     if cfg.mode == "client":
         return ClientUse(cfg, counters, name)
-    return ServerIO(cfg, map_size(cfg.registers, k, direction, values), counters, name)
+    return ServerIO(cfg, size, counters, name)

@@ -37,7 +37,9 @@ class ModbusPeer(Peer):
                                              "data_address": at + 2})
         if map_size(self.out, st.sensors, "out") > 65536:
             raise SystemExit(f"bench: Modbus rings of {slots} slots do not fit the map")
-        self.ctl = ModbusController(st.sensors, st.rate, inputs=self.inp, outputs=self.out)
+        # the bench's own register server: pymodbus' would set the latency (server.py)
+        self.ctl = ModbusController(st.sensors, st.rate, inputs=self.inp, outputs=self.out,
+                                    server="quatd")
         self.ctl.open()
         data = tomllib.loads((resources.files("quatd.examples") / "modbus_tcp.toml")
                              .read_text())

@@ -1,5 +1,6 @@
-"""The bench's Modbus floor: the controller's input ring polled as quatd polls it, each new
-slot's registers copied unchanged into its output ring.
+"""The bench's Modbus floor: the controller's input ring polled as quatd polls it (the same
+framing, continuously at most ``DEFAULT_POLL_HZ`` a second), each new slot's registers
+copied unchanged into its output ring.
 
     python -m quatd.drivers.modbus.relay --port 5020 --sensors 4 --rate 1024
 
@@ -11,7 +12,9 @@ from __future__ import annotations
 
 import time
 
-from pymodbus.client import ModbusTcpClient
+import numpy as np
+from quatd.drivers.modbus.link import TcpLink
+from quatd.drivers.modbus.source import DEFAULT_POLL_HZ
 from quatd.drivers.peer import relay_args
 
 
@@ -27,33 +30,38 @@ def main(argv: list[str] | None = None) -> int:
                            "help": "output ring: counter register (slots follow it)"}))
     vin, vals = (3 * args.sensors + 3) * 2, 3 * args.sensors * 2  # float32 registers
     vout = 2 + vals  # tag, status, world
-    c = ModbusTcpClient("127.0.0.1", port=args.port, timeout=1, retries=0)
+    c = TcpLink("127.0.0.1", args.port, 1.0)
     if not c.connect():
         raise SystemExit("relay: cannot connect")
     print("ready", flush=True)
-    cnt = c.read_holding_registers(0, count=2, device_id=1).registers
-    nxt = (cnt[0] << 16) | cnt[1]
-    interval = max(1, args.slots // 4) / args.rate
+    cnt = np.zeros(2, dtype=np.uint16)
+    regs = np.zeros(125, dtype=np.uint16)
+    out = np.zeros(123, dtype=np.uint16)
+    c.read("holding", 1, 0, 2, cnt)
+    nxt = (int(cnt[0]) << 16) | int(cnt[1])
+    interval = 1.0 / DEFAULT_POLL_HZ  # polled as quatd's source polls
     while True:
         time.sleep(interval)
-        cnt = c.read_holding_registers(0, count=2, device_id=1).registers
-        top = (cnt[0] << 16) | cnt[1]
+        c.read("holding", 1, 0, 2, cnt)
+        top = (int(cnt[0]) << 16) | int(cnt[1])
         nxt = max(nxt, top - args.slots + 1)
         while nxt < top:
             slot = nxt % args.slots
             take = min(top - nxt, args.slots - slot, 125 // vin)
-            regs = c.read_holding_registers(2 + slot * vin, count=take * vin,
-                                            device_id=1).registers
+            c.read("holding", 1, 2 + slot * vin, take * vin, regs)
             i = 0
             while i < take:  # runs of whole slots that do not wrap in the output ring
                 oslot = (nxt + i) % args.out_slots
                 run = min(take - i, args.out_slots - oslot, 123 // vout)
-                out = [r for j in range(i, i + run)
-                       for r in ((nxt + j) & 0xFFFF, 0, *regs[j * vin:j * vin + vals])]
-                c.write_registers(args.out_address + 2 + oslot * vout, out, device_id=1)
+                for j in range(run):
+                    o = out[j * vout:(j + 1) * vout]
+                    o[0], o[1] = (nxt + i + j) & 0xFFFF, 0
+                    o[2:] = regs[(i + j) * vin:(i + j) * vin + vals]
+                c.write(1, args.out_address + 2 + oslot * vout, out[:run * vout])
                 i += run
             nxt += take
-        c.write_registers(args.out_address, [top >> 16, top & 0xFFFF], device_id=1)
+        cnt[0], cnt[1] = top >> 16, top & 0xFFFF
+        c.write(1, args.out_address, cnt)
 
 
 if __name__ == "__main__":

@@ -1,19 +1,17 @@
 """The ``modbus`` sink: samples written into the controller's register map (client mode) or
-into the one quatd serves (server mode)."""
+into the one quatd serves (server mode), a ``fields`` map or the ``ring`` / ``latest``
+preset.  Slot values are written first, the counter last, so a reader that trusts the
+counter never sees a half-written sample."""
 
 from __future__ import annotations
 
 import numpy as np
+from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusSinkConfig, map_endpoint
+from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
-from quatd.drivers.modbus.slots import (
-    MAX_WRITE,
-    NO_SAMPLE,
-    Counter,
-    encode_out,
-    map_problems,
-    slot_registers,
-)
+from quatd.drivers.modbus.maps import section_map
+from quatd.drivers.modbus.plan import Planner, Request
 
 from quatd.stream.block import Block
 from quatd.stream.channels import resolve
@@ -22,8 +20,9 @@ from quatd.stream.plugins import Sink
 
 
 class ModbusSink(Sink):
-    """Write corrected samples into a register map: the controller's (client mode) or the
-    one quatd serves (server mode).  A failed write drops the block and counts it."""
+    """Write corrected samples into a register map.  A failed write drops the block and
+    counts it; a ring slot whose sample never reached quatd is written with status all ones
+    (``0xFFFF``) and NaN values (0 for integer types), never left stale."""
 
     Config = ModbusSinkConfig
 
@@ -39,38 +38,53 @@ class ModbusSink(Sink):
                 resolve(ref, channels)
             except KeyError as exc:
                 problems.append(f"values.{i}: {exc.args[0]}")
-        if options.registers.table == "input" and options.mode == "client":
+        if options.registers.table == "input" and options.mode == "client" and (
+                options.registers.layout != "fields"):
             problems.append("registers.table: a client cannot write input registers: use "
                             "'holding'")
-        # a reader never trusts the oldest slot (the writer may be rewriting it), so a ring
-        # of exactly one block would lose one sample of every block
-        if options.registers.layout == "ring" and options.registers.slots <= table.block_size:
-            problems.append(f"registers.slots: the ring must hold a whole block and more "
-                            f"(> {table.block_size} slots; 4 blocks leave the reader time)")
-        values = len(options.values) if options.values else None
-        return problems + map_problems(options.registers, table.sensors, "out", values)
+        return problems + section_problems(options, table, "out", channels)
+
+    @classmethod
+    def explain(cls, options: ModbusSinkConfig, table: TableConfig, channels) -> list[str]:
+        return explain_section(options, table, "out")
 
     def __init__(self, options: ModbusSinkConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
-        self.k = table.sensors
-        self.regs = options.registers
-        #: the values of a slot: per channel, its elements' flat indices and their places
-        refs = options.values or self.channels["world"].elements()
+        fm = self.fm = section_map(options.registers, table.sensors, "out", options.values)
+        self.ring = fm.slots > 1
+        self.planner = Planner(fm, "out", options.max_registers)
+        self.image = RegisterImage(fm.tables())
+        run = fm.slots
+        self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
+        self.counter_codec = (FieldCodec([fm.counter], 1, 0, self.image, 1)
+                              if fm.counter is not None else None)
+        self.counter_value = np.zeros((1, 1))
+        #: the slot's columns: tag, status, and per channel its elements' flat indices
+        self.tag_col = self.status_col = None
         picks: dict[str, tuple[list[int], list[int]]] = {}
-        for j, ref in enumerate(refs):
-            spec, idx = resolve(ref, self.channels)
-            src, dst = picks.setdefault(spec.name, ([], []))
-            src.append(idx)
-            dst.append(j)
-        self.picks = [(name, np.array(src), np.array(dst)) for name, (src, dst) in picks.items()]
-        self.nvalues = len(refs)
-        self.per = slot_registers(self.regs, self.k, "out", self.nvalues)
-        self.io = make_io(options, self.k, "out", self.counters, "modbus sink", self.nvalues)
-        self.counter = Counter(self.regs)
-        self.status = np.zeros(self.regs.slots, dtype=np.uint16)
-        self.world = np.zeros((self.regs.slots, self.nvalues))
-        self.values = np.zeros((table.block_size, self.nvalues))
+        for j, f in enumerate(fm.fields):
+            if f.quantity == "tag":
+                self.tag_col, self.tag_span = j, 1 << (16 * f.words)
+            elif f.quantity == "status":
+                self.status_col, self.no_sample = j, (1 << (16 * f.words)) - 1
+            else:
+                spec, idx = resolve(f.quantity, self.channels)
+                src, dst = picks.setdefault(spec.name, ([], []))
+                src.append(idx)
+                dst.append(j)
+        self.picks = [(name, np.array(src), np.array(dst)) for name, (src, dst) in
+                      picks.items()]
+        self.values = np.zeros((max(run, table.block_size), len(fm.fields)))
+        self.steps = np.arange(max(run, table.block_size), dtype=np.float64)
+        self.slot_index = np.zeros(table.block_size, dtype=np.intp)
         self.written = 0
+        # one slot: its writes, the counter's request last (merged where it neighbours
+        # the values: one request is one atomic update of the server's registers)
+        reqs = self.planner.run(0, 1, True)
+        c = fm.counter
+        self.latest_reqs = tuple(sorted(reqs, key=lambda r: c is not None and (
+            r.address <= c.address < r.address + r.count)))
+        self.io = make_io(options, fm.end(), self.counters, "modbus sink")
 
     def open(self) -> None:
         if isinstance(self.io, ServerIO):
@@ -78,48 +92,77 @@ class ModbusSink(Sink):
         else:
             self.io.ensure()
 
-    def _values(self, block: Block) -> np.ndarray:
-        """The block's slot values (size, V): its picked channel elements."""
-        vals = self.values
+    def _fill(self, rows: np.ndarray, block: Block, index: np.ndarray, first: int,
+              span: int) -> None:
+        """``rows[:span]`` for samples ``first ..``: the block's samples at ``index`` (their
+        rows), every other row a missing sample."""
+        n = block.n
+        if self.status_col is not None:
+            rows[:span, self.status_col] = self.no_sample
+        for _, _, dst in self.picks:
+            rows[:span, dst] = np.nan
         for name, src, dst in self.picks:
-            vals[:block.n, dst] = block.channels[name].reshape(block.size, -1)[:block.n, src]
-        return vals
+            ch = block.channels[name].reshape(block.size, -1)
+            rows[np.ix_(index, dst)] = ch[:n, src]
+        if self.status_col is not None:
+            rows[index, self.status_col] = block.status[:n]
+        if self.tag_col is not None:
+            np.add(self.steps[:span], first, out=rows[:span, self.tag_col])
+            np.remainder(rows[:span, self.tag_col], self.tag_span,
+                         out=rows[:span, self.tag_col])
+
+    def _write(self, reqs: tuple[Request, ...]) -> bool:
+        for r in reqs:
+            if not self.io.write_from(r.unit, r.address,
+                                      self.image.span(r.table, r.unit, r.address, r.count)):
+                return False
+        return True
+
+    def _encode_counter(self, value: int) -> None:
+        if self.counter_codec is not None:
+            self.counter_value[0, 0] = value % (1 << self.fm.counter_bits)
+            self.counter_codec.encode(self.counter_value, 0, 1, self.image)
 
     def send(self, block: Block) -> None:
         n = block.n
-        r = self.regs
-        per = self.per
+        fm = self.fm
         last = int(block.seq[n - 1])
-        values = self._values(block)
-        if r.layout == "latest":
-            regs, bad = encode_out(r, block.seq[n - 1:n], block.status[n - 1:n],
-                                   values[n - 1:n])
-            ok = self.io.write(r.data_address, regs) and self.io.write(
-                r.counter_address, self.counter.encode(last + 1))
+        rows = self.values
+        bad = 0
+        if not self.ring:
+            idx = self.slot_index[:1]
+            idx[0] = 0
+            one = _Last(block)
+            self._fill(rows, one, idx, last, 1)
+            bad = self.codec.encode(rows, 0, 1, self.image)
+            self._encode_counter(last + 1)
+            ok = self._write(self.latest_reqs)
         else:
-            # the newest samples up to `last`, each in slot seq % slots; a sample missing
-            # from the block is written as NO_SAMPLE so the reader never sees stale data
-            # from the first slot not yet written (samples lost between two blocks too)
-            first = max(last - r.slots + 1, self.written)
+            # the newest samples up to `last`, each in its slot; a sample missing from the
+            # block is written as missing so the reader never sees stale data from the
+            # first slot not yet written (samples lost between two blocks too)
+            first = max(last - fm.slots + 1, self.written)
             span = last - first + 1
-            status, world = self.status[:span], self.world[:span]
-            status[:] = NO_SAMPLE
-            world[:] = np.nan
-            idx = block.seq[:n] - first
+            idx = self.slot_index[:n]
+            np.subtract(block.seq[:n], first, out=idx)
             keep = idx >= 0
-            status[idx[keep]] = block.status[:n][keep]
-            world[idx[keep]] = values[:n][keep]
-            regs, bad = encode_out(r, np.arange(first, last + 1), status, world)
+            if not keep.all():
+                idx = idx[keep]
+                block = _Rows(block, keep)
+            self._fill(rows, block, idx, first, span)
             ok = True
             done = 0
-            per_req = max(1, MAX_WRITE // per)
+            wrap = 1 << fm.counter_bits
             while ok and done < span:
-                slot = (first + done) % r.slots
-                take = min(span - done, r.slots - slot, per_req)
-                ok = self.io.write(r.data_address + slot * per,
-                                   regs[done * per:(done + take) * per])
+                m = first + done
+                slot = fm.slot_of(m)
+                take = min(span - done, fm.slots - slot, wrap - m % wrap)
+                bad += self.codec.encode(rows[done:done + take], slot, take, self.image)
+                ok = self._write(self.planner.run(slot, take))
                 done += take
-            ok = ok and self.io.write(r.counter_address, self.counter.encode(last + 1))
+            if ok and fm.counter is not None:
+                self._encode_counter(last + 1)
+                ok = self._write(self.planner.counter())
         if bad:
             self.count("saturated", bad)
         if ok:
@@ -130,3 +173,25 @@ class ModbusSink(Sink):
 
     def close(self) -> None:
         self.io.close()
+
+
+class _Last:
+    """A block's last sample seen as a block of one (a one-slot map shows the newest)."""
+
+    def __init__(self, block: Block) -> None:
+        n = block.n
+        self.n, self.size = 1, 1
+        self.status = block.status[n - 1:n]
+        self.channels = {k: v.reshape(block.size, -1)[n - 1:n] for k, v in
+                         block.channels.items()}
+
+
+class _Rows:
+    """The samples of a block that still fit the ring (older ones are not written)."""
+
+    def __init__(self, block: Block, keep: np.ndarray) -> None:
+        n = block.n
+        self.n = self.size = int(np.count_nonzero(keep))
+        self.status = block.status[:n][keep]
+        self.channels = {k: v.reshape(block.size, -1)[:n][keep] for k, v in
+                         block.channels.items()}

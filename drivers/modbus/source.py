@@ -1,4 +1,6 @@
-"""The ``modbus`` source: samples polled from a ring or latest-value register map."""
+"""The ``modbus`` source: samples polled from a register map (a ``fields`` map, or the
+``ring`` / ``latest`` preset), continuously: the next poll as soon as the last returned,
+at most ``poll_hz`` (default ``DEFAULT_POLL_HZ``) a second."""
 
 from __future__ import annotations
 
@@ -6,16 +8,22 @@ import logging
 import time
 
 import numpy as np
-from quatd.drivers.modbus import registers as mr
+from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusConfig, map_endpoint
+from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
-from quatd.drivers.modbus.slots import MAX_READ, Counter, map_problems, slot_values
+from quatd.drivers.modbus.maps import section_map
+from quatd.drivers.modbus.plan import Planner, Request
 
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Readings, Source
 from quatd.stream.support import SeqUnwrapper
 
 log = logging.getLogger("quatd.modbus")
+
+#: polls a second at most unless ``poll_hz`` says otherwise: a poll every 0.5 ms waits a
+#: quarter of a millisecond on average for a new sample
+DEFAULT_POLL_HZ = 2000.0
 
 
 class ModbusSource(Source):
@@ -29,29 +37,46 @@ class ModbusSource(Source):
 
     @classmethod
     def check(cls, options: ModbusConfig, table: TableConfig, channels) -> list[str]:
-        regs = options.registers
-        if regs.layout == "ring" and regs.write_ahead >= regs.slots:
-            return [f"registers.write_ahead: must be below slots ({regs.slots}) so some "
-                    f"slot is always safe to read, got {regs.write_ahead}"]
-        return map_problems(regs, table.sensors, "in")
+        return section_problems(options, table, "in")
+
+    @classmethod
+    def explain(cls, options: ModbusConfig, table: TableConfig, channels) -> list[str]:
+        return explain_section(options, table, "in")
 
     def __init__(self, options: ModbusConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         self.k = table.sensors
-        self.regs = options.registers
-        self.vps = slot_values(self.k, "in")
-        self.words = mr.words(self.regs.dtype)
         self.rate = table.sample_rate_hz
-        ring = self.regs.layout == "ring"
-        hz = options.poll_hz or (self.rate / max(1, self.regs.slots // 4) if ring
-                                 else self.rate)
-        self.interval = 1.0 / hz
+        fm = self.fm = section_map(options.registers, self.k, "in")
+        assert fm.counter is not None  # section_problems refuses a map without one
+        self.ring = fm.slots > 1
+        self.interval = 1.0 / (options.poll_hz or DEFAULT_POLL_HZ)
         self.next_poll = 0.0
-        self.io = make_io(options, self.k, "in", self.counters, f"modbus source "
-                          f"{options.host}:{options.port}" if options.transport == "tcp"
-                          else f"modbus source {options.serial_port}")
-        self.counter = Counter(self.regs)
-        self.unwrap = SeqUnwrapper(32)
+        self.planner = Planner(fm, "in", options.max_registers, options.max_fill)
+        self.image = RegisterImage(fm.tables())
+        run = fm.slots - fm.write_ahead if self.ring else 1
+        self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
+        self.counter_codec = FieldCodec([fm.counter], 1, 0, self.image, 1)
+        self.counter_value = np.zeros((1, 1))
+        q = {f.quantity: j for j, f in enumerate(fm.fields)}
+        self.accel_cols = np.array([q[f"accel.{k}.{a}"] for k in range(self.k)
+                                    for a in "xyz"])
+        self.angle_cols = np.array([q[f"attitude.{a}"] for a in ("roll", "pitch", "yaw")])
+        self.time_col = q.get("timestamp")
+        self.values = np.zeros((run, len(fm.fields)))
+        self.accel = np.zeros((run, 3 * self.k))
+        self.angles = np.zeros((run, 3))
+        self.seq = np.zeros(run, dtype=np.int64)
+        self.steps = np.arange(run, dtype=np.int64)
+        self.t = np.zeros(run)
+        #: a one-slot map whose counter and values come in one reply is one snapshot;
+        #: otherwise the counter is read again after the values (a torn read is dropped)
+        self.latest_reqs = self.planner.run(0, 1, True)
+        self.snapshot = len(self.latest_reqs) == 1
+        where = (f"{options.host}:{options.port}" if options.transport == "tcp"
+                 else str(options.serial_port))
+        self.io = make_io(options, fm.end(), self.counters, f"modbus source {where}")
+        self.unwrap = SeqUnwrapper(fm.counter_bits)
         self.next: int | None = None
 
     def open(self) -> None:
@@ -66,29 +91,36 @@ class ModbusSource(Source):
         if wait > 0:
             time.sleep(min(timeout, wait))
             return 0
-        self.next_poll = max(self.next_poll + self.interval, now)
+        self.next_poll = now + self.interval
         self.count("polls")
-        if self.regs.layout == "ring":
-            return self._poll_ring(into)
-        return self._poll_latest(into)
+        return self._poll_ring(into) if self.ring else self._poll_latest(into)
 
-    def _read_counter(self) -> int | None:
-        raw = self.io.read(self.regs.table, self.regs.counter_address, 2)
-        if raw is None:
-            return None
-        c = self.counter.decode(raw)
-        u = self.unwrap(c)  # the 32-bit counter wraps after 12 days at 4096 Hz
-        if self.next is not None and u < self.next - self.regs.slots:
+    def _fetch(self, reqs: tuple[Request, ...]) -> bool:
+        for r in reqs:
+            if not self.io.read_into(r.table, r.unit, r.address, r.count,
+                                     self.image.span(r.table, r.unit, r.address, r.count)):
+                return False
+        return True
+
+    def _counter(self) -> int:
+        """The counter in the image, unwrapped; a counter that went back is a restart."""
+        self.counter_codec.decode(self.image, 0, 1, self.counter_value)
+        c = int(self.counter_value[0, 0])
+        u = self.unwrap(c)  # a 32-bit counter wraps after 12 days at 4096 Hz, 16-bit in 16 s
+        if self.next is not None and u < self.next - self.fm.slots:
             self.count("restarts")  # the controller's counter went back: start again
             log.warning("modbus: sample counter went back from %d to %d (restart)",
                         self.next, u)
-            self.unwrap = SeqUnwrapper(32)
+            self.unwrap = SeqUnwrapper(self.fm.counter_bits)
             u = self.unwrap(c)
             self.next = u
         return u
 
+    def _read_counter(self) -> int | None:
+        return self._counter() if self._fetch(self.planner.counter()) else None
+
     def _poll_ring(self, into: Readings) -> int:
-        r = self.regs
+        fm = self.fm
         c = self._read_counter()
         if c is None:
             return 0
@@ -101,68 +133,77 @@ class ModbusSource(Source):
         # the writer may be filling samples c .. c + W - 1 (W = write_ahead) before it
         # advances the counter: their slots, those of samples up to c + W - 1 - slots, are
         # not to be trusted
-        w = r.write_ahead
-        if new > r.slots - w:  # overwritten (or being overwritten) before we read them
-            self.count("missed_slots", new - (r.slots - w))
-            self.next = c - (r.slots - w)
-            new = r.slots - w
-        values = self._read_slots(self.next, new)
-        if values is None:
+        w = fm.write_ahead
+        if new > fm.slots - w:  # overwritten (or being overwritten) before we read them
+            self.count("missed_slots", new - (fm.slots - w))
+            self.next = c - (fm.slots - w)
+            new = fm.slots - w
+        if not self._read_slots(self.next, new):
             return 0
         # were any of the slots just read rewritten meanwhile?  (the writer may have gone
         # round the ring during a slow read: such samples are lost, never published wrong)
         c2 = self._read_counter()
         if c2 is None:
             return 0
-        if c2 + w - 1 - r.slots >= self.next:
-            lost = min(new, c2 + w - 1 - r.slots - self.next + 1)
-            self.count("missed_slots", lost)
-            values = values[lost:]
-            self.next += lost
-            new -= lost
-            if new <= 0:
+        skip = 0
+        if c2 + w - 1 - fm.slots >= self.next:
+            skip = min(new, c2 + w - 1 - fm.slots - self.next + 1)
+            self.count("missed_slots", skip)
+            if skip >= new:
                 self.next = c
                 return 0
-        seq = np.arange(self.next, self.next + new)
-        k3 = 3 * self.k
-        into.samples(seq, seq / self.rate, values[:, :k3].reshape(new, self.k, 3),
-                     values[:, k3:k3 + 3])
-        self.next = c
-        self.count("samples", new)
-        return new
+        return self._publish(into, skip, new, self.next)
 
-    def _read_slots(self, first: int, n: int) -> np.ndarray | None:
-        """``n`` samples from slot ``first % slots`` on, in requests of whole samples."""
-        r = self.regs
-        per = self.vps * self.words
-        out = np.empty((n, self.vps))
-        per_req = max(1, MAX_READ // per)
+    def _read_slots(self, first: int, n: int) -> bool:
+        """Samples ``first .. first + n - 1`` into ``values``, in runs of consecutive slots
+        (a run ends at the ring's end, or where a narrow counter wraps)."""
+        fm = self.fm
+        span = 1 << fm.counter_bits
         done = 0
         while done < n:
-            slot = (first + done) % r.slots
-            take = min(n - done, r.slots - slot, per_req)
-            raw = self.io.read(r.table, r.data_address + slot * per, take * per)
-            if raw is None:
-                return None
-            out[done:done + take] = mr.decode(raw, r.dtype, r.word_order, r.scale,
-                                              r.offset).reshape(take, self.vps)
+            m = first + done
+            slot = fm.slot_of(m)
+            take = min(n - done, fm.slots - slot, span - m % span)
+            if not self._fetch(self.planner.run(slot, take)):
+                return False
+            self.codec.decode(self.image, slot, take, self.values[done:done + take])
             done += take
-        return out
+        return True
+
+    def _publish(self, into: Readings, skip: int, n: int, first: int) -> int:
+        """Rows ``skip .. n - 1`` of ``values`` as samples ``first + skip ..``."""
+        m = n - skip
+        seq, t = self.seq[:m], self.t[:m]
+        np.add(self.steps[:m], first + skip, out=seq)
+        rows = self.values[skip:n]
+        accel, angles = self.accel[:m], self.angles[:m]
+        np.take(rows, self.accel_cols, axis=1, out=accel)
+        np.take(rows, self.angle_cols, axis=1, out=angles)
+        if self.time_col is None:
+            np.divide(seq, self.rate, out=t)
+        else:
+            t[:] = rows[:, self.time_col]
+        into.samples(seq, t, accel.reshape(m, self.k, 3), angles)
+        self.next = first + n
+        self.count("samples", m)
+        return m
 
     def _poll_latest(self, into: Readings) -> int:
-        r = self.regs
-        c = self._read_counter()
-        if c is None or (self.next is not None and c < self.next):
+        if not self._fetch(self.latest_reqs):
             return 0
-        raw = self.io.read(r.table, r.data_address, self.vps * self.words)
-        if raw is None:
+        c = self._counter()
+        if self.next is not None and c < self.next:
             return 0
-        v = mr.decode(raw, r.dtype, r.word_order, r.scale, r.offset)
-        k3 = 3 * self.k
-        into.sample(c, c / self.rate, v[:k3].reshape(self.k, 3), v[k3], v[k3 + 1], v[k3 + 2])
-        self.next = c + 1
-        self.count("samples")
-        return 1
+        self.codec.decode(self.image, 0, 1, self.values)
+        if not self.snapshot:  # the values may be of another sample than the counter read
+            again = self._read_counter()
+            if again is None:
+                return 0
+            if again != c:
+                self.count("torn_reads")
+                return 0
+        return self._publish(into, 0, 1, c)
 
     def close(self) -> None:
         self.io.close()
+

@@ -357,6 +357,36 @@ def validate(data: dict[str, Any], source: str = "configuration",
     return cfg, options
 
 
+def pipeline_channels(cfg: Config, options: dict) -> dict:
+    """Every channel of the pipeline's blocks, by name: the table's, the rigid-body stage's
+    and each configured stage's."""
+    from quatd.stream.channels import table_channels
+    from quatd.stream.plugins import find_driver
+    from quatd.stream.rigid import RigidBodyStage
+
+    added = [spec for i, sec in enumerate(cfg.stage)
+             for spec in find_driver("stage", sec.driver).channels(options[("stage", i)],
+                                                                    cfg.table)]
+    if cfg.rigid_body.enabled:
+        added = [*RigidBodyStage.channels(cfg.rigid_body, cfg.table), *added]
+    return {c.name: c for c in [*table_channels(cfg.table.sensors, cfg.table.dtype),
+                                *added]}
+
+
+def explain_config(cfg: Config, options: dict) -> list[str]:
+    """Each driver section's own account of how it will work (``check-config --explain``)."""
+    from quatd.stream.plugins import find_driver
+
+    channels = pipeline_channels(cfg, options)
+    out = []
+    for kind in ("source", "stage", "sink"):
+        for i, sec in enumerate(getattr(cfg, kind)):
+            lines = find_driver(kind, sec.driver).explain(options[(kind, i)], cfg.table,
+                                                          channels)
+            out += [f"{kind}.{i} ({sec.driver}): {lines[0]}", *lines[1:]] if lines else []
+    return out
+
+
 def config_notes(cfg: Config) -> list[str]:
     """What ``check-config`` reports beside OK: facts of the configuration worth seeing."""
     out = []

@@ -114,6 +114,13 @@ class Driver(abc.ABC):
         return []
 
     @classmethod
+    def explain(cls, options: BaseModel, table: TableConfig,
+                channels: Mapping[str, ChannelSpec]) -> list[str]:
+        """How this section will work, in lines (``check-config --explain``): a request
+        plan, the bus time it takes."""
+        return []
+
+    @classmethod
     def endpoint(cls, options: BaseModel) -> str | None:
         """What this section reads or writes, said so that two sections of one kind naming
         the same are refused (a frame taken twice, a block sent twice); None: nothing to

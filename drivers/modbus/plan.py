@@ -1,0 +1,140 @@
+"""Request planning: a map's fields merged into the fewest reads or writes, and what those
+requests cost on an RTU line.
+
+Fields of one table and unit are merged into one request while the request stays within the
+register limit (125 read, 123 write, or the device's ``max_registers``) and, for reads, the
+unused registers between two fields are at most ``max_fill`` (read anyway: one request is
+cheaper than two).  Writes never fill: they would overwrite registers the map does not own.
+A field is never split between requests.
+
+RTU timing follows the Modbus serial line specification (V1.02, §2.5.1.1): a character is
+1 start + 8 data + 1 parity (if any) + the stop bits; frames are separated by 3.5
+character times, fixed at 1.75 ms above 19200 baud.  A read (FC 3/4) of n registers is an
+8-byte request and a 5 + 2n-byte reply; a write (FC 16) a 9 + 2n-byte request and an
+8-byte reply; each transaction adds two silences and the device's turnaround.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+from quatd.drivers.modbus.fields import FieldMap
+
+MAX_READ, MAX_WRITE = 125, 123
+
+
+@dataclass(frozen=True)
+class Request:
+    """One read or write: ``count`` registers of ``table`` from ``address`` (unit -1: the
+    section's ``device_id``)."""
+
+    table: str
+    unit: int
+    address: int
+    count: int
+
+
+def merge(spans: list[tuple[str, int, int, int]], limit: int,
+          fill: int) -> tuple[Request, ...]:
+    """Requests covering ``spans`` (table, unit, address, registers)."""
+    out: list[Request] = []
+    cur: list | None = None
+    for table, unit, address, n in sorted(spans):
+        if (cur is not None and cur[0] == table and cur[1] == unit
+                and address - (cur[2] + cur[3]) <= fill
+                and address + n - cur[2] <= limit):
+            cur[3] = max(cur[3], address + n - cur[2])
+            continue
+        if cur is not None:
+            out.append(Request(*cur))
+        cur = [table, unit, address, n]
+    if cur is not None:
+        out.append(Request(*cur))
+    return tuple(out)
+
+
+class Planner:
+    """The requests of a map's counter and of runs of its slots, planned once each."""
+
+    def __init__(self, fm: FieldMap, direction: str, max_registers: int | None = None,
+                 max_fill: int = 0) -> None:
+        self.fm = fm
+        write = direction == "out"
+        self.limit = min(max_registers or 125, MAX_WRITE if write else MAX_READ)
+        self.fill = 0 if write else max_fill
+        self.run = lru_cache(maxsize=4096)(self._run)
+
+    def counter(self) -> tuple[Request, ...]:
+        c = self.fm.counter
+        if c is None:
+            return ()
+        return (Request(c.table, -1 if c.unit is None else c.unit, c.address, c.words),)
+
+    def _run(self, first: int, n: int, with_counter: bool = False) -> tuple[Request, ...]:
+        """Requests for slots ``first .. first + n - 1`` (consecutive, no wrap), with the
+        counter among them when ``with_counter`` (merged where it neighbours them)."""
+        spans = [s for slot in range(first, first + n) for s in self.fm.spans(slot)]
+        if with_counter:
+            spans += [(r.table, r.unit, r.address, r.count) for r in self.counter()]
+        return merge(spans, self.limit, self.fill)
+
+
+@dataclass(frozen=True)
+class SerialLine:
+    """An RTU line's timing: ``baudrate``, ``parity`` N/E/O, ``stopbits``, the device's
+    ``turnaround_s``."""
+
+    baudrate: int
+    parity: str = "E"
+    stopbits: int = 1
+    turnaround_s: float = 0.0
+
+    @property
+    def char_s(self) -> float:
+        return (1 + 8 + (self.parity != "N") + self.stopbits) / self.baudrate
+
+    @property
+    def silence_s(self) -> float:
+        """t3.5: between frames."""
+        return 1.75e-3 if self.baudrate > 19200 else 3.5 * self.char_s
+
+    def read_s(self, registers: int) -> float:
+        return ((8 + 5 + 2 * registers) * self.char_s + 2 * self.silence_s
+                + self.turnaround_s)
+
+    def write_s(self, registers: int) -> float:
+        return ((9 + 2 * registers + 8) * self.char_s + 2 * self.silence_s
+                + self.turnaround_s)
+
+    def requests_s(self, reqs: tuple[Request, ...], write: bool) -> float:
+        return sum((self.write_s if write else self.read_s)(r.count) for r in reqs)
+
+
+def samples_per_poll(fm: FieldMap, direction: str, block: int) -> int:
+    """Samples one poll (source) or one block's write (sink) moves at best: a ring source
+    reads every slot it may trust, a sink writes its block, a one-slot map one sample."""
+    if fm.slots == 1:
+        return 1
+    if direction == "in":
+        return fm.slots - fm.write_ahead
+    return min(block, fm.slots)
+
+
+def cycle(planner: Planner, direction: str, block: int) -> tuple[int, tuple[Request, ...]]:
+    """(samples, requests) of one best-case poll or block write, counter included."""
+    fm = planner.fm
+    n = samples_per_poll(fm, direction, block)
+    if fm.slots == 1:
+        return n, planner.run(0, 1, True)
+    reqs = planner.run(0, n)
+    return n, (reqs + planner.counter()) if direction == "out" else (
+        planner.counter() + reqs)
+
+
+def rtu_capacity(line: SerialLine, planner: Planner, direction: str,
+                 block: int) -> float:
+    """Samples per second the line carries for this map at best (one master, nothing else
+    on the line)."""
+    n, reqs = cycle(planner, direction, block)
+    return n / line.requests_s(reqs, direction == "out")

@@ -1,0 +1,373 @@
+"""Per-field Modbus maps: a PLC's own map served by an independent implementation
+(pyModbusTCP's server), the presets putting the same registers on the wire as before, the
+codec against pymodbus for every type and order, request planning, the RTU capacity against
+hand-worked cases from the serial line specification, the framing against pymodbus' server,
+and map errors named by key."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+from pymodbus.client import ModbusTcpClient
+from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
+from quatd.drivers.modbus.fields import FieldSpec
+from quatd.drivers.modbus.link import Fault, TcpLink
+from quatd.drivers.modbus.plan import Planner, Request, SerialLine, merge
+from quatd.drivers.modbus.server import RegisterServer
+
+from quatd.stream.config import ConfigError, validate
+from quatd.stream.pipeline import Pipeline
+from tests.conftest import scipy_apply
+
+DT = ModbusTcpClient.DATATYPE
+PY_TYPES = {"int16": DT.INT16, "uint16": DT.UINT16, "int32": DT.INT32, "uint32": DT.UINT32,
+            "int64": DT.INT64, "uint64": DT.UINT64, "float32": DT.FLOAT32,
+            "float64": DT.FLOAT64}
+
+
+def _swap(regs: list[int]) -> list[int]:
+    return [((r >> 8) | (r << 8)) & 0xFFFF for r in regs]
+
+
+def _pymodbus_regs(value, typ: str, order: str) -> list[int]:
+    """The oracle: pymodbus' big-endian (AB / ABCD) or word-swapped (CDAB) registers; the
+    byte-swapped orders are those with each register's bytes exchanged."""
+    words = "little" if order in ("CDAB", "DCBA") else "big"
+    regs = ModbusTcpClient.convert_to_registers(value, PY_TYPES[typ], word_order=words)
+    return _swap(regs) if order in ("BA", "BADC", "DCBA") else list(regs)
+
+
+CASES = [(t, o) for t in ("int16", "uint16") for o in ("AB", "BA")] + [
+    (t, o) for t in ("int32", "uint32", "int64", "uint64", "float32", "float64")
+    for o in ("ABCD", "CDAB", "BADC", "DCBA")]
+
+
+@pytest.mark.parametrize(("typ", "order"), CASES)
+def test_the_field_codec_equals_pymodbus(typ, order):
+    rng = np.random.default_rng(7)
+    info = np.iinfo(typ) if typ[0] in "iu" else None
+    if info is not None:
+        raw = rng.integers(max(info.min, -2**52), min(info.max, 2**52), size=(3, 4))
+        values = [int(v) for v in raw.reshape(-1)]
+    else:
+        values = [float(np.float32(v)) if typ == "float32" else float(v)
+                  for v in rng.normal(0, 1e3, 12)]
+    w = FieldSpec(quantity="q", address=0, type=typ).words
+    fields = [FieldSpec(quantity=f"q{i}", address=5 + i * w, type=typ, order=order)
+              for i in range(4)]
+    image = RegisterImage([("holding", -1)])
+    codec = FieldCodec(fields, 3, 4 * w + 3, image, 3)
+    expect = [r for v in values for r in _pymodbus_regs(v, typ, order)]
+    vals = np.array(values, dtype=np.float64).reshape(3, 4)
+    assert codec.encode(vals, 0, 3, image) == 0
+    got = np.concatenate([image.span("holding", -1, 5 + s * (4 * w + 3), 4 * w)
+                          for s in range(3)])
+    assert got.tolist() == expect
+    back = np.zeros((3, 4))
+    codec.decode(image, 0, 3, back)
+    np.testing.assert_array_equal(back, vals)
+
+
+def test_integers_saturate_and_nan_is_counted():
+    image = RegisterImage([("holding", -1)])
+    f = [FieldSpec(quantity="a", address=0, type="int16", scale=0.001)]
+    codec = FieldCodec(f, 1, 0, image, 4)
+    bad = codec.encode(np.array([[1.0], [100.0], [np.nan], [-40.0]]), 0, 1, image)
+    assert bad == 0 and image.flat[0] == 1000
+    for v, reg in ((100.0, 32767), (np.nan, 0), (-40.0, 32768)):
+        assert codec.encode(np.array([[v]]), 0, 1, image) == 1 and image.flat[0] == reg
+
+
+def test_requests_merge_within_the_limits_and_the_fill():
+    spans = [("holding", -1, 10, 2), ("holding", -1, 12, 2), ("holding", -1, 20, 1),
+             ("input", -1, 13, 1), ("holding", 3, 14, 1)]
+    assert merge(spans, 125, 0) == (Request("holding", -1, 10, 4), Request(
+        "holding", -1, 20, 1), Request("holding", 3, 14, 1), Request("input", -1, 13, 1))
+    assert merge(spans, 125, 6)[0] == Request("holding", -1, 10, 11)
+    assert merge(spans, 3, 6)[0] == Request("holding", -1, 10, 2)  # a field is never split
+    big = [("holding", -1, a, 2) for a in range(0, 400, 2)]
+    assert [r.count for r in merge(big, 125, 0)] == [124, 124, 124, 28]
+
+
+# --- the RTU line: hand-worked cases of the Modbus serial line specification ------------
+
+def test_the_serial_line_timing_by_hand():
+    # 9600 baud 8E1: 11 bits a character = 1.1458 ms; t3.5 = 3.5 characters = 4.0104 ms.
+    # A read of 10 registers: request 8 bytes, reply 5 + 20 = 25 → 33 characters
+    # = 37.8125 ms, plus two silences = 45.833 ms.
+    line = SerialLine(9600, "E", 1)
+    assert line.char_s == pytest.approx(11 / 9600)
+    assert line.silence_s == pytest.approx(3.5 * 11 / 9600)
+    assert line.read_s(10) == pytest.approx(33 * 11 / 9600 + 7 * 11 / 9600)
+    # 19200 8N2 is still character-timed (11 bits); 38400 8N1 (10 bits) uses the fixed
+    # 1.75 ms: a write of 4 registers is 9 + 8 + 8 = 25 characters = 6.510 ms + 3.5 ms.
+    assert SerialLine(19200, "N", 2).silence_s == pytest.approx(3.5 * 11 / 19200)
+    assert SerialLine(38400, "N", 1).write_s(4) == pytest.approx(25 * 10 / 38400 + 3.5e-3)
+    # the issue's case: 115200 8E1, a 125-register read = 263 characters + 2 × 1.75 ms
+    assert SerialLine(115200, "E", 1).read_s(125) == pytest.approx(
+        263 * 11 / 115200 + 3.5e-3)
+    assert SerialLine(115200, "E", 1, turnaround_s=0.002).read_s(1) == pytest.approx(
+        15 * 11 / 115200 + 3.5e-3 + 0.002)
+
+
+def _rtu(rate: float, **extra) -> dict:
+    return {"table": {"sensors": 4, "sample_rate_hz": rate, "block_size": 8},
+            "source": [{"driver": "modbus", "transport": "rtu",
+                        "serial_port": "/dev/ttyUSB9", "parity": "E", **extra}],
+            "sink": [{"driver": "memory"}]}
+
+
+def test_check_config_refuses_what_the_serial_line_cannot_carry():
+    with pytest.raises(ConfigError) as ei:
+        validate(_rtu(4096.0))
+    (msg,) = ei.value.problems
+    # 56 samples a poll (64 slots − 8 written ahead) of 30 registers = 1680: 13 reads of
+    # 124 (a field is never split) and one of 68, plus the counter (2 registers); each read
+    # is 13 + 2n characters of 11 bits at 115200 baud and two 1.75 ms silences
+    ch = 11 / 115200
+    t = 13 * ((13 + 248) * ch + 3.5e-3) + (13 + 136) * ch + 3.5e-3 + (13 + 4) * ch + 3.5e-3
+    assert f"carries at most {56 / t:.0f} samples/s" in msg and "4096 configured" in msg
+    assert msg.startswith("source.0: RTU at 115200 baud (8E1)")
+    validate(_rtu(140.0))
+    validate(_rtu(4096.0, allow_overload=True))
+
+
+# --- the framing against pymodbus' server, and its faults ------------------------------
+
+def test_the_tcp_framing_reads_and_writes_what_pymodbus_serves():
+    from quatd.drivers.modbus.controller import ModbusController
+
+    ctl = ModbusController(1, 100.0)  # pymodbus' server
+    ctl.open()
+    link = TcpLink("127.0.0.1", ctl.port, 1.0)
+    try:
+        assert link.connect()
+        regs = np.arange(1, 124, dtype=np.uint16) * 257
+        link.write(1, 100, regs)
+        out = np.zeros(125, dtype=np.uint16)
+        link.read("holding", 1, 100, 123, out)
+        assert out[:123].tolist() == regs.tolist()
+        assert ctl.io.read("holding", 100, 123).tolist() == regs.tolist()
+        link.read("input", 1, 100, 5, out)  # one block serves both tables there
+        assert out[:5].tolist() == regs[:5].tolist()
+        with pytest.raises(Fault) as ei:
+            link.read("holding", 1, 65530, 20, out)
+        assert ei.value.kind == "exceptions" and not ei.value.drop
+        link.read("holding", 1, 100, 2, out)  # the connection still works
+    finally:
+        link.close()
+        ctl.close()
+
+
+def test_a_reply_to_another_transaction_drops_the_connection():
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    link = TcpLink("127.0.0.1", port, 1.0)
+    assert link.connect()
+    conn, _ = srv.accept()
+    try:
+        out = np.zeros(2, dtype=np.uint16)
+        conn.sendall(bytes([0, 99, 0, 0, 0, 7, 1, 3, 4, 0, 1, 0, 2]))  # tid 99, unasked
+        with pytest.raises(Fault) as ei:
+            link.read("holding", 1, 0, 2, out)
+        assert ei.value.kind == "tid_mismatches" and ei.value.drop
+        conn.recv(64)
+        conn.sendall(bytes([0, 2, 0, 0, 0, 5, 1, 3, 2, 0, 1]))  # one register of two
+        with pytest.raises(Fault) as ei:
+            link.read("holding", 1, 0, 2, out)
+        assert ei.value.kind == "short_responses"
+    finally:
+        link.close()
+        conn.close()
+        srv.close()
+
+
+def test_the_bench_server_answers_as_pymodbus_does():
+    srv = RegisterServer(1000)
+    srv.start()
+    c = ModbusTcpClient("127.0.0.1", port=srv.port, timeout=2, retries=0)
+    try:
+        assert c.connect()
+        assert not c.write_registers(10, [1, 2, 65535], device_id=1).isError()
+        assert c.read_holding_registers(10, count=3, device_id=1).registers == [1, 2, 65535]
+        assert c.read_input_registers(11, count=1, device_id=1).registers == [2]
+        assert srv.regs[10:13].tolist() == [1, 2, 65535]
+        rr = c.read_holding_registers(990, count=20, device_id=1)
+        assert rr.isError() and rr.exception_code == 2
+    finally:
+        c.close()
+        srv.close()
+
+
+# --- a PLC's own map, served by pyModbusTCP ---------------------------------------------
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+K = 4
+#: the PLC: accelerations int16 of 0.5 mg in *input* registers 200..211, angles int16 of
+#: 0.01° at 300..302, a 16-bit counter at 10; results as int32 (CDAB) of 1 µg at 1000..,
+#: status at 1100, a 16-bit tag at 1101, a 16-bit counter at 1102
+PLC_SOURCE = [{"quantity": "counter", "address": 10, "type": "uint16"}] + [
+    {"quantity": f"accel.{k}.{a}", "table": "input", "address": 200 + 3 * k + i,
+     "type": "int16", "scale": 0.0005} for k in range(K) for i, a in enumerate("xyz")] + [
+    {"quantity": f"attitude.{a}", "address": 300 + i, "type": "int16", "scale": 0.01}
+    for i, a in enumerate(("roll", "pitch", "yaw"))]
+PLC_SINK = [{"quantity": f"world.{k}.{a}", "address": 1000 + 2 * (3 * k + i),
+             "type": "int32", "order": "CDAB", "scale": 1e-6}
+            for k in range(K) for i, a in enumerate("xyz")] + [
+    {"quantity": "status", "address": 1100, "type": "uint16"},
+    {"quantity": "tag", "address": 1101, "type": "uint16"},
+    {"quantity": "counter", "address": 1102, "type": "uint16"}]
+
+
+def _plc_config(port: int) -> dict:
+    conn = {"driver": "modbus", "port": port, "timeout_s": 1.0}
+    return {"table": {"sensors": K, "sample_rate_hz": 100.0, "block_size": 1,
+                      "angle_units": "deg"},
+            "assembler": {"join": "seq"},
+            "source": [{**conn, "poll_hz": 500.0,
+                        "registers": {"layout": "fields", "fields": PLC_SOURCE}}],
+            "sink": [{**conn, "registers": {"layout": "fields", "fields": PLC_SINK}},
+                     {"driver": "memory"}]}
+
+
+def test_a_plc_map_quatds_old_shape_cannot_express():
+    from pyModbusTCP.server import ModbusServer
+
+    port = _free_port()
+    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    plc.start()
+    bank = plc.data_bank
+    cfg, opts = validate(_plc_config(port))
+    p = Pipeline.from_config(cfg, opts)
+    rng = np.random.default_rng(3)
+    n, start = 12, 65530  # the 16-bit counter wraps on the way
+    raw_acc = rng.integers(-4000, 4000, size=(n, K, 3))  # ±2 g in 0.5 mg
+    raw_ang = rng.integers(-1500, 1500, size=(n, 3))  # ±15° in 0.01°
+    try:
+        bank.set_holding_registers(10, [start])
+        p.open()
+        deadline = time.monotonic() + 5
+        while p.counters.samples_out < 1 and time.monotonic() < deadline:
+            p.step(0.01)  # a one-slot map's first poll publishes what it holds (sample start)
+        seen = []
+        for i in range(n):
+            bank.set_input_registers(200, [int(v) & 0xFFFF for v in raw_acc[i].reshape(-1)])
+            bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
+            bank.set_holding_registers(10, [(start + i + 1) & 0xFFFF])
+            end = time.monotonic() + 5
+            while p.counters.samples_out < i + 2 and time.monotonic() < end:
+                p.step(0.005)
+            out = bank.get_holding_registers(1000, 24)
+            status, tag, counter = bank.get_holding_registers(1100, 3)
+            # the test's own decode: int32 from (low word, high word)
+            vals = [((out[j + 1] << 16) | out[j]) for j in range(0, 24, 2)]
+            vals = [v - (1 << 32) if v >= 1 << 31 else v for v in vals]
+            seen.append((np.array(vals) * 1e-6, status, tag, counter))
+        acc = raw_acc * 0.0005
+        ang = np.deg2rad(raw_ang * 0.01)
+        world = scipy_apply("body", ang, acc)
+        mem = p.sinks[1].arrays()
+        # a one-slot map numbers its sample by the counter: start + 1 .. start + n, unwrapped
+        np.testing.assert_array_equal(mem["seq"][1:], start + 1 + np.arange(n))
+        assert np.all(mem["status"] == 0)
+        np.testing.assert_allclose(mem["world"][1:], world, atol=1e-12)
+        for i, (vals, status, tag, counter) in enumerate(seen):
+            np.testing.assert_allclose(vals.reshape(K, 3), world[i], atol=1e-6)
+            assert status == 0
+            assert tag == (start + 1 + i) & 0xFFFF and counter == (start + 2 + i) & 0xFFFF
+        assert p.sources[0].counters.get("restarts", 0) == 0
+    finally:
+        p.close()
+        plc.stop()
+
+
+def test_the_ring_preset_puts_the_old_registers_on_the_wire():
+    """The ``ring`` preset expanded into fields writes what the slot layout of slots.py
+    writes (that layout is what existing controllers read)."""
+    from quatd.drivers.modbus.config import RegisterMap
+    from quatd.drivers.modbus.maps import section_map
+    from quatd.drivers.modbus.slots import encode_out, slot_registers
+
+    for order in ("ABCD", "CDAB", "BADC", "DCBA"):
+        for dtype in ("float32", "int16", "float64"):
+            regs = RegisterMap(dtype=dtype, word_order=order, scale=0.5, slots=8,
+                               counter_address=0, data_address=2)
+            fm = section_map(regs, 2, "out")
+            image = RegisterImage(fm.tables())
+            codec = FieldCodec(fm.fields, fm.slots, fm.stride, image, 8)
+            seq = np.arange(3, 8)
+            status = np.array([0, 1, 2, 0, 65535])
+            world = np.arange(30.0).reshape(5, 6)
+            rows = np.column_stack([seq, status, world])
+            codec.encode(rows, 3, 5, image)
+            per = slot_registers(regs, 2, "out")
+            old, _ = encode_out(regs, seq, status, world)
+            assert image.span("holding", -1, 2 + 3 * per, 5 * per).tolist() == old.tolist()
+
+
+@pytest.mark.parametrize(("fields", "key", "text"), [
+    ([{"quantity": "counter", "address": 0, "type": "uint16"},
+      {"quantity": "accel.0.x", "address": 0, "type": "int16"}], "fields.1",
+     "overlaps fields.0"),
+    ([{"quantity": "counter", "address": 65535, "type": "uint32"}], "fields.0",
+     "past register 65535"),
+    ([{"quantity": "counter", "address": 0, "type": "int16", "order": "ABCD"}], "fields.0",
+     "int16 is 1 register"),
+    ([{"quantity": "counter", "address": 0, "type": "float32"}], "fields.0",
+     "an unsigned integer"),
+    ([{"quantity": "accel.0.x", "address": 5}], "fields", "needs a field of quantity"),
+    ([{"quantity": "counter", "address": 0, "type": "uint16"},
+      {"quantity": "accel.7.x", "address": 5}], "fields.1", "sensor 7 of a 1-sensor"),
+])
+def test_map_errors_name_the_field(fields, key, text):
+    data = {"table": {"sensors": 1, "sample_rate_hz": 100.0},
+            "source": [{"driver": "modbus", "registers": {"layout": "fields",
+                                                          "fields": fields}}],
+            "sink": [{"driver": "memory"}]}
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    joined = "\n".join(ei.value.problems)
+    assert f"source.0.registers.{key}" in joined and text in joined, joined
+
+
+def test_a_sink_cannot_write_input_registers_or_unknown_channels():
+    data = _plc_config(502)
+    data["sink"][0]["registers"]["fields"] = [
+        {"quantity": "world.0.x", "table": "input", "address": 0},
+        {"quantity": "dof.rx", "address": 4}]
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    joined = "\n".join(ei.value.problems)
+    assert "sink.0.registers.fields.0: table: a sink writes holding registers" in joined
+    assert "sink.0.registers.fields.1: quantity:" in joined and "dof" in joined
+
+
+def test_explain_prints_the_plan(capsys):
+    from quatd.cli import main
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    assert main(["check-config", "--explain", str(root / "config/modbus_plc.toml")]) == 0
+    out = capsys.readouterr().out
+    assert "source.0 (modbus): 15 fields a slot, 1 slot; a poll of 1 sample: 3 reads" in (
+        out), out
+    assert "read input 200..211 (12)" in out and "write holding 1100..1102 (3)" in out
+
+
+def test_planner_runs_are_planned_once():
+    fm_fields = [FieldSpec(quantity="counter", address=0, type="uint32")] + [
+        FieldSpec(quantity=f"q{i}", address=2 + 2 * i) for i in range(3)]
+    from quatd.drivers.modbus.fields import build_map
+
+    fm = build_map(fm_fields, slots=8, stride=6)
+    pl = Planner(fm, "in")
+    assert pl.run(0, 8) is pl.run(0, 8)
+    assert pl.run(0, 8) == (Request("holding", -1, 2, 48),)
+    assert pl.run(0, 1, True) == (Request("holding", -1, 0, 8),)
