@@ -5,7 +5,8 @@ The server is the bench's register server (``drivers/modbus/server.py``) in a se
 process, pinned to the other CPU, so each figure is the client's cost plus the loopback
 round trip.  Reported per request size: the round trip (µs, median of rounds), the client
 process' CPU per request, registers decoded per second (into a uint16 array for quatd;
-pymodbus' list of ints), and the ratios pymodbus ÷ quatd.
+pymodbus' list of ints), and the ratios pymodbus ÷ quatd; then a ring poll's batch of
+four reads, one at a time and pipelined (``pipeline = 4``), against pymodbus'.
 
     python benchmarks/modbus_framing.py [--quick] [--json PATH]
 """
@@ -83,6 +84,22 @@ def main(argv: list[str] | None = None) -> dict:
                          "quatd_registers_per_s": count / qw * 1e6,
                          "pymodbus_registers_per_s": count / pw * 1e6,
                          "ratio_wall": pw / qw, "ratio_cpu": pc / qc})
+        # a ring poll's batch: 4 reads of 30 registers, one at a time and pipelined
+        deep = TcpLink("127.0.0.1", port, 2.0, 4)
+        assert deep.connect()
+        outs = [np.zeros(30, dtype=np.uint16) for _ in range(4)]
+        ops = [("read", "holding", 1, 30 * i, 30, o) for i, o in enumerate(outs)]
+        b1, b4, bp = [], [], []
+        for _ in range(rounds):
+            b1.append(_round(lambda: link.run(ops), requests // 4))
+            b4.append(_round(lambda: deep.run(ops), requests // 4))
+            bp.append(_round(lambda: [py.read_holding_registers(30 * i, count=30, device_id=1)
+                                      for i in range(4)], requests // 4))
+        batch = {"requests": 4, "registers": 30,
+                 "quatd_one_at_a_time_us": float(np.median([x[0] for x in b1])),
+                 "quatd_pipelined_us": float(np.median([x[0] for x in b4])),
+                 "pymodbus_us": float(np.median([x[0] for x in bp]))}
+        deep.close()
         link.close()
         py.close()
     finally:
@@ -95,8 +112,12 @@ def main(argv: list[str] | None = None) -> dict:
               f"{r['pymodbus_cpu_us']:5.1f})  ×{r['ratio_wall']:.2f} wall, "
               f"×{r['ratio_cpu']:.2f} CPU; {r['quatd_registers_per_s'] / 1e6:.2f} vs "
               f"{r['pymodbus_registers_per_s'] / 1e6:.2f} M registers/s")
+    print(f"  a batch of 4 reads of 30 registers: quatd one at a time "
+          f"{batch['quatd_one_at_a_time_us']:.0f} µs, pipelined (depth 4) "
+          f"{batch['quatd_pipelined_us']:.0f} µs, pymodbus {batch['pymodbus_us']:.0f} µs")
     return _results.write(args.json, {"benchmark": "modbus_framing", "quick": args.quick,
-                                      "requests": requests, "rounds": rounds, "runs": runs})
+                                      "requests": requests, "rounds": rounds, "runs": runs,
+                                      "batch": batch})
 
 
 if __name__ == "__main__":

@@ -371,3 +371,53 @@ def test_planner_runs_are_planned_once():
     assert pl.run(0, 8) is pl.run(0, 8)
     assert pl.run(0, 8) == (Request("holding", -1, 2, 48),)
     assert pl.run(0, 1, True) == (Request("holding", -1, 0, 8),)
+
+
+@pytest.mark.parametrize(("typ", "order"), [(t, o) for t, o in CASES if t[0] == "u"])
+def test_the_counter_codec_equals_the_field_codec(typ, order):
+    from quatd.drivers.modbus.codec import CounterCodec
+
+    f = FieldSpec(quantity="counter", address=3, type=typ, order=order)
+    image = RegisterImage([("holding", -1)])
+    fast, ref = CounterCodec(f, image), FieldCodec([f], 1, 0, image, 1)
+    out = np.zeros((1, 1))
+    for v in (0, 1, 0x1234, (1 << (16 * f.words)) - 1, 0x0102030405060708 % (
+            1 << (16 * f.words))):
+        fast.encode(v)
+        ref.decode(image, 0, 1, out)
+        assert int(out[0, 0]) == v or v > 2**53  # float64 holds the counter exactly
+        assert fast.decode() == v
+        assert image.flat[3:3 + f.words].tolist() == _pymodbus_regs(v, typ, order)
+
+
+def test_pipelined_requests_equal_one_at_a_time_and_a_failure_keeps_the_stream_in_step():
+    """Against pyModbusTCP's server, which answers every request of a segment (pymodbus
+    3.16's answers only the first: why ``pipeline`` defaults to 1)."""
+    from pyModbusTCP.server import ModbusServer
+
+    port = _free_port()
+    srv = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    srv.start()
+    one, four = TcpLink("127.0.0.1", port, 1.0), TcpLink("127.0.0.1", port, 1.0, 4)
+    try:
+        assert one.connect() and four.connect()
+        regs = [np.arange(k, k + 60, dtype=np.uint16) for k in range(0, 600, 60)]
+        four.run([("write", -1, 200 + 60 * i, r) for i, r in enumerate(regs)])
+        outs = [np.zeros(60, dtype=np.uint16) for _ in regs]
+        four.run([("read", "holding", -1, 200 + 60 * i, 60, o) for i, o in enumerate(outs)])
+        for i, o in enumerate(outs):
+            back = np.zeros(60, dtype=np.uint16)
+            one.read("holding", 1, 200 + 60 * i, 60, back)
+            assert o.tolist() == back.tolist() == regs[i].tolist()
+        bad = np.zeros(10, dtype=np.uint16)
+        with pytest.raises(Fault) as ei:  # the second of three fails: all three answered
+            four.run([("read", "holding", -1, 200, 10, bad),
+                      ("read", "holding", -1, 65530, 20, bad),
+                      ("read", "holding", -1, 260, 10, bad)])
+        assert ei.value.kind == "exceptions" and not ei.value.drop
+        four.read("holding", -1, 320, 10, bad)  # the next reply is this request's
+        assert bad.tolist() == regs[2][:10].tolist()
+    finally:
+        one.close()
+        four.close()
+        srv.stop()

@@ -135,3 +135,33 @@ class FieldCodec:
                 raw.byteswap(inplace=True)
             image.flat[g["idx"][first:first + n]] = raw
         return bad
+
+
+class CounterCodec:
+    """A map's unsigned counter field as a Python int, read from or written into the image
+    without NumPy calls (it is read at every poll)."""
+
+    def __init__(self, field: FieldSpec, image: RegisterImage) -> None:
+        start = image.base(field.table, _unit(field)) + field.address
+        words = list(range(field.words))
+        if field.order in ("CDAB", "DCBA"):
+            words.reverse()  # least significant word first on the wire
+        #: image indices, most significant word first
+        self.idx = [start + w for w in words]
+        self.swap = field.order in ("BA", "BADC", "DCBA")
+        self.mask = (1 << (16 * field.words)) - 1
+        self.flat = image.flat
+
+    def decode(self) -> int:
+        v = 0
+        for i in self.idx:
+            r = int(self.flat[i])
+            v = (v << 16) | (((r & 0xFF) << 8) | (r >> 8) if self.swap else r)
+        return v
+
+    def encode(self, value: int) -> None:
+        v = value & self.mask
+        for i in reversed(self.idx):
+            r = v & 0xFFFF
+            self.flat[i] = ((r & 0xFF) << 8) | (r >> 8) if self.swap else r
+            v >>= 16

@@ -84,6 +84,9 @@ class ModbusConfig(Strict):
     #: polls per second at most; default: continuous (the next poll as soon as the last
     #: returns), bounded at ``DEFAULT_POLL_HZ``
     poll_hz: float | None = Field(None, gt=0)
+    #: TCP client: requests in flight at once (sent together, replies matched in order);
+    #: 1 is one at a time, which every device handles
+    pipeline: int = Field(1, ge=1, le=16)
     #: registers per request at most (devices that cannot serve Modbus' 125 / 123)
     max_registers: int | None = Field(None, ge=1, le=125)
     #: reads: unused registers between two fields read anyway to save a request (writes

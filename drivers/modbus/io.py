@@ -38,13 +38,14 @@ class ClientIO:
     def _make(self) -> Any:
         c = self.cfg
         if c.transport == "tcp":
-            return TcpLink(c.host, c.port, c.timeout_s)
+            return TcpLink(c.host, c.port, c.timeout_s, c.pipeline, c.device_id)
         from pymodbus import FramerType
         from pymodbus.client import ModbusSerialClient
 
         return PymodbusLink(ModbusSerialClient(
             c.serial_port, framer=FramerType.RTU, baudrate=c.baudrate, parity=c.parity,
-            stopbits=c.stopbits, timeout=c.timeout_s, retries=0, reconnect_delay=0))
+            stopbits=c.stopbits, timeout=c.timeout_s, retries=0, reconnect_delay=0),
+            c.device_id)
 
     def _count(self, key: str) -> int:
         self.counters[key] = self.counters.get(key, 0) + 1
@@ -80,42 +81,58 @@ class ClientIO:
         return self.backoff.wait_s()
 
     def _request(self, what: str, call: Any, address: int, n: int) -> bool:
-        """One request, ``call()``: False when it failed (counted and logged with the
-        address; a transport failure or a reply out of step drops the connection)."""
+        """One request, ``call()``: False when it failed (``_failed``)."""
         try:
             call()
-        except Fault as exc:
+        except (Fault, OSError) as exc:
+            return self._failed(exc, what, address, n)
+        return True
+
+    def _failed(self, exc: Exception, what: str, address: int, n: int) -> bool:
+        """Count and log a failed request with its address; a transport failure or a reply
+        out of step drops the connection.  Returns False."""
+        if isinstance(exc, Fault):
             throttled(log, self.counters, exc.kind, "%s: %s to a %s of %d registers at %d",
                       self.name, exc, what, n, address)
             if exc.drop:
                 self._lost("the replies are out of step")
             return False
-        except OSError as exc:
-            if isinstance(exc, TimeoutError):
-                self._count("timeouts")
-            self._lost(f"{what} of {n} registers at {address} failed: {exc}")
-            return False
-        return True
-
-    def _unit(self, unit: int) -> int:
-        return self.cfg.device_id if unit < 0 else unit
+        if isinstance(exc, TimeoutError):
+            self._count("timeouts")
+        self._lost(f"{what} of {n} registers at {address} failed: {exc}")
+        return False
 
     def read_into(self, table: str, unit: int, address: int, count: int,
                   out: np.ndarray) -> bool:
         """``count`` (≤ 125) registers from ``address`` into ``out``."""
         if not self.ensure():
             return False
-        u = self._unit(unit)
-        return self._request("read", lambda: self.link.read(table, u, address, count, out),
-                             address, count)
+        return self._request("read", lambda: self.link.read(table, unit, address, count,
+                                                            out), address, count)
 
     def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
         """``regs`` (≤ 123) into holding registers from ``address``."""
         if not self.ensure():
             return False
-        u = self._unit(unit)
-        return self._request("write", lambda: self.link.write(u, address, regs), address,
+        return self._request("write", lambda: self.link.write(unit, address, regs), address,
                              len(regs))
+
+    def run(self, ops: list[tuple]) -> bool:
+        """Reads and writes in order (``TcpLink.run``; pipelined up to ``pipeline``)."""
+        if not ops:
+            return True
+        if not self.ensure():
+            return False
+        try:
+            self.link.run(ops)
+        except (Fault, OSError) as exc:  # what was asked, worked out only now
+            first = ops[0]
+            address = first[3] if first[0] == "read" else first[2]
+            n = sum(o[4] if o[0] == "read" else len(o[3]) for o in ops)
+            what = (f"{first[0]} batch ({len(ops)} requests)" if len(ops) > 1
+                    else first[0])
+            return self._failed(exc, what, address, n)
+        return True
 
     def read(self, table: str, address: int, count: int) -> np.ndarray | None:
         """Any number of registers (in requests of at most 125)."""
@@ -222,6 +239,13 @@ class ServerIO:
     def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
         return self.write(address, regs)
 
+    def run(self, ops: list[tuple]) -> bool:
+        for o in ops:
+            ok = self.read_into(*o[1:]) if o[0] == "read" else self.write_from(*o[1:])
+            if not ok:
+                return False
+        return True
+
     def close(self) -> None:
         if self.server is not None and self.loop.is_running():
             fut = asyncio.run_coroutine_threadsafe(self.server.shutdown(), self.loop)
@@ -276,6 +300,10 @@ class ClientUse:
     def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
         self.io.counters = self.counters
         return self.io.write_from(unit, address, regs)
+
+    def run(self, ops: list[tuple]) -> bool:
+        self.io.counters = self.counters
+        return self.io.run(ops)
 
     def write(self, address: int, regs: np.ndarray) -> bool:
         self.io.counters = self.counters

@@ -42,15 +42,29 @@ class Fault(Exception):
 
 
 class TcpLink:
-    """Modbus TCP (MBAP + function 3, 4, 16) on a plain blocking socket with a timeout."""
+    """Modbus TCP (MBAP + function 3, 4, 16) on a plain blocking socket with a timeout.
 
-    def __init__(self, host: str, port: int, timeout: float) -> None:
+    ``run(ops)`` performs several requests in order with up to ``depth`` in flight (sent
+    together, the replies matched by transaction id in order): a Modbus TCP server answers
+    a connection's requests one after the other, so reads pipelined after each other see
+    the registers as they were served in that order.  Depth 1 (the default) is one request
+    at a time: many devices mishandle more.
+    """
+
+    def __init__(self, host: str, port: int, timeout: float, depth: int = 1,
+                 unit: int = 1) -> None:
         self.host, self.port, self.timeout = host, port, timeout
+        self.depth = depth
+        #: the unit id of requests that give -1
+        self.unit = unit
         self.sock: socket.socket | None = None
         self.tid = 0
-        self.req = bytearray(7 + 6 + 2 * 123)
-        self.rsp = bytearray(7 + 2 + 2 * 125 + 8)
+        self.req = bytearray(depth * (7 + 6 + 2 * 123))
+        #: replies as received: a ``recv`` may bring several, or part of one
+        self.rsp = bytearray(depth * (7 + 2 + 2 * 125) + 512)
         self.view = memoryview(self.rsp)
+        self.pos = self.end = 0
+        self.sent: list[tuple[int, int, tuple]] = []
 
     def connect(self) -> bool:
         self.close()
@@ -67,68 +81,112 @@ class TcpLink:
             self.sock.close()
             self.sock = None
 
-    def _recv(self, got: int, n: int) -> None:
-        """Receive into ``rsp[got:n]``."""
+    def _have(self, n: int) -> None:
+        """Receive until ``rsp[pos:pos + n]`` is in (usually one ``recv``: a whole reply,
+        or several replies of a batch)."""
         assert self.sock is not None
-        while got < n:
-            k = self.sock.recv_into(self.view[got:n], n - got)
+        while self.end - self.pos < n:
+            if self.end == len(self.rsp):
+                raise Fault("short_responses", "more reply bytes than the batch asked for",
+                            drop=True)
+            k = self.sock.recv_into(self.view[self.end:])
             if k == 0:
                 raise ConnectionResetError("the server closed the connection")
-            got += k
+            self.end += k
 
-    def _exchange(self, unit: int, fc: int, pdu_len: int) -> int:
-        """Send the request in ``req`` (its PDU ``pdu_len`` bytes from offset 7); receive
-        the reply into ``rsp``; returns the reply's PDU length (from offset 7)."""
-        if self.sock is None:
-            raise ConnectionError("not connected")
+    def _frame(self, at: int, op: tuple) -> int:
+        """Write ``op``'s request into ``req`` at ``at``; returns its length."""
         self.tid = (self.tid + 1) & 0xFFFF
-        struct.pack_into(">HHHB", self.req, 0, self.tid, 0, pdu_len + 1, unit)
-        self.sock.sendall(memoryview(self.req)[:7 + pdu_len])
-        self._recv(0, 7)
-        tid, proto, length, _ = struct.unpack_from(">HHHB", self.rsp, 0)
-        if proto != 0 or not 2 < length <= len(self.rsp) - 6:
+        if op[0] == "read":
+            _, table, unit, address, count, _ = op
+            struct.pack_into(">HHHBBHH", self.req, at, self.tid, 0, 6,
+                             self.unit if unit < 0 else unit, FC_READ[table], address, count)
+            n = 12
+        else:
+            _, unit, address, regs = op
+            k = len(regs)
+            struct.pack_into(">HHHBBHHB", self.req, at, self.tid, 0, 7 + 2 * k,
+                             self.unit if unit < 0 else unit, FC_WRITE, address, k, 2 * k)
+            np.frombuffer(self.req, dtype=">u2", count=k, offset=at + 13)[:] = regs
+            n = 13 + 2 * k
+        self.sent.append((self.tid, FC_READ[op[1]] if op[0] == "read" else FC_WRITE, op))
+        return n
+
+    def _reply(self, tid: int, fc: int, op: tuple) -> None:
+        """Take in the reply to ``op`` (transaction ``tid``), the next one in ``rsp``."""
+        self._have(7)
+        p = self.pos
+        rtid, proto, length, _ = struct.unpack_from(">HHHB", self.rsp, p)
+        if proto != 0 or not 2 < length <= 254:
             raise Fault("short_responses", f"malformed MBAP header (protocol {proto}, "
                         f"length {length})", drop=True)
-        self._recv(7, 7 + length - 1)  # the PDU after the unit id
-        if tid != self.tid:
-            raise Fault("tid_mismatches", f"reply to transaction {tid}, expected "
-                        f"{self.tid}", drop=True)
-        rfc = self.rsp[7]
+        self._have(6 + length)
+        self.pos = p + 6 + length
+        if rtid != tid:
+            raise Fault("tid_mismatches", f"reply to transaction {rtid}, expected {tid}",
+                        drop=True)
+        rfc, n = self.rsp[p + 7], length - 1
         if rfc == fc | 0x80:
-            code = self.rsp[8]
+            code = self.rsp[p + 8]
             raise Fault("exceptions", f"exception response {code} "
                         f"({EXCEPTIONS.get(code, 'unknown')})")
         if rfc != fc:
             raise Fault("short_responses", f"reply of function {rfc} to function {fc}",
                         drop=True)
-        return length - 1
+        if op[0] == "read":
+            count, out = op[4], op[5]
+            if n < 2 or self.rsp[p + 8] != 2 * count or n != 2 + 2 * count:
+                raise Fault("short_responses", f"{(n - 2) // 2 if n >= 2 else 0} "
+                            f"registers, asked for {count}")
+            out[:count] = np.frombuffer(self.rsp, dtype=">u2", count=count, offset=p + 9)
+        else:
+            a, q = struct.unpack_from(">HH", self.rsp, p + 8) if n >= 5 else (-1, -1)
+            if (a, q) != (op[2], len(op[3])):
+                raise Fault("short_responses", f"write acknowledged {q} registers at {a}, "
+                            f"sent {len(op[3])} at {op[2]}")
+
+    def run(self, ops: list[tuple]) -> None:
+        """``("read", table, unit, address, count, out)`` and ``("write", unit, address,
+        regs)`` in order, ``depth`` at a time.  The first failure is raised once every reply
+        in flight is in (a connection whose replies are out of step is left to be dropped)."""
+        if self.sock is None:
+            raise ConnectionError("not connected")
+        for g in range(0, len(ops), self.depth):
+            at = 0
+            self.sent.clear()
+            for op in ops[g:g + self.depth]:
+                at += self._frame(at, op)
+            self.sock.sendall(memoryview(self.req)[:at])
+            self.pos = self.end = 0
+            first: Fault | None = None
+            for tid, fc, op in self.sent:
+                try:
+                    self._reply(tid, fc, op)
+                except Fault as exc:
+                    if exc.drop:
+                        raise
+                    first = first or exc
+            if self.end != self.pos:  # bytes no request asked for: the stream is out of step
+                raise Fault("short_responses", f"{self.end - self.pos} bytes after the last "
+                            "reply", drop=True)
+            if first is not None:
+                raise first
 
     def read(self, table: str, unit: int, address: int, count: int,
              out: np.ndarray) -> None:
-        fc = FC_READ[table]
-        struct.pack_into(">BHH", self.req, 7, fc, address, count)
-        n = self._exchange(unit, fc, 5)
-        if n < 2 or self.rsp[8] != 2 * count or n != 2 + 2 * count:
-            raise Fault("short_responses", f"{(n - 2) // 2 if n >= 2 else 0} registers, "
-                        f"asked for {count}")
-        out[:count] = np.frombuffer(self.rsp, dtype=">u2", count=count, offset=9)
+        self.run([("read", table, unit, address, count, out)])
 
     def write(self, unit: int, address: int, regs: np.ndarray) -> None:
-        n = len(regs)
-        struct.pack_into(">BHHB", self.req, 7, FC_WRITE, address, n, 2 * n)
-        np.frombuffer(self.req, dtype=">u2", count=n, offset=13)[:] = regs
-        m = self._exchange(unit, FC_WRITE, 6 + 2 * n)
-        a, q = struct.unpack_from(">HH", self.rsp, 8) if m >= 5 else (-1, -1)
-        if (a, q) != (address, n):
-            raise Fault("short_responses", f"write acknowledged {q} registers at {a}, sent "
-                        f"{n} at {address}")
+        self.run([("write", unit, address, regs)])
 
 
 class PymodbusLink:
     """pymodbus' serial client (RTU), behind the same interface."""
 
-    def __init__(self, client: Any) -> None:
+    def __init__(self, client: Any, unit: int = 1) -> None:
         self.client = client
+        #: the unit id of requests that give -1
+        self.unit = unit
 
     def connect(self) -> bool:
         return bool(self.client.connect())
@@ -153,7 +211,8 @@ class PymodbusLink:
              out: np.ndarray) -> None:
         fn = (self.client.read_holding_registers if table == "holding"
               else self.client.read_input_registers)
-        rr = self._call(lambda: fn(address, count=count, device_id=unit))
+        u = self.unit if unit < 0 else unit
+        rr = self._call(lambda: fn(address, count=count, device_id=u))
         regs = getattr(rr, "registers", None)
         if regs is None or len(regs) != count:
             raise Fault("short_responses", f"{'no' if regs is None else len(regs)} "
@@ -162,4 +221,13 @@ class PymodbusLink:
 
     def write(self, unit: int, address: int, regs: np.ndarray) -> None:
         values = [int(x) for x in regs]
-        self._call(lambda: self.client.write_registers(address, values, device_id=unit))
+        u = self.unit if unit < 0 else unit
+        self._call(lambda: self.client.write_registers(address, values, device_id=u))
+
+    def run(self, ops: list[tuple]) -> None:
+        """One request at a time (a serial line has one in flight by nature)."""
+        for op in ops:
+            if op[0] == "read":
+                self.read(*op[1:])
+            else:
+                self.write(*op[1:])

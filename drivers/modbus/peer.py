@@ -22,6 +22,9 @@ from quatd.drivers.modbus.controller import INPUT, OUTPUT, ModbusController
 from quatd.drivers.modbus.slots import Counter, map_size
 from quatd.drivers.peer import Peer, PeerSettings
 
+#: requests in flight for quatd and the relay alike (``pipeline``)
+PIPELINE = 4
+
 
 class ModbusPeer(Peer):
     """Modbus TCP with the shipped ring maps, resized for the bench's block."""
@@ -30,7 +33,9 @@ class ModbusPeer(Peer):
         super().__init__(st, tmp)
         # rings of at least 4 blocks: a reader can then always read a block before the
         # writer comes round (with a ring of one block the oldest slot is never safe)
-        slots = max(INPUT.slots, 4 * st.block)
+        # and of 20 ms at least: what a Python reader may stall for at times (a ring of 64
+        # slots is 7.8 ms at 8192 Hz)
+        slots = max(INPUT.slots, 4 * st.block, math.ceil(0.02 * st.rate))
         self.inp = INPUT.model_copy(update={"slots": slots})
         at = max(OUTPUT.counter_address, map_size(self.inp, st.sensors, "in"))
         self.out = OUTPUT.model_copy(update={"slots": slots, "counter_address": at,
@@ -47,6 +52,7 @@ class ModbusPeer(Peer):
         for sec in (src, out):
             sec["port"] = self.ctl.port
             sec["registers"]["slots"] = slots
+            sec["pipeline"] = PIPELINE  # the bench's server answers requests in flight
         # this controller publishes a block of samples, then its counter
         src["registers"]["write_ahead"] = st.block
         out["registers"] |= {"counter_address": at, "data_address": at + 2}
@@ -63,7 +69,8 @@ class ModbusPeer(Peer):
         return [sys.executable, "-m", "quatd.drivers.modbus.relay", "--port",
                 str(self.ctl.port), "--sensors", str(self.st.sensors), "--rate",
                 f"{self.st.rate:g}", "--slots", str(self.inp.slots), "--out-slots",
-                str(self.out.slots), "--out-address", str(self.out.counter_address)]
+                str(self.out.slots), "--out-address", str(self.out.counter_address),
+                "--pipeline", str(PIPELINE)]
 
     def reset(self) -> None:
         self.pending.clear()

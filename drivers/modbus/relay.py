@@ -27,16 +27,17 @@ def main(argv: list[str] | None = None) -> int:
         ("--slots", {"type": int, "default": 64, "help": "input ring slots"}),
         ("--out-slots", {"type": int, "default": 64, "help": "output ring slots"}),
         ("--out-address", {"type": int, "default": 4000,
-                           "help": "output ring: counter register (slots follow it)"}))
+                           "help": "output ring: counter register (slots follow it)"}),
+        ("--pipeline", {"type": int, "default": 1, "help": "requests in flight"}))
     vin, vals = (3 * args.sensors + 3) * 2, 3 * args.sensors * 2  # float32 registers
     vout = 2 + vals  # tag, status, world
-    c = TcpLink("127.0.0.1", args.port, 1.0)
+    c = TcpLink("127.0.0.1", args.port, 1.0, args.pipeline)
     if not c.connect():
         raise SystemExit("relay: cannot connect")
     print("ready", flush=True)
     cnt = np.zeros(2, dtype=np.uint16)
-    regs = np.zeros(125, dtype=np.uint16)
-    out = np.zeros(123, dtype=np.uint16)
+    regs = np.zeros(args.slots * vin, dtype=np.uint16)
+    out = np.zeros(args.out_slots * vout, dtype=np.uint16)
     c.read("holding", 1, 0, 2, cnt)
     nxt = (int(cnt[0]) << 16) | int(cnt[1])
     interval = 1.0 / DEFAULT_POLL_HZ  # polled as quatd's source polls
@@ -44,22 +45,32 @@ def main(argv: list[str] | None = None) -> int:
         time.sleep(interval)
         c.read("holding", 1, 0, 2, cnt)
         top = (int(cnt[0]) << 16) | int(cnt[1])
+        if top < nxt:  # the controller's counter went back (a new round): follow it
+            nxt = top
         nxt = max(nxt, top - args.slots + 1)
-        while nxt < top:
-            slot = nxt % args.slots
-            take = min(top - nxt, args.slots - slot, 125 // vin)
-            c.read("holding", 1, 2 + slot * vin, take * vin, regs)
-            i = 0
-            while i < take:  # runs of whole slots that do not wrap in the output ring
-                oslot = (nxt + i) % args.out_slots
-                run = min(take - i, args.out_slots - oslot, 123 // vout)
-                for j in range(run):
-                    o = out[j * vout:(j + 1) * vout]
-                    o[0], o[1] = (nxt + i + j) & 0xFFFF, 0
-                    o[2:] = regs[(i + j) * vin:(i + j) * vin + vals]
-                c.write(1, args.out_address + 2 + oslot * vout, out[:run * vout])
-                i += run
-            nxt += take
+        if nxt >= top:
+            continue
+        reads = []  # every new slot, in requests of whole slots
+        at = 0
+        while nxt + at < top:
+            slot = (nxt + at) % args.slots
+            take = min(top - nxt - at, args.slots - slot, 125 // vin)
+            reads.append(("read", "holding", 1, 2 + slot * vin, take * vin,
+                          regs[at * vin:(at + take) * vin]))
+            at += take
+        c.run(reads)
+        writes, i = [], 0
+        while i < at:  # runs of whole slots that do not wrap in the output ring
+            oslot = (nxt + i) % args.out_slots
+            run = min(at - i, args.out_slots - oslot, 123 // vout)
+            o = out[i * vout:(i + run) * vout].reshape(run, vout)
+            o[:, 0] = (nxt + i + np.arange(run)) & 0xFFFF
+            o[:, 1] = 0
+            o[:, 2:] = regs[i * vin:(i + run) * vin].reshape(run, vin)[:, :vals]
+            writes.append(("write", 1, args.out_address + 2 + oslot * vout, o.reshape(-1)))
+            i += run
+        c.run(writes)
+        nxt = top
         cnt[0], cnt[1] = top >> 16, top & 0xFFFF
         c.write(1, args.out_address, cnt)
 

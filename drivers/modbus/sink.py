@@ -6,7 +6,7 @@ counter never sees a half-written sample."""
 from __future__ import annotations
 
 import numpy as np
-from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
+from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusSinkConfig, map_endpoint
 from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
@@ -56,9 +56,8 @@ class ModbusSink(Sink):
         self.image = RegisterImage(fm.tables())
         run = fm.slots
         self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
-        self.counter_codec = (FieldCodec([fm.counter], 1, 0, self.image, 1)
+        self.counter_codec = (CounterCodec(fm.counter, self.image)
                               if fm.counter is not None else None)
-        self.counter_value = np.zeros((1, 1))
         #: the slot's columns: tag, status, and per channel its elements' flat indices
         self.tag_col = self.status_col = None
         picks: dict[str, tuple[list[int], list[int]]] = {}
@@ -85,6 +84,7 @@ class ModbusSink(Sink):
         self.latest_reqs = tuple(sorted(reqs, key=lambda r: c is not None and (
             r.address <= c.address < r.address + r.count)))
         self.io = make_io(options, fm.end(), self.counters, "modbus sink")
+        self.ops: dict[tuple[Request, ...], list[tuple]] = {}
 
     def open(self) -> None:
         if isinstance(self.io, ServerIO):
@@ -112,16 +112,19 @@ class ModbusSink(Sink):
                          out=rows[:span, self.tag_col])
 
     def _write(self, reqs: tuple[Request, ...]) -> bool:
-        for r in reqs:
-            if not self.io.write_from(r.unit, r.address,
-                                      self.image.span(r.table, r.unit, r.address, r.count)):
-                return False
-        return True
+        """Write ``reqs`` from the image, in order (pipelined up to ``pipeline``)."""
+        ops = self.ops.get(reqs)
+        if ops is None:  # each batch's operations made once (its image views included)
+            if len(self.ops) > 4096:
+                self.ops.clear()
+            ops = self.ops[reqs] = [("write", r.unit, r.address,
+                                     self.image.span(r.table, r.unit, r.address, r.count))
+                                    for r in reqs]
+        return not ops or self.io.run(ops)
 
     def _encode_counter(self, value: int) -> None:
         if self.counter_codec is not None:
-            self.counter_value[0, 0] = value % (1 << self.fm.counter_bits)
-            self.counter_codec.encode(self.counter_value, 0, 1, self.image)
+            self.counter_codec.encode(value)
 
     def send(self, block: Block) -> None:
         n = block.n
@@ -136,7 +139,9 @@ class ModbusSink(Sink):
             self._fill(rows, one, idx, last, 1)
             bad = self.codec.encode(rows, 0, 1, self.image)
             self._encode_counter(last + 1)
-            ok = self._write(self.latest_reqs)
+            # the counter's request after the others are acknowledged (never pipelined
+            # with them: see the ring below)
+            ok = self._write(self.latest_reqs[:-1]) and self._write(self.latest_reqs[-1:])
         else:
             # the newest samples up to `last`, each in its slot; a sample missing from the
             # block is written as missing so the reader never sees stale data from the
@@ -150,16 +155,19 @@ class ModbusSink(Sink):
                 idx = idx[keep]
                 block = _Rows(block, keep)
             self._fill(rows, block, idx, first, span)
-            ok = True
+            reqs: tuple[Request, ...] = ()
             done = 0
             wrap = 1 << fm.counter_bits
-            while ok and done < span:
+            while done < span:
                 m = first + done
                 slot = fm.slot_of(m)
                 take = min(span - done, fm.slots - slot, wrap - m % wrap)
                 bad += self.codec.encode(rows[done:done + take], slot, take, self.image)
-                ok = self._write(self.planner.run(slot, take))
+                reqs += self.planner.run(slot, take)
                 done += take
+            # the counter only once every slot is acknowledged: a reader trusting it must
+            # never find a slot whose write failed (so it is never pipelined with them)
+            ok = self._write(reqs)
             if ok and fm.counter is not None:
                 self._encode_counter(last + 1)
                 ok = self._write(self.planner.counter())

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 
 import numpy as np
-from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
+from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusConfig, map_endpoint
 from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
@@ -52,12 +53,14 @@ class ModbusSource(Source):
         self.ring = fm.slots > 1
         self.interval = 1.0 / (options.poll_hz or DEFAULT_POLL_HZ)
         self.next_poll = 0.0
+        self.hold_per_sample = 0.75 / self.rate
+        self.hold_max = max(1, (fm.slots - fm.write_ahead) // 4) if self.ring else 1
+        self.recent: deque[int] = deque(maxlen=8)
         self.planner = Planner(fm, "in", options.max_registers, options.max_fill)
         self.image = RegisterImage(fm.tables())
         run = fm.slots - fm.write_ahead if self.ring else 1
         self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
-        self.counter_codec = FieldCodec([fm.counter], 1, 0, self.image, 1)
-        self.counter_value = np.zeros((1, 1))
+        self.counter_codec = CounterCodec(fm.counter, self.image)
         q = {f.quantity: j for j, f in enumerate(fm.fields)}
         self.accel_cols = np.array([q[f"accel.{k}.{a}"] for k in range(self.k)
                                     for a in "xyz"])
@@ -78,6 +81,7 @@ class ModbusSource(Source):
         self.io = make_io(options, fm.end(), self.counters, f"modbus source {where}")
         self.unwrap = SeqUnwrapper(fm.counter_bits)
         self.next: int | None = None
+        self.ops: dict[tuple[Request, ...], list[tuple]] = {}
 
     def open(self) -> None:
         if isinstance(self.io, ServerIO):
@@ -93,19 +97,31 @@ class ModbusSource(Source):
             return 0
         self.next_poll = now + self.interval
         self.count("polls")
-        return self._poll_ring(into) if self.ring else self._poll_latest(into)
+        got = self._poll_ring(into) if self.ring else self._poll_latest(into)
+        if got:
+            # the controller writes at the table's rate, B samples at a time (the fewest a
+            # recent poll found: more means this reader was late): the next B are not due
+            # for B / rate, and polling resumes at 3/4 of that, so the wait saves empty
+            # polls, not latency (and the ring is at most a quarter full meanwhile)
+            self.recent.append(got)
+            hold = min(min(self.recent), self.hold_max) * self.hold_per_sample
+            self.next_poll = max(self.next_poll, now + hold)
+        return got
 
     def _fetch(self, reqs: tuple[Request, ...]) -> bool:
-        for r in reqs:
-            if not self.io.read_into(r.table, r.unit, r.address, r.count,
-                                     self.image.span(r.table, r.unit, r.address, r.count)):
-                return False
-        return True
+        """Read ``reqs`` into the image, in order (pipelined up to ``pipeline``)."""
+        ops = self.ops.get(reqs)
+        if ops is None:  # each batch's operations made once (its image views included)
+            if len(self.ops) > 4096:
+                self.ops.clear()
+            ops = self.ops[reqs] = [("read", r.table, r.unit, r.address, r.count,
+                                     self.image.span(r.table, r.unit, r.address, r.count))
+                                    for r in reqs]
+        return self.io.run(ops)
 
     def _counter(self) -> int:
         """The counter in the image, unwrapped; a counter that went back is a restart."""
-        self.counter_codec.decode(self.image, 0, 1, self.counter_value)
-        c = int(self.counter_value[0, 0])
+        c = self.counter_codec.decode()
         u = self.unwrap(c)  # a 32-bit counter wraps after 12 days at 4096 Hz, 16-bit in 16 s
         if self.next is not None and u < self.next - self.fm.slots:
             self.count("restarts")  # the controller's counter went back: start again
@@ -138,13 +154,17 @@ class ModbusSource(Source):
             self.count("missed_slots", new - (fm.slots - w))
             self.next = c - (fm.slots - w)
             new = fm.slots - w
-        if not self._read_slots(self.next, new):
-            return 0
+        # the new slots, then the counter again, in that order (one batch when pipelined):
         # were any of the slots just read rewritten meanwhile?  (the writer may have gone
         # round the ring during a slow read: such samples are lost, never published wrong)
-        c2 = self._read_counter()
-        if c2 is None:
+        runs = self._runs(self.next, new)
+        if not self._fetch(tuple(r for slot, take, _ in runs
+                                 for r in self.planner.run(slot, take))
+                           + self.planner.counter()):
             return 0
+        c2 = self._counter()
+        for slot, take, done in runs:
+            self.codec.decode(self.image, slot, take, self.values[done:done + take])
         skip = 0
         if c2 + w - 1 - fm.slots >= self.next:
             skip = min(new, c2 + w - 1 - fm.slots - self.next + 1)
@@ -154,21 +174,19 @@ class ModbusSource(Source):
                 return 0
         return self._publish(into, skip, new, self.next)
 
-    def _read_slots(self, first: int, n: int) -> bool:
-        """Samples ``first .. first + n - 1`` into ``values``, in runs of consecutive slots
-        (a run ends at the ring's end, or where a narrow counter wraps)."""
+    def _runs(self, first: int, n: int) -> list[tuple[int, int, int]]:
+        """(slot, samples, row) of the runs of consecutive slots holding samples ``first ..
+        first + n - 1`` (a run ends at the ring's end, or where a narrow counter wraps)."""
         fm = self.fm
         span = 1 << fm.counter_bits
-        done = 0
+        out, done = [], 0
         while done < n:
             m = first + done
             slot = fm.slot_of(m)
             take = min(n - done, fm.slots - slot, span - m % span)
-            if not self._fetch(self.planner.run(slot, take)):
-                return False
-            self.codec.decode(self.image, slot, take, self.values[done:done + take])
+            out.append((slot, take, done))
             done += take
-        return True
+        return out
 
     def _publish(self, into: Readings, skip: int, n: int, first: int) -> int:
         """Rows ``skip .. n - 1`` of ``values`` as samples ``first + skip ..``."""
