@@ -120,11 +120,14 @@ def _check_against_truth(seq, status, world, k: int, rate: float, n: int) -> dic
     return tr
 
 
-def test_tcp_end_to_end_against_truth():
+@pytest.mark.parametrize(("server", "pipeline"), [("pymodbus", 1), ("quatd", 4)])
+def test_tcp_end_to_end_against_truth(server, pipeline):
+    """pymodbus' server one request at a time; the bench's server with requests pipelined
+    (a poll then reads the counter and the slots it expects in one batch)."""
     k, rate, n = 4, 1024.0, 512
-    ctl = ModbusController(k, rate)
+    ctl = ModbusController(k, rate, server=server)
     ctl.open()
-    p = client_pipeline(k, rate, "tcp", port=ctl.port)
+    p = client_pipeline(k, rate, "tcp", port=ctl.port, pipeline=pipeline)
     try:
         seq, status, world = stream(ctl, p, sim_truth(k, rate, n), n)
     finally:
@@ -428,7 +431,7 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
     from quatd.drivers.modbus.source import ModbusSource
 
     ring = RegisterMap(counter_address=0, data_address=2, slots=16)
-    ctl = ModbusController(1, 100.0, inputs=ring)
+    ctl = ModbusController(1, 100.0, inputs=ring, server="quatd")  # answers batches
     ctl.open()
     got: dict[int, float] = {}
 
@@ -452,11 +455,13 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
             ctl.written = first
 
     try:
-        for write_ahead, expect_missing in ((4, set(range(16, 20))), (1, {16})):
+        for write_ahead, expect_missing, ahead in ((4, set(range(16, 20)), 0), (1, {16}, 0),
+                                                   (4, set(range(16, 20)), 4)):
             got.clear()
             ctl.io.write(ring.counter_address, Counter(ring).encode(0))
             cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0},
                                   "source": [{"driver": "modbus", "port": ctl.port,
+                                              "pipeline": 4 if ahead else 1,
                                               "registers": regmap(ring,
                                                                   write_ahead=write_ahead)}],
                                   "sink": [{"driver": "memory"}]})
@@ -464,9 +469,13 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
             src.open()
             push(0, 16)
             src._poll_ring(Into())  # the first poll only learns where the writer is
+            if ahead:  # the pipelined poll: the counter and 4 expected slots in one batch
+                src.recent.append(ahead)
             push(16, 16)  # counter 32: samples 16..31 wait, a full ring behind
             push(32, 4, counter=False)  # the writer is filling the slots of 16..19
             src._poll_ring(Into())
+            while ahead and src.backlog:  # a batch of 4 at a time, as read() would go on
+                src._poll_ring(Into())
             src.close()
             wrong = {s: v for s, v in got.items() if v != s}
             if write_ahead == 4:

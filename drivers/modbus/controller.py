@@ -156,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epoch", type=float, default=None)
     ap.add_argument("--server", choices=["pymodbus", "quatd"], default="pymodbus",
                     help="pymodbus' server, or the bench's own (server.py: much faster)")
+    ap.add_argument("--block", type=int, default=0,
+                    help="publish samples this many at a time, when the last is due (a "
+                         "controller's block); default: whatever is due every 2 ms")
     args = ap.parse_args(argv)
     from quatd.drivers.sim.source import SimSource
 
@@ -176,11 +179,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while time.time() < end:
             due = int((time.time() - epoch) * args.rate)
+            if args.block:
+                due -= due % args.block
             if due > ctl.written:
                 seq = np.arange(max(ctl.written, due - INPUT.slots + 1), due)
                 tr = sim.truth(seq)
                 ctl.push(seq, tr["body"], tr["angles"])
-            time.sleep(0.002)
+            time.sleep(0.0002 if args.block else 0.002)
     finally:
         ctl.close()
     return 0

@@ -1,6 +1,7 @@
 """The bench's Modbus floor: the controller's input ring polled as quatd polls it (the same
-framing, continuously at most ``DEFAULT_POLL_HZ`` a second), each new slot's registers
-copied unchanged into its output ring.
+framing, continuously at most ``DEFAULT_POLL_HZ`` a second; pipelined, the counter and the
+slots expected in one batch, the output slots and counter in another), each new slot's
+registers copied unchanged into its output ring.
 
     python -m quatd.drivers.modbus.relay --port 5020 --sensors 4 --rate 1024
 
@@ -41,24 +42,36 @@ def main(argv: list[str] | None = None) -> int:
     c.read("holding", 1, 0, 2, cnt)
     nxt = (int(cnt[0]) << 16) | int(cnt[1])
     interval = 1.0 / DEFAULT_POLL_HZ  # polled as quatd's source polls
+
+    def slot_reads(first: int, n: int, at: int = 0) -> list[tuple]:
+        """Reads of samples first .. first + n - 1 into regs from row ``at``, whole slots."""
+        out_ops = []
+        while n > 0:
+            slot = first % args.slots
+            take = min(n, args.slots - slot, 125 // vin)
+            out_ops.append(("read", "holding", 1, 2 + slot * vin, take * vin,
+                            regs[at * vin:(at + take) * vin]))
+            first, n, at = first + take, n - take, at + take
+        return out_ops
+
+    burst = 0  # as quatd pipelined: the counter and the slots expected, in one batch
     while True:
         time.sleep(interval)
-        c.read("holding", 1, 0, 2, cnt)
+        ahead = burst if args.pipeline > 1 else 0
+        c.run([("read", "holding", 1, 0, 2, cnt), *slot_reads(nxt, ahead)])
         top = (int(cnt[0]) << 16) | int(cnt[1])
         if top < nxt:  # the controller's counter went back (a new round): follow it
             nxt = top
-        nxt = max(nxt, top - args.slots + 1)
+        if top - nxt > args.slots - 1:
+            nxt = top - args.slots + 1
+            ahead = 0
         if nxt >= top:
             continue
-        reads = []  # every new slot, in requests of whole slots
-        at = 0
-        while nxt + at < top:
-            slot = (nxt + at) % args.slots
-            take = min(top - nxt - at, args.slots - slot, 125 // vin)
-            reads.append(("read", "holding", 1, 2 + slot * vin, take * vin,
-                          regs[at * vin:(at + take) * vin]))
-            at += take
-        c.run(reads)
+        at = min(ahead, top - nxt)
+        if top - nxt > at:  # more than expected: the rest
+            c.run(slot_reads(nxt + at, top - nxt - at, at))
+        at = top - nxt
+        burst = at
         writes, i = [], 0
         while i < at:  # runs of whole slots that do not wrap in the output ring
             oslot = (nxt + i) % args.out_slots
@@ -69,11 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             o[:, 2:] = regs[i * vin:(i + run) * vin].reshape(run, vin)[:, :vals]
             writes.append(("write", 1, args.out_address + 2 + oslot * vout, o.reshape(-1)))
             i += run
-        c.run(writes)
         nxt = top
-        cnt[0], cnt[1] = top >> 16, top & 0xFFFF
-        c.write(1, args.out_address, cnt)
-
+        ocnt = np.array([top >> 16, top & 0xFFFF], dtype=np.uint16)
+        c.run([*writes, ("write", 1, args.out_address, ocnt)])  # tagged slots: one batch
 
 if __name__ == "__main__":
     raise SystemExit(main())

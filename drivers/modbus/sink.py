@@ -73,6 +73,8 @@ class ModbusSink(Sink):
                 dst.append(j)
         self.picks = [(name, np.array(src), np.array(dst)) for name, (src, dst) in
                       picks.items()]
+        #: a ring whose slots carry their sample's tag (readers check it)
+        self.tagged = self.ring and self.tag_col is not None
         self.values = np.zeros((max(run, table.block_size), len(fm.fields)))
         self.steps = np.arange(max(run, table.block_size), dtype=np.float64)
         self.slot_index = np.zeros(table.block_size, dtype=np.intp)
@@ -165,12 +167,21 @@ class ModbusSink(Sink):
                 bad += self.codec.encode(rows[done:done + take], slot, take, self.image)
                 reqs += self.planner.run(slot, take)
                 done += take
-            # the counter only once every slot is acknowledged: a reader trusting it must
-            # never find a slot whose write failed (so it is never pipelined with them)
-            ok = self._write(reqs)
-            if ok and fm.counter is not None:
+            if fm.counter is None:
+                ok = self._write(reqs)
+            elif self.tagged:
+                # every slot carries its sample's tag, and a reader takes a slot only when
+                # the tag is the one expected: a slot whose write failed still holds an
+                # older tag (a loss, never a wrong value), so the counter may go with them
                 self._encode_counter(last + 1)
-                ok = self._write(self.planner.counter())
+                ok = self._write(reqs + self.planner.counter())
+            else:
+                # the counter only once every slot is acknowledged: a reader trusting it
+                # must never find a slot whose write failed
+                ok = self._write(reqs)
+                if ok:
+                    self._encode_counter(last + 1)
+                    ok = self._write(self.planner.counter())
         if bad:
             self.count("saturated", bad)
         if ok:

@@ -81,7 +81,16 @@ class ModbusSource(Source):
         self.io = make_io(options, fm.end(), self.counters, f"modbus source {where}")
         self.unwrap = SeqUnwrapper(fm.counter_bits)
         self.next: int | None = None
-        self.ops: dict[tuple[Request, ...], list[tuple]] = {}
+        self.ops: dict[tuple[tuple[Request, ...], bool], list[tuple]] = {}
+        #: pipelined: a poll reads the counter and the slots it expects in one batch (the
+        #: counter into a shadow image, as the batch reads it again after the slots)
+        self.speculate = self.ring and options.transport == "tcp" and options.pipeline > 1
+        self.shadow = RegisterImage(fm.tables())
+        self.shadow_codec = CounterCodec(fm.counter, self.shadow)
+        self.shadow_ops = [("read", r.table, r.unit, r.address, r.count,
+                            self.shadow.span(r.table, r.unit, r.address, r.count))
+                           for r in self.planner.counter()]
+        self.backlog = False
 
     def open(self) -> None:
         if isinstance(self.io, ServerIO):
@@ -97,8 +106,9 @@ class ModbusSource(Source):
             return 0
         self.next_poll = now + self.interval
         self.count("polls")
+        self.backlog = False
         got = self._poll_ring(into) if self.ring else self._poll_latest(into)
-        if got:
+        if got and not self.backlog:
             # the controller writes at the table's rate, B samples at a time (the fewest a
             # recent poll found: more means this reader was late): the next B are not due
             # for B / rate, and polling resumes at 3/4 of that, so the wait saves empty
@@ -108,20 +118,22 @@ class ModbusSource(Source):
             self.next_poll = max(self.next_poll, now + hold)
         return got
 
-    def _fetch(self, reqs: tuple[Request, ...]) -> bool:
-        """Read ``reqs`` into the image, in order (pipelined up to ``pipeline``)."""
-        ops = self.ops.get(reqs)
+    def _fetch(self, reqs: tuple[Request, ...], shadow: bool = False) -> bool:
+        """Read ``reqs`` into the image, in order (pipelined up to ``pipeline``), after the
+        counter into the shadow image when ``shadow``."""
+        ops = self.ops.get((reqs, shadow))
         if ops is None:  # each batch's operations made once (its image views included)
             if len(self.ops) > 4096:
                 self.ops.clear()
-            ops = self.ops[reqs] = [("read", r.table, r.unit, r.address, r.count,
-                                     self.image.span(r.table, r.unit, r.address, r.count))
-                                    for r in reqs]
+            ops = self.ops[(reqs, shadow)] = (self.shadow_ops if shadow else []) + [
+                ("read", r.table, r.unit, r.address, r.count,
+                 self.image.span(r.table, r.unit, r.address, r.count)) for r in reqs]
         return self.io.run(ops)
 
-    def _counter(self) -> int:
-        """The counter in the image, unwrapped; a counter that went back is a restart."""
-        c = self.counter_codec.decode()
+    def _counter(self, codec: CounterCodec | None = None) -> int:
+        """The counter in the image (or in ``codec``'s), unwrapped; a counter that went back
+        is a restart."""
+        c = (codec or self.counter_codec).decode()
         u = self.unwrap(c)  # a 32-bit counter wraps after 12 days at 4096 Hz, 16-bit in 16 s
         if self.next is not None and u < self.next - self.fm.slots:
             self.count("restarts")  # the controller's counter went back: start again
@@ -136,6 +148,8 @@ class ModbusSource(Source):
         return self._counter() if self._fetch(self.planner.counter()) else None
 
     def _poll_ring(self, into: Readings) -> int:
+        if self.speculate and self.recent and self.next is not None:
+            return self._poll_ahead(into, min(self.recent))
         fm = self.fm
         c = self._read_counter()
         if c is None:
@@ -154,23 +168,53 @@ class ModbusSource(Source):
             self.count("missed_slots", new - (fm.slots - w))
             self.next = c - (fm.slots - w)
             new = fm.slots - w
-        # the new slots, then the counter again, in that order (one batch when pipelined):
-        # were any of the slots just read rewritten meanwhile?  (the writer may have gone
-        # round the ring during a slow read: such samples are lost, never published wrong)
+        # the new slots, then the counter again, in that order (one batch when pipelined)
         runs = self._runs(self.next, new)
-        if not self._fetch(tuple(r for slot, take, _ in runs
-                                 for r in self.planner.run(slot, take))
-                           + self.planner.counter()):
+        if not self._fetch(self._slot_reqs(runs) + self.planner.counter()):
             return 0
-        c2 = self._counter()
+        return self._take(into, runs, new, self._counter())
+
+    def _poll_ahead(self, into: Readings, ahead: int) -> int:
+        """One batch: the counter (into the shadow image), the ``ahead`` slots after the last
+        sample taken, the counter again.  The server answers them in order, so the samples
+        the first counter covers were whole before their slots were read; the second says
+        whether any was overwritten meanwhile.  Saves a round trip a block when pipelined."""
+        runs = self._runs(self.next, ahead)
+        if not self._fetch(self._slot_reqs(runs) + self.planner.counter(), shadow=True):
+            return 0
+        c1 = self._counter(self.shadow_codec)
+        behind = c1 - self.next
+        room = self.fm.slots - self.fm.write_ahead
+        if behind > room:  # the writer went round meanwhile: take up from what is safe
+            self.count("missed_slots", behind - room)
+            self.next = c1 - room
+            self.backlog = True
+            return 0
+        new = min(behind, ahead)
+        if new <= 0:
+            return 0
+        self.backlog = behind > ahead
+        return self._take(into, runs, new, self._counter())
+
+    def _slot_reqs(self, runs: list[tuple[int, int, int]]) -> tuple[Request, ...]:
+        return tuple(r for slot, take, _ in runs for r in self.planner.run(slot, take))
+
+    def _take(self, into: Readings, runs: list[tuple[int, int, int]], new: int,
+              c2: int) -> int:
+        """Decode the ``runs`` just read and publish their first ``new`` samples, but those
+        the writer may have overwritten meanwhile (the counter ``c2`` read after them: it
+        may have filled up to c2 + W − 1; lost, never published wrong)."""
+        fm = self.fm
         for slot, take, done in runs:
-            self.codec.decode(self.image, slot, take, self.values[done:done + take])
+            if done < new:
+                self.codec.decode(self.image, slot, min(take, new - done),
+                                  self.values[done:done + take])
         skip = 0
-        if c2 + w - 1 - fm.slots >= self.next:
-            skip = min(new, c2 + w - 1 - fm.slots - self.next + 1)
+        if c2 + fm.write_ahead - 1 - fm.slots >= self.next:
+            skip = min(new, c2 + fm.write_ahead - 1 - fm.slots - self.next + 1)
             self.count("missed_slots", skip)
             if skip >= new:
-                self.next = c
+                self.next += new
                 return 0
         return self._publish(into, skip, new, self.next)
 
