@@ -6,11 +6,13 @@ simulator's body-frame readings and attitude (what a real controller would publi
 layout of ``quatd.drivers.modbus.slots``.
 
     python -m quatd.drivers.modbus.controller --port 5020 --rate 1024 --sensors 4 --seconds 20 \\
-        [--epoch UNIX_TIME]
+        [--epoch UNIX_TIME] [--server pymodbus|quatd] [--block N]
 
 With ``--epoch`` the sample counter follows wall-clock time since that instant, so a
 restarted controller continues where time says it should be (the samples it missed while
-down are a gap for quatd to detect).
+down are a gap for quatd to detect).  ``--block N`` publishes N samples at a time, when the
+last is due (a controller's block); ``--server quatd`` serves with ``server.py`` instead of
+pymodbus.
 """
 
 from __future__ import annotations

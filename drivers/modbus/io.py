@@ -267,7 +267,8 @@ def _connection(cfg: ModbusConfig) -> tuple:
 
 
 class ClientUse:
-    """One user's handle on a shared ``ClientIO``: failures go to this user's counters."""
+    """One user's handle on a shared ``ClientIO``: failures go to this user's counters and
+    log lines."""
 
     def __init__(self, cfg: ModbusConfig, counters: dict[str, int], name: str) -> None:
         key = _connection(cfg)
@@ -280,33 +281,39 @@ class ClientUse:
         self.key = key
         self.io: ClientIO = entry[0]
         self.counters = counters
+        self.name = name
+
+    def _mine(self) -> None:
+        """The shared client counts and logs as this user from now on."""
+        self.io.counters = self.counters
+        self.io.name = self.name
 
     def ensure(self) -> bool:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.ensure()
 
     def wait_s(self) -> float:
         return self.io.wait_s()
 
     def read(self, table: str, address: int, count: int) -> np.ndarray | None:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.read(table, address, count)
 
     def read_into(self, table: str, unit: int, address: int, count: int,
                   out: np.ndarray) -> bool:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.read_into(table, unit, address, count, out)
 
     def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.write_from(unit, address, regs)
 
     def run(self, ops: list[tuple]) -> bool:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.run(ops)
 
     def write(self, address: int, regs: np.ndarray) -> bool:
-        self.io.counters = self.counters
+        self._mine()
         return self.io.write(address, regs)
 
     def close(self) -> None:
