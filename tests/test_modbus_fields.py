@@ -421,3 +421,56 @@ def test_pipelined_requests_equal_one_at_a_time_and_a_failure_keeps_the_stream_i
         one.close()
         four.close()
         srv.stop()
+
+
+def test_the_simulated_plc_speaks_the_shipped_plc_map():
+    """``controller --config config/modbus_plc.toml`` in-process: its map filled from the
+    simulator, quatd's pipeline from the same file, the results read back from the PLC's
+    map equal scipy's rotation of what the PLC published (int16 inputs, int32 outputs)."""
+    import tomllib
+
+    from quatd.drivers.modbus.plc import MapController, maps_of
+    from quatd.drivers.sim.source import SimSource
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent
+    data = tomllib.loads((root / "config/modbus_plc.toml").read_text())
+    cfg, opts = validate(data)
+    src, snk = maps_of(cfg, opts)
+    plc = MapController(cfg.table, src, snk, port=0)
+    plc.open()
+    for sec in (*data["source"], *data["sink"]):
+        sec["port"] = plc.port
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    sim_cfg, sim_opts = validate({"table": {"sensors": K, "sample_rate_hz": 200.0},
+                                  "source": [{"driver": "sim", "profile": "sine",
+                                              "rotation_deg": 12.0}],
+                                  "sink": [{"driver": "memory"}]})
+    truth = SimSource(sim_opts[("source", 0)], sim_cfg.table).truth(np.arange(64))
+    got: list = []
+    try:
+        p.open()
+        deadline = time.monotonic() + 5
+        while p.sources[0].next is None and time.monotonic() < deadline:
+            p.step(0.01)
+        for s in range(1, 64):
+            plc.push(np.array([s]), truth["body"][s:s + 1], truth["angles"][s:s + 1])
+            end = time.monotonic() + 5
+            while time.monotonic() < end:
+                p.step(0.005)
+                seq, status, world = plc.pull()
+                if len(seq):
+                    got += [(int(q), int(st), w) for q, st, w in zip(seq, status, world,
+                                                                     strict=True)]
+                    break
+    finally:
+        p.close()
+        plc.close()
+    # block_size 4, one output slot: the PLC sees each block's newest sample
+    assert len(got) >= 12 and all(st == 0 for _, st, _ in got)
+    body_q = np.round(truth["body"] / 0.0005) * 0.0005
+    deg_q = np.round(np.rad2deg(truth["angles"]) / 0.01) * 0.01
+    expect = scipy_apply("body", np.deg2rad(deg_q), body_q)
+    for s, _, w in got:
+        np.testing.assert_allclose(w, expect[s], atol=1e-6)
+    assert plc.stale_slots == 0

@@ -151,28 +151,46 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="quatd.drivers.modbus.controller",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--host", default="127.0.0.1")
-    ap.add_argument("--port", type=int, default=5020)
+    ap.add_argument("--port", type=int, default=None,
+                    help="default 5020, or the --config source's port")
     ap.add_argument("--rate", type=float, default=1024.0)
     ap.add_argument("--sensors", type=int, default=4)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--epoch", type=float, default=None)
     ap.add_argument("--server", choices=["pymodbus", "quatd"], default="pymodbus",
                     help="pymodbus' server, or the bench's own (server.py: much faster)")
+    ap.add_argument("--config", default=None,
+                    help="serve this configuration's Modbus maps (its source's map filled, "
+                         "its sink's read): a PLC of any map (plc.py); rate, sensors and "
+                         "angle units from its [table]")
     ap.add_argument("--block", type=int, default=0,
                     help="publish samples this many at a time, when the last is due (a "
                          "controller's block); default: whatever is due every 2 ms")
     args = ap.parse_args(argv)
     from quatd.drivers.sim.source import SimSource
 
-    from quatd.stream.config import validate
+    from quatd.stream.config import ConfigError, load_config, validate
 
+    plc = None
+    if args.config is not None:
+        from quatd.drivers.modbus.plc import MapController, maps_of
+
+        try:
+            pcfg, popts = load_config(args.config)
+        except ConfigError as exc:
+            raise SystemExit(str(exc)) from None
+        args.sensors, args.rate = pcfg.table.sensors, pcfg.table.sample_rate_hz
+        src, snk = maps_of(pcfg, popts)
+        plc = MapController(pcfg.table, src, snk, host=args.host,
+                            port=src.port if args.port is None else args.port)
     cfg, opts = validate({"table": {"sensors": args.sensors, "sample_rate_hz": args.rate},
                           "source": [{"driver": "sim", "profile": "sine",
                                       "rotation_deg": 15.0}],
                           "sink": [{"driver": "memory"}]})
     sim = SimSource(opts[("source", 0)], cfg.table)
-    ctl = ModbusController(args.sensors, args.rate, host=args.host, port=args.port,
-                           server=args.server)
+    ctl = plc or ModbusController(args.sensors, args.rate, host=args.host,
+                                  port=5020 if args.port is None else args.port,
+                                  server=args.server)
     ctl.open()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     epoch = args.epoch if args.epoch is not None else time.time()
@@ -184,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.block:
                 due -= due % args.block
             if due > ctl.written:
-                seq = np.arange(max(ctl.written, due - INPUT.slots + 1), due)
+                seq = np.arange(max(ctl.written, due - ctl.inp.slots), due)
                 tr = sim.truth(seq)
                 ctl.push(seq, tr["body"], tr["angles"])
             time.sleep(0.0002 if args.block else 0.002)

@@ -21,10 +21,18 @@ import numpy as np
 
 
 class RegisterServer:
-    """Serve ``size`` registers on ``host:port`` (0: any free port) from ``regs``."""
+    """Serve ``size`` registers on ``host:port`` (0: any free port) from ``regs``.
 
-    def __init__(self, size: int, host: str = "127.0.0.1", port: int = 0) -> None:
-        self.regs = np.zeros(size, dtype=np.uint16)
+    One image answers holding and input reads alike, unless ``split``: then input registers
+    (FC 4) are ``inputs``, a second image (``flat`` holds both, holding first), as a PLC
+    keeps them.
+    """
+
+    def __init__(self, size: int, host: str = "127.0.0.1", port: int = 0,
+                 split: bool = False) -> None:
+        self.flat = np.zeros(2 * size if split else size, dtype=np.uint16)
+        self.regs = self.flat[:size]
+        self.inputs = self.flat[size:] if split else self.regs
         #: held while a request is served and while the owner reads or writes ``regs``
         self.lock = threading.Lock()
         self.listener = socket.create_server((host, port))
@@ -106,7 +114,8 @@ class RegisterServer:
                     return bytes((fc | 0x80, 3))
                 if a + q > n:
                     return bytes((fc | 0x80, 2))
-                return bytes((fc, 2 * q)) + self.regs[a:a + q].astype(">u2").tobytes()
+                src = self.inputs if fc == 4 else self.regs
+                return bytes((fc, 2 * q)) + src[a:a + q].astype(">u2").tobytes()
             if fc == 6 and len(pdu) == 5:
                 a, v = struct.unpack_from(">HH", pdu, 1)
                 if a >= n:
