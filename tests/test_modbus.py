@@ -85,12 +85,23 @@ def regmap(m, **kw) -> dict:
             "slots": m.slots, **kw}
 
 
-def client_pipeline(k, rate, transport, **conn) -> Pipeline:
+def fieldmap(m, k: int, direction: str, **kw) -> dict:
+    """The ring preset ``m`` written out field by field (``layout = "fields"``)."""
+    from quatd.drivers.modbus.maps import preset_fields
+    from quatd.drivers.modbus.slots import slot_registers
+
+    fs = [f.model_dump(exclude_none=True) for f in preset_fields(m, k, direction)]
+    return {"layout": "fields", "fields": fs, "slots": m.slots,
+            "stride": slot_registers(m, k, direction), **kw}
+
+
+def client_pipeline(k, rate, transport, fields: bool = False, **conn) -> Pipeline:
     common = {"driver": "modbus", "transport": transport, "timeout_s": 0.5, **conn}
+    src, out = ((fieldmap(INPUT, k, "in", write_ahead=8), fieldmap(OUTPUT, k, "out"))
+                if fields else (regmap(INPUT), regmap(OUTPUT)))
     cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate, "block_size": 8},
-                          "source": [{**common, "registers": regmap(INPUT)}],
-                          "sink": [{**common, "registers": regmap(OUTPUT)},
-                                   {"driver": "memory"}]})
+                          "source": [{**common, "registers": src}],
+                          "sink": [{**common, "registers": out}, {"driver": "memory"}]})
     p = Pipeline.from_config(cfg, opts)
     p.open()
     return p
@@ -153,12 +164,15 @@ def pty_pair(tmp_path):
     proc.wait(5)
 
 
-def test_rtu_end_to_end_over_a_socat_pty_pair(pty_pair):
+@pytest.mark.parametrize("fields", [False, True], ids=["presets", "fields"])
+def test_rtu_end_to_end_over_a_socat_pty_pair(pty_pair, fields):
+    """The rings as presets, and the same rings written out field by field (pymodbus frames
+    the serial line; quatd's field codec reads and writes the slots)."""
     k, rate, n = 1, 100.0, 96
     a, b = pty_pair
     ctl = ModbusController(k, rate, transport="rtu", serial_port=a, baudrate=115200)
     ctl.open()
-    p = client_pipeline(k, rate, "rtu", serial_port=b, baudrate=115200)
+    p = client_pipeline(k, rate, "rtu", fields=fields, serial_port=b, baudrate=115200)
     try:
         seq, status, world = stream(ctl, p, sim_truth(k, rate, n), n, chunk=8)
     finally:
@@ -493,3 +507,4 @@ def test_write_ahead_must_leave_a_safe_slot():
                   "source": [{"driver": "modbus", "registers": {"slots": 8,
                                                                 "write_ahead": 8}}],
                   "sink": [{"driver": "memory"}]})
+
