@@ -340,12 +340,8 @@ def validate(data: dict[str, Any], source: str = "configuration",
             problems.append(f"{kind}.{idx}: {'reads' if kind == 'source' else 'writes'} what "
                             f"{kind}.{first} does ({where}): {what}")
     if cfg is not None:  # checks that need the table and the pipeline's channels
-        from quatd.stream.rigid import RigidBodyStage
-
-        added = [spec for (kind, idx), cls in classes.items() if kind == "stage"
-                 for spec in cls.channels(options[(kind, idx)], cfg.table)]
-        if cfg.rigid_body.enabled:
-            added = [*RigidBodyStage.channels(cfg.rigid_body, cfg.table), *added]
+        added = _added_channels(cfg, [(cls, options[key]) for key, cls in classes.items()
+                                      if key[0] == "stage"])
         problems.extend(f"stage: {p}" for p in check_added(added))
         channels = {c.name: c for c in [*table_channels(cfg.table.sensors, cfg.table.dtype),
                                         *added]}
@@ -357,18 +353,24 @@ def validate(data: dict[str, Any], source: str = "configuration",
     return cfg, options
 
 
+def _added_channels(cfg: Config, stages: list[tuple[type, BaseModel]]) -> list:
+    """The channels the rigid-body stage and the configured ``(stage class, options)`` add."""
+    from quatd.stream.rigid import RigidBodyStage
+
+    added = [spec for cls, opts in stages for spec in cls.channels(opts, cfg.table)]
+    if cfg.rigid_body.enabled:
+        added = [*RigidBodyStage.channels(cfg.rigid_body, cfg.table), *added]
+    return added
+
+
 def pipeline_channels(cfg: Config, options: dict) -> dict:
     """Every channel of the pipeline's blocks, by name: the table's, the rigid-body stage's
     and each configured stage's."""
     from quatd.stream.channels import table_channels
     from quatd.stream.plugins import find_driver
-    from quatd.stream.rigid import RigidBodyStage
 
-    added = [spec for i, sec in enumerate(cfg.stage)
-             for spec in find_driver("stage", sec.driver).channels(options[("stage", i)],
-                                                                    cfg.table)]
-    if cfg.rigid_body.enabled:
-        added = [*RigidBodyStage.channels(cfg.rigid_body, cfg.table), *added]
+    added = _added_channels(cfg, [(find_driver("stage", sec.driver), options[("stage", i)])
+                                  for i, sec in enumerate(cfg.stage)])
     return {c.name: c for c in [*table_channels(cfg.table.sensors, cfg.table.dtype),
                                 *added]}
 
