@@ -474,3 +474,22 @@ def test_the_simulated_plc_speaks_the_shipped_plc_map():
     for s, _, w in got:
         np.testing.assert_allclose(w, expect[s], atol=1e-6)
     assert plc.stale_slots == 0
+
+
+def test_a_server_mode_map_cannot_use_one_register_in_both_tables():
+    fields = [{"quantity": "counter", "address": 0, "type": "uint16"},
+              *[{"quantity": f"accel.0.{a}", "table": "input", "address": 2 * i}
+                for i, a in enumerate("xyz")],
+              *[{"quantity": f"attitude.{a}", "address": 10 + 2 * i}
+                for i, a in enumerate(("roll", "pitch", "yaw"))]]
+    data = {"table": {"sensors": 1, "sample_rate_hz": 100.0},
+            "source": [{"driver": "modbus", "mode": "server", "port": 0,
+                        "registers": {"layout": "fields", "fields": fields}}],
+            "sink": [{"driver": "memory"}]}
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    assert "register 0 is both a holding and an input register" in "\n".join(
+        ei.value.problems)
+    data["source"][0]["mode"] = "client"  # a controller may well keep both tables apart
+    data["source"][0]["port"] = 502
+    validate(data)

@@ -49,6 +49,12 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
         if fm.slots > 1 and direction == "in" and fm.write_ahead >= fm.slots:
             problems.append(f"registers.write_ahead: must be below slots ({fm.slots}), got "
                             f"{fm.write_ahead}")
+    if options.mode == "server" and regs.layout == "fields":
+        clash = _shared_addresses(fm)
+        if clash is not None:
+            problems.append(f"registers: register {clash} is both a holding and an input "
+                            "register of this map, and quatd's server serves one block for "
+                            "both (move one, or use client mode)")
     if direction == "out" and fm.slots > 1 and fm.slots <= table.block_size:
         # a reader never trusts the oldest slot (the writer may be rewriting it), so a ring
         # of exactly one block would lose one sample of every block
@@ -65,6 +71,19 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
             f"{cap:.0f} samples/s of this map; {table.sample_rate_hz:g} configured (a "
             "faster line, fewer or narrower fields, a lower rate, or allow_overload = true)")
     return problems
+
+
+def _shared_addresses(fm) -> int | None:
+    """The first register a map uses in both the holding and the input table, if any."""
+    used: dict[str, set[int]] = {"holding": set(), "input": set()}
+    fields = [*fm.fields, *([fm.counter] if fm.counter is not None else [])]
+    for f in fields:
+        slots = range(fm.slots) if f is not fm.counter else range(1)
+        for s in slots:
+            used[f.table].update(range(f.address + s * fm.stride,
+                                       f.address + s * fm.stride + f.words))
+    both = used["holding"] & used["input"]
+    return min(both) if both else None
 
 
 def _line(options: ModbusConfig) -> SerialLine:
