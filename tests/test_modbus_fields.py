@@ -493,3 +493,55 @@ def test_a_server_mode_map_cannot_use_one_register_in_both_tables():
     data["source"][0]["mode"] = "client"  # a controller may well keep both tables apart
     data["source"][0]["port"] = 502
     validate(data)
+
+
+def test_status_bits_as_coils_of_the_plc():
+    """``status.3`` (GAP_BEFORE) and ``status`` (any bit) written as coils 5 and 6 with
+    function 15, read back through pyModbusTCP's data bank: set only for the sample after
+    the counter skipped one."""
+    from pyModbusTCP.server import ModbusServer
+
+    port = _free_port()
+    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    plc.start()
+    bank = plc.data_bank
+    data = _plc_config(port)
+    data["sink"][0]["registers"]["fields"] = [
+        *PLC_SINK, {"quantity": "status.3", "table": "coil", "address": 5},
+        {"quantity": "status", "table": "coil", "address": 6}]
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    try:
+        bank.set_holding_registers(10, [100])
+        bank.set_coils(5, [True, True])  # stale: quatd must write both
+        p.open()
+        deadline = time.monotonic() + 5
+        while p.counters.samples_out < 1 and time.monotonic() < deadline:
+            p.step(0.01)
+        seen = []
+        for count in (101, 102, 104, 105):  # 103 never comes: 104 follows a gap
+            bank.set_input_registers(200, [count] * 12)
+            bank.set_holding_registers(10, [count])
+            end = time.monotonic() + 5
+            while (bank.get_holding_registers(1101, 1) or [0])[0] != count and (
+                    time.monotonic() < end):
+                p.step(0.005)
+            seen.append((count, bank.get_holding_registers(1100, 1)[0],
+                         tuple(bank.get_coils(5, 2))))
+    finally:
+        p.close()
+        plc.stop()
+    gap = 1 << 3
+    assert [(c, st & gap, coils) for c, st, coils in seen] == [
+        (101, 0, (False, False)), (102, 0, (False, False)), (104, gap, (True, True)),
+        (105, 0, (False, False))], seen
+
+
+def test_coils_are_for_sinks_and_status_bits():
+    data = _plc_config(502)
+    data["sink"][0]["registers"]["fields"] = [
+        *PLC_SINK, {"quantity": "world.0.x", "table": "coil", "address": 5}]
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    assert "registers.fields.15: table: a coil carries a sink's status bit" in "\n".join(
+        ei.value.problems)

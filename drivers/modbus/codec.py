@@ -58,7 +58,8 @@ class FieldCodec:
     ``decode(image, first, n, out)`` writes slots ``first .. first + n - 1`` into ``out``
     (n, fields) float64 (physical values); ``encode(values, first, n, image)`` the reverse,
     integers rounded half to even and saturated, returning how many values saturated or
-    were not finite (encoded 0; floats keep NaN).  At most ``max_run`` slots per call.
+    were not finite (encoded 0; floats keep NaN).  At most ``max_run`` slots per call.  A
+    coil field is a bit: 1 for a value other than 0, one image entry per coil address.
     """
 
     def __init__(self, fields: Sequence[FieldSpec], slots: int, stride: int,
@@ -67,8 +68,10 @@ class FieldCodec:
         self.groups = []
         by: dict[tuple[str, str], list[int]] = {}
         for j, f in enumerate(fields):
-            by.setdefault((f.type, f.order), []).append(j)
-        for (typ, order), cols in by.items():
+            by.setdefault(("bit", "AB") if f.table == "coil" else (f.type, f.order),
+                          []).append(j)
+        for (kind, order), cols in by.items():
+            typ = "uint16" if kind == "bit" else kind
             w = fields[cols[0]].words
             words = np.arange(w)
             if order in ("CDAB", "DCBA"):
@@ -80,7 +83,7 @@ class FieldCodec:
                 idx[:, c, :] = start + np.arange(slots)[:, None] * stride + words
             dt = np.dtype(_BE[typ])
             self.groups.append({
-                "idx": idx, "cols": np.array(cols), "dtype": dt,
+                "idx": idx, "cols": np.array(cols), "dtype": dt, "bit": kind == "bit",
                 # a byte swap in each word (BA, BADC, DCBA) undoes the host's little-endian
                 # reading of the registers: those are already in memory order
                 "swap": order not in ("BA", "BADC", "DCBA"),
@@ -111,6 +114,9 @@ class FieldCodec:
         for g in self.groups:
             x = g["x"][:n]
             np.take(values[:n], g["cols"], axis=1, out=x)
+            if g["bit"]:  # a coil: set for any value but 0 (NaN too: a flagged sample)
+                np.not_equal(x, 0.0, out=g["ok"][:n])
+                np.copyto(x, g["ok"][:n])
             np.subtract(x, g["offset"], out=x)
             np.divide(x, g["scale"], out=x)
             if g["limits"] is not None:

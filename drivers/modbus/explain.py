@@ -49,6 +49,9 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
         if fm.slots > 1 and direction == "in" and fm.write_ahead >= fm.slots:
             problems.append(f"registers.write_ahead: must be below slots ({fm.slots}), got "
                             f"{fm.write_ahead}")
+    if options.mode == "server" and any(f.table == "coil" for f in fm.fields):
+        problems.append("registers: coils are for a client writing a controller's status "
+                        "bits; quatd's server serves registers only")
     if options.mode == "server" and regs.layout == "fields":
         clash = _shared_addresses(fm)
         if clash is not None:

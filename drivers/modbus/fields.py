@@ -46,7 +46,9 @@ class FieldSpec(Strict):
     """One field of a register map (a ``fields`` entry)."""
 
     quantity: str
-    table: Literal["holding", "input"] = "holding"
+    #: ``coil``: a sink's status bit (``status.N``, or ``status``: any bit), written with
+    #: function 15; ``type`` and ``order`` do not apply
+    table: Literal["holding", "input", "coil"] = "holding"
     address: int = Field(ge=0, le=65535)
     type: Literal["int16", "uint16", "int32", "uint32", "int64", "uint64", "float32",
                   "float64"] = "float32"
@@ -77,6 +79,8 @@ class FieldSpec(Strict):
             raise ValueError(f"scale: a finite, non-zero factor, got {self.scale}")
         if not math.isfinite(self.offset):
             raise ValueError(f"offset: must be finite, got {self.offset}")
+        if self.table == "coil":
+            w = 1
         if self.address + w > 65536:
             raise ValueError(f"address: a {self.type} at {self.address} ends past register "
                              "65535")
@@ -84,7 +88,8 @@ class FieldSpec(Strict):
 
     @property
     def words(self) -> int:
-        return WORDS[self.type]
+        """Registers (a coil: one bit address)."""
+        return 1 if self.table == "coil" else WORDS[self.type]
 
 
 @dataclass(frozen=True)
@@ -140,11 +145,16 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
     seen: dict[str, int] = {}
     for i, f in enumerate(fm.fields):
         q, key = f.quantity, fm.keys[i]
-        if q in seen:
-            out.append((key, f"quantity: {q!r} is already {fm.keys[seen[q]]}"))
-        seen[q] = i
+        twice = f"coil {q}" if f.table == "coil" else q  # a status word and its coils
+        if twice in seen:
+            out.append((key, f"quantity: {q!r} is already {fm.keys[seen[twice]]}"))
+        seen[twice] = i
         if q == "counter":
             out.append((key, f"quantity: one counter per map, and {fm.counter_key} is it"))
+        elif f.table == "coil" and (direction == "in" or not re.fullmatch(
+                r"status(\.([0-9]|1[0-5]))?", q)):
+            out.append((key, "table: a coil carries a sink's status bit (quantity "
+                        "'status.N', N 0..15, or 'status': any bit set)"))
         elif direction == "in":
             m = re.fullmatch(r"accel\.(\d+)\.([xyz])", q)
             if m and int(m.group(1)) >= sensors:
@@ -154,6 +164,8 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
                     q.startswith("attitude.") and q[9:] in ANGLES):
                 out.append((key, f"quantity: a source field carries counter, timestamp, "
                             f"accel.K.x|y|z or attitude.roll|pitch|yaw, not {q!r}"))
+        elif f.table == "coil":
+            pass  # a status bit, checked above
         else:
             if f.table != "holding":
                 out.append((key, "table: a sink writes holding registers (input registers "

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 FC_READ = {"holding": 3, "input": 4}
-FC_WRITE = 16
+FC_WRITE, FC_COILS = 16, 15
 EXCEPTIONS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
               4: "server device failure", 5: "acknowledge", 6: "server device busy",
               10: "gateway path unavailable", 11: "gateway target failed to respond"}
@@ -42,7 +42,7 @@ class Fault(Exception):
 
 
 class TcpLink:
-    """Modbus TCP (MBAP + function 3, 4, 16) on a plain blocking socket with a timeout.
+    """Modbus TCP (MBAP + function 3, 4, 16, 15) on a plain blocking socket with a timeout.
 
     ``run(ops)`` performs several requests in order with up to ``depth`` in flight (sent
     together, the replies matched by transaction id in order): a Modbus TCP server answers
@@ -102,6 +102,15 @@ class TcpLink:
             struct.pack_into(">HHHBBHH", self.req, at, self.tid, 0, 6,
                              self.unit if unit < 0 else unit, FC_READ[table], address, count)
             n = 12
+        elif op[0] == "coils":  # function 15: the bits packed, the first in bit 0
+            _, unit, address, bits = op
+            k = len(bits)
+            packed = np.packbits(bits != 0, bitorder="little").tobytes()
+            struct.pack_into(">HHHBBHHB", self.req, at, self.tid, 0, 7 + len(packed),
+                             self.unit if unit < 0 else unit, FC_COILS, address, k,
+                             len(packed))
+            self.req[at + 13:at + 13 + len(packed)] = packed
+            n = 13 + len(packed)
         else:
             _, unit, address, regs = op
             k = len(regs)
@@ -109,7 +118,8 @@ class TcpLink:
                              self.unit if unit < 0 else unit, FC_WRITE, address, k, 2 * k)
             np.frombuffer(self.req, dtype=">u2", count=k, offset=at + 13)[:] = regs
             n = 13 + 2 * k
-        self.sent.append((self.tid, FC_READ[op[1]] if op[0] == "read" else FC_WRITE, op))
+        fc = FC_READ[op[1]] if op[0] == "read" else FC_COILS if op[0] == "coils" else FC_WRITE
+        self.sent.append((self.tid, fc, op))
         return n
 
     def _reply(self, tid: int, fc: int, op: tuple) -> None:
@@ -146,9 +156,10 @@ class TcpLink:
                             f"sent {len(op[3])} at {op[2]}")
 
     def run(self, ops: list[tuple]) -> None:
-        """``("read", table, unit, address, count, out)`` and ``("write", unit, address,
-        regs)`` in order, ``depth`` at a time.  The first failure is raised once every reply
-        in flight is in (a connection whose replies are out of step is left to be dropped)."""
+        """``("read", table, unit, address, count, out)``, ``("write", unit, address,
+        regs)`` and ``("coils", unit, address, bits)`` in order, ``depth`` at a time.  The
+        first failure is raised once every reply in flight is in (a connection whose
+        replies are out of step is left to be dropped)."""
         if self.sock is None:
             raise ConnectionError("not connected")
         for g in range(0, len(ops), self.depth):
@@ -224,10 +235,17 @@ class PymodbusLink:
         u = self.unit if unit < 0 else unit
         self._call(lambda: self.client.write_registers(address, values, device_id=u))
 
+    def write_coils(self, unit: int, address: int, bits: np.ndarray) -> None:
+        values = [bool(b) for b in bits]
+        u = self.unit if unit < 0 else unit
+        self._call(lambda: self.client.write_coils(address, values, device_id=u))
+
     def run(self, ops: list[tuple]) -> None:
         """One request at a time (a serial line has one in flight by nature)."""
         for op in ops:
             if op[0] == "read":
                 self.read(*op[1:])
+            elif op[0] == "coils":
+                self.write_coils(*op[1:])
             else:
                 self.write(*op[1:])

@@ -107,8 +107,14 @@ class SerialLine:
         return ((9 + 2 * registers + 8) * self.char_s + 2 * self.silence_s
                 + self.turnaround_s)
 
+    def coils_s(self, coils: int) -> float:
+        """FC 15: a 9 + ⌈n/8⌉-byte request, an 8-byte reply."""
+        return ((9 + (coils + 7) // 8 + 8) * self.char_s + 2 * self.silence_s
+                + self.turnaround_s)
+
     def requests_s(self, reqs: tuple[Request, ...], write: bool) -> float:
-        return sum((self.write_s if write else self.read_s)(r.count) for r in reqs)
+        return sum(self.coils_s(r.count) if r.table == "coil" else
+                   (self.write_s if write else self.read_s)(r.count) for r in reqs)
 
 
 def samples_per_poll(fm: FieldMap, direction: str, block: int) -> int:

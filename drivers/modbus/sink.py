@@ -60,9 +60,14 @@ class ModbusSink(Sink):
                               if fm.counter is not None else None)
         #: the slot's columns: tag, status, and per channel its elements' flat indices
         self.tag_col = self.status_col = None
+        #: coils: (column, status bit mask, or 0 for ``status``: any bit)
+        self.bits: list[tuple[int, int]] = []
         picks: dict[str, tuple[list[int], list[int]]] = {}
         for j, f in enumerate(fm.fields):
-            if f.quantity == "tag":
+            if f.table == "coil":
+                n = f.quantity.partition(".")[2]
+                self.bits.append((j, (1 << int(n)) if n else 0))
+            elif f.quantity == "tag":
                 self.tag_col, self.tag_span = j, 1 << (16 * f.words)
             elif f.quantity == "status":
                 self.status_col, self.no_sample = j, (1 << (16 * f.words)) - 1
@@ -108,6 +113,10 @@ class ModbusSink(Sink):
             rows[np.ix_(index, dst)] = ch[:n, src]
         if self.status_col is not None:
             rows[index, self.status_col] = block.status[:n]
+        for col, mask in self.bits:  # a missing sample's bits are set: it is flagged
+            rows[:span, col] = 1.0
+            st = block.status[:n]
+            rows[index, col] = ((st & mask) if mask else st) != 0
         if self.tag_col is not None:
             np.add(self.steps[:span], first, out=rows[:span, self.tag_col])
             np.remainder(rows[:span, self.tag_col], self.tag_span,
@@ -119,7 +128,8 @@ class ModbusSink(Sink):
         if ops is None:  # each batch's operations made once (its image views included)
             if len(self.ops) > 4096:
                 self.ops.clear()
-            ops = self.ops[reqs] = [("write", r.unit, r.address,
+            ops = self.ops[reqs] = [("coils" if r.table == "coil" else "write", r.unit,
+                                     r.address,
                                      self.image.span(r.table, r.unit, r.address, r.count))
                                     for r in reqs]
         return not ops or self.io.run(ops)
