@@ -151,8 +151,8 @@ class ModbusSink(Sink):
             self._fill(rows, one, idx, last, 1)
             bad = self.codec.encode(rows, 0, 1, self.image)
             self._encode_counter(last + 1)
-            # the counter's request after the others are acknowledged (never pipelined
-            # with them: see the ring below)
+            # the counter's request after the others are acknowledged: a reader of the
+            # newest sample trusts the counter, it has no ring of tags to check
             ok = self._write(self.latest_reqs[:-1]) and self._write(self.latest_reqs[-1:])
         else:
             # the newest samples up to `last`, each in its slot; a sample missing from the
