@@ -386,17 +386,16 @@ def _every_sample_once(msgs: list, sent: list[np.ndarray]) -> None:
     assert st[restart[0]] & Status.GAP_BEFORE
 
 
-def test_late_duplicate_corrupted_counter_and_restart_over_udp(tmp_path):
-    """Issue 24 finding 1 through a real daemon: blocks S..S+31, the first block again
-    (a network duplicate, 24 samples late), one row's counter corrupted, then the controller
-    reboots (silence, counter back to 0, paced): every sample is published exactly once,
-    the restart is followed, and no more samples go out than came in."""
+@contextlib.contextmanager
+def _udp_daemon(tmp_path: Path, rate: float):
+    """A real daemon taking UDP body-frame blocks on a free loopback port and publishing
+    them corrected over UDP: yields (the daemon, its subscriber, a socket to send with, the
+    address to send to)."""
     rx = Subscriber("127.0.0.1:0")
     in_addr = rx.address
     rx.close()
-    s0, rate = 5000, 4096.0
-    with Subscriber("127.0.0.1:0") as sub:
-        text = f"""
+    sub = Subscriber("127.0.0.1:0")
+    text = f"""
 [table]
 sensors = 4
 sample_rate_hz = {rate}
@@ -410,41 +409,50 @@ address = "{in_addr}"
 driver = "udp"
 address = "{sub.address}"
 """
-        with QuatdProcess(tmp_path, text) as q:
-            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            host, p = in_addr.rsplit(":", 1)
-            enc = Encoder("t", rate, "xyz", "g", 4, "float64", frame="body",
-                          with_angles=True)
-            b = Block(8, 4)
+    host, p = in_addr.rsplit(":", 1)
+    with sub, QuatdProcess(tmp_path, text) as q, socket.socket(socket.AF_INET,
+                                                               socket.SOCK_DGRAM) as tx:
+        yield q, sub, tx, (host, int(p))
 
-            def send(seqs: np.ndarray) -> None:
-                tr = truth_for(np.abs(seqs) % 100_000, rate)
-                b.n = len(seqs)
-                b.seq[:b.n], b.t[:b.n] = seqs, seqs / rate
-                b.accel[:b.n], b.angles[:b.n] = tr["body"], tr["angles"]
-                tx.sendto(enc.encode(b), (host, int(p)))
-                b.index += 1
 
-            first = np.arange(s0, s0 + 64)
-            for i in range(0, 32, 8):
-                send(first[i:i + 8])
-                time.sleep(0.002)
-            send(first[:8])  # the network duplicate
-            corrupted = first[32:40].copy()
-            corrupted[3] = 7  # one row's counter corrupted (far behind)
-            send(corrupted)
-            for i in range(40, 64, 8):
-                send(first[i:i + 8])
-                time.sleep(0.002)
-            time.sleep(0.3)  # the controller reboots
-            again = np.arange(0, 400)
-            for i in range(0, 400, 8):  # paced: 8 samples every ~2 ms
-                send(again[i:i + 8])
-                time.sleep(0.002)
-            tx.close()
-            snap = q.wait_for(lambda s: s["counters"]["resyncs"] >= 1, timeout=10)
-            msgs = collect(sub, 0.5)
-            assert q.alive()
+def test_late_duplicate_corrupted_counter_and_restart_over_udp(tmp_path):
+    """Issue 24 finding 1 through a real daemon: blocks S..S+31, the first block again
+    (a network duplicate, 24 samples late), one row's counter corrupted, then the controller
+    reboots (silence, counter back to 0, paced): every sample is published exactly once,
+    the restart is followed, and no more samples go out than came in."""
+    s0, rate = 5000, 4096.0
+    with _udp_daemon(tmp_path, rate) as (q, sub, tx, to):
+        enc = Encoder("t", rate, "xyz", "g", 4, "float64", frame="body",
+                      with_angles=True)
+        b = Block(8, 4)
+
+        def send(seqs: np.ndarray) -> None:
+            tr = truth_for(np.abs(seqs) % 100_000, rate)
+            b.n = len(seqs)
+            b.seq[:b.n], b.t[:b.n] = seqs, seqs / rate
+            b.accel[:b.n], b.angles[:b.n] = tr["body"], tr["angles"]
+            tx.sendto(enc.encode(b), to)
+            b.index += 1
+
+        first = np.arange(s0, s0 + 64)
+        for i in range(0, 32, 8):
+            send(first[i:i + 8])
+            time.sleep(0.002)
+        send(first[:8])  # the network duplicate
+        corrupted = first[32:40].copy()
+        corrupted[3] = 7  # one row's counter corrupted (far behind)
+        send(corrupted)
+        for i in range(40, 64, 8):
+            send(first[i:i + 8])
+            time.sleep(0.002)
+        time.sleep(0.3)  # the controller reboots
+        again = np.arange(0, 400)
+        for i in range(0, 400, 8):  # paced: 8 samples every ~2 ms
+            send(again[i:i + 8])
+            time.sleep(0.002)
+        snap = q.wait_for(lambda s: s["counters"]["resyncs"] >= 1, timeout=10)
+        msgs = collect(sub, 0.5)
+        assert q.alive()
     c = snap["counters"]
     sent_old = np.delete(first, 35)  # sample s0 + 35 never came with its own counter
     _every_sample_once(msgs, [sent_old, again])
@@ -615,48 +623,27 @@ def test_udp_blocks_of_other_units_tables_or_rates_are_dropped_not_relabelled(tm
     """Issue 24 finding 5: a block in m/s² fed to a g table was published with status 0 and
     labelled g; another table's blocks were mixed in; the rate was ignored.  Each is now
     dropped and counted; the table's own blocks flow on."""
-    rx = Subscriber("127.0.0.1:0")
-    in_addr = rx.address
-    rx.close()
     rate = 4096.0
-    with Subscriber("127.0.0.1:0") as sub:
-        text = f"""
-[table]
-sensors = 4
-sample_rate_hz = {rate}
-block_size = 8
+    with _udp_daemon(tmp_path, rate) as (q, sub, tx, to):
+        b = Block(8, 4)
+        b.n = 8
+        b.accel[:] = 0.5
 
-[[source]]
-driver = "udp"
-address = "{in_addr}"
+        def send(first: int, table: str = "ctl", units: str = "g", r: float = rate):
+            b.seq[:] = np.arange(first, first + 8)
+            b.t[:] = b.seq / rate
+            enc = Encoder(table, r, "xyz", units, 4, "float64", frame="body",
+                          with_angles=True)
+            tx.sendto(enc.encode(b), to)
+            time.sleep(0.002)
 
-[[sink]]
-driver = "udp"
-address = "{sub.address}"
-"""
-        with QuatdProcess(tmp_path, text) as q:
-            tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            host, p = in_addr.rsplit(":", 1)
-            b = Block(8, 4)
-            b.n = 8
-            b.accel[:] = 0.5
-
-            def send(first: int, table: str = "ctl", units: str = "g", r: float = rate):
-                b.seq[:] = np.arange(first, first + 8)
-                b.t[:] = b.seq / rate
-                enc = Encoder(table, r, "xyz", units, 4, "float64", frame="body",
-                              with_angles=True)
-                tx.sendto(enc.encode(b), (host, int(p)))
-                time.sleep(0.002)
-
-            send(0)  # the first block: this source takes table "ctl" from now on
-            send(8, units="m/s^2")
-            send(16, table="other")
-            send(24, r=1024.0)
-            send(32)
-            snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 16, timeout=10)
-            msgs = collect(sub, 0.5)
-            tx.close()
+        send(0)  # the first block: this source takes table "ctl" from now on
+        send(8, units="m/s^2")
+        send(16, table="other")
+        send(24, r=1024.0)
+        send(32)
+        snap = q.wait_for(lambda s: s["counters"]["samples_out"] >= 16, timeout=10)
+        msgs = collect(sub, 0.5)
     src = snap["sources"][0]
     assert (src["wrong_units"], src["wrong_table"], src["wrong_rate"]) == (1, 1, 1)
     seq = np.concatenate([m.seq for m in msgs])

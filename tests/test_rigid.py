@@ -227,6 +227,17 @@ def test_the_stage_matches_the_simulators_rigid_truth(order):
     assert not (out["status"] & quatd.Status.SENSOR_INCONSISTENT).any()
 
 
+def _push(p, seq: np.ndarray, body: np.ndarray, angles: np.ndarray) -> dict:
+    """Readings into ``p`` as a source pushes them, 64 samples at a time; the memory sink's
+    arrays after the last block."""
+    for i in range(0, len(seq), 64):
+        p.assembler.samples(seq[i:i + 64], seq[i:i + 64] / RATE, body[i:i + 64],
+                            angles[i:i + 64])
+        p.pool.drain()
+    p.flush()
+    return p.sinks[0].arrays()
+
+
 def test_the_stage_flags_a_bad_sensor_within_one_block_and_counts_it():
     """Readings pushed as a source would, sensor 1's x polarity flipped from sample 2000:
     from the block after, every sample has SENSOR_INCONSISTENT and names sensor 1 alone."""
@@ -236,12 +247,7 @@ def test_the_stage_flags_a_bad_sensor_within_one_block_and_counts_it():
     tr = src.truth(seq)
     body = tr["body"].copy()
     body[2000:, 1, 0] *= -1
-    for i in range(0, len(seq), 64):
-        p.assembler.samples(seq[i:i + 64], seq[i:i + 64] / RATE, body[i:i + 64],
-                            tr["angles"][i:i + 64])
-        p.pool.drain()
-    p.flush()
-    out = p.sinks[0].arrays()
+    out = _push(p, seq, body, tr["angles"])
     flagged = (out["status"] & quatd.Status.SENSOR_INCONSISTENT) != 0
     assert not flagged[:2000].any()
     assert flagged[2008:].all() and np.all(out["inconsistent"][2008:] == 1 << 1)
@@ -284,12 +290,7 @@ def test_the_block_passes_agree_with_the_scalar_rows():
     body = tr["body"].copy()
     body[1000, 2, 1] = np.nan
     body[3000:, 1, 0] *= -1
-    for i in range(0, len(seq), 64):
-        p.assembler.samples(seq[i:i + 64], seq[i:i + 64] / RATE, body[i:i + 64],
-                            tr["angles"][i:i + 64])
-        p.pool.drain()
-    p.flush()
-    out = p.sinks[0].arrays()
+    out = _push(p, seq, body, tr["angles"])
     stage = p.stages[1]
     whole, finished = stage.scalar_blocks
     # the first block (no history), the blocks from the flip on: the rest on the passes

@@ -221,6 +221,22 @@ def _cross(a0, a1, a2, b0, b1, b2):
 
 
 @nb.njit(cache=True, inline="always")
+def world_row(m, u, b, w, gravity, dof, omega, i):  # pragma: no cover - compiled
+    """Row ``i`` of ``dof`` (R u less gravity on z, R α) and ``omega`` (R ω_b): ``m`` the
+    rotation matrix's 9 elements row by row, ``u``, ``b`` (α), ``w`` (ω_b) 3-tuples."""
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m
+    dof[i, 0] = m00 * u[0] + m01 * u[1] + m02 * u[2]
+    dof[i, 1] = m10 * u[0] + m11 * u[1] + m12 * u[2]
+    dof[i, 2] = m20 * u[0] + m21 * u[1] + m22 * u[2] - gravity
+    dof[i, 3] = m00 * b[0] + m01 * b[1] + m02 * b[2]
+    dof[i, 4] = m10 * b[0] + m11 * b[1] + m12 * b[2]
+    dof[i, 5] = m20 * b[0] + m21 * b[1] + m22 * b[2]
+    omega[i, 0] = m00 * w[0] + m01 * w[1] + m02 * w[2]
+    omega[i, 1] = m10 * w[0] + m11 * w[1] + m12 * w[2]
+    omega[i, 2] = m20 * w[0] + m21 * w[1] + m22 * w[2]
+
+
+@nb.njit(cache=True, inline="always")
 def _misfit(y, x, pos, inv_s, j):  # pragma: no cover - compiled
     """``|y_j − G_j x|``: sensor j's part of the fit's error."""
     ax, ay, az = _cross(x[3], x[4], x[5], pos[j, 0], pos[j, 1], pos[j, 2])
@@ -331,17 +347,10 @@ def rigid_rows(q, accel, mount, omega_b, pos, pinv, loo, loo_ok, inv_s, gravity,
                 if mask & (np.uint64(1) << np.uint64(m)):
                     counts[m] += 1
         inconsistent[i] = mask
-        m00, m01, m02, m10, m11, m12, m20, m21, m22 = rotation_matrix(q0, q1, q2, q3, False)
-        u0, u1, u2, b0, b1, b2 = x[0], x[1], x[2], x[3], x[4], x[5]
-        dof[i, 0] = m00 * u0 + m01 * u1 + m02 * u2
-        dof[i, 1] = m10 * u0 + m11 * u1 + m12 * u2
-        dof[i, 2] = m20 * u0 + m21 * u1 + m22 * u2 - gravity
-        dof[i, 3] = m00 * b0 + m01 * b1 + m02 * b2
-        dof[i, 4] = m10 * b0 + m11 * b1 + m12 * b2
-        dof[i, 5] = m20 * b0 + m21 * b1 + m22 * b2
-        omega[i, 0] = m00 * w0 + m01 * w1 + m02 * w2
-        omega[i, 1] = m10 * w0 + m11 * w1 + m12 * w2
-        omega[i, 2] = m20 * w0 + m21 * w1 + m22 * w2
+        mat = rotation_matrix(q0, q1, q2, q3, False)
+        m00, m01, m02, m10, m11, m12, m20, m21, m22 = mat
+        b0, b1, b2 = x[3], x[4], x[5]
+        world_row(mat, (x[0], x[1], x[2]), (b0, b1, b2), (w0, w1, w2), gravity, dof, omega, i)
         for m in range(k):
             if m == gone:
                 for a in range(3):

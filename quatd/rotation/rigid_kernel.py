@@ -33,7 +33,7 @@ import numba as nb
 import numpy as np
 
 from quatd.rotation.kernel import _sincos_chunk, compose, rotation_matrix
-from quatd.rotation.rigid import STATE_SIZE, Geometry, rigid_block, rigid_rows
+from quatd.rotation.rigid import STATE_SIZE, Geometry, rigid_block, rigid_rows, world_row
 
 # The passes are vectorised with FMA contraction only (never ``reassoc``): the two paths
 # then differ only by contraction and the fit's grouping of sums, a rounding or two.
@@ -208,20 +208,10 @@ def _lever(n, m, px, py, pz, gravity, y, x, mats, worst, lever,
 def _world(n, gravity, x, w, mats, dof, omega, inconsistent):  # pragma: no cover - compiled
     """Pass 5, the rest: ``dof`` (R u less gravity, R α) and ``omega`` (R ω_b)."""
     for i in range(n):
-        m0, m1, m2 = mats[0, i], mats[1, i], mats[2, i]
-        m3, m4, m5 = mats[3, i], mats[4, i], mats[5, i]
-        m6, m7, m8 = mats[6, i], mats[7, i], mats[8, i]
-        u0, u1, u2, b0, b1, b2 = x[0, i], x[1, i], x[2, i], x[3, i], x[4, i], x[5, i]
-        w0, w1, w2 = w[0, i], w[1, i], w[2, i]
-        dof[i, 0] = m0 * u0 + m1 * u1 + m2 * u2
-        dof[i, 1] = m3 * u0 + m4 * u1 + m5 * u2
-        dof[i, 2] = m6 * u0 + m7 * u1 + m8 * u2 - gravity
-        dof[i, 3] = m0 * b0 + m1 * b1 + m2 * b2
-        dof[i, 4] = m3 * b0 + m4 * b1 + m5 * b2
-        dof[i, 5] = m6 * b0 + m7 * b1 + m8 * b2
-        omega[i, 0] = m0 * w0 + m1 * w1 + m2 * w2
-        omega[i, 1] = m3 * w0 + m4 * w1 + m5 * w2
-        omega[i, 2] = m6 * w0 + m7 * w1 + m8 * w2
+        mat = (mats[0, i], mats[1, i], mats[2, i], mats[3, i], mats[4, i], mats[5, i],
+               mats[6, i], mats[7, i], mats[8, i])
+        world_row(mat, (x[0, i], x[1, i], x[2, i]), (x[3, i], x[4, i], x[5, i]),
+                  (w[0, i], w[1, i], w[2, i]), gravity, dof, omega, i)
         inconsistent[i] = 0
 
 
