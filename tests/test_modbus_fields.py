@@ -545,3 +545,38 @@ def test_coils_are_for_sinks_and_status_bits():
         validate(data)
     assert "registers.fields.15: table: a coil carries a sink's status bit" in "\n".join(
         ei.value.problems)
+
+
+def test_a_block_reaching_back_before_what_was_written_writes_only_the_new_samples():
+    """A block whose first samples the ring already holds (sent again): only the samples
+    after them are written; the slots of the earlier ones keep what they hold."""
+    from quatd.drivers.modbus.controller import OUTPUT, ModbusController
+    from quatd.drivers.modbus.sink import ModbusSink
+
+    from quatd.stream.block import Block
+
+    ctl = ModbusController(1, 100.0, server="quatd")
+    ctl.open()
+    cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0, "block_size": 8},
+                          "source": [{"driver": "sim"}],
+                          "sink": [{"driver": "modbus", "port": ctl.port,
+                                    "registers": {"counter_address": OUTPUT.counter_address,
+                                                  "data_address": OUTPUT.data_address,
+                                                  "slots": OUTPUT.slots}}]})
+    sink = ModbusSink(opts[("sink", 0)], cfg.table)
+    sink.open()
+    b = Block(8, 1)
+    try:
+        for first, value in ((0, 1.0), (4, 2.0)):  # 0..7, then 4..11 (4..7 again)
+            b.n = 8
+            b.seq[:] = np.arange(first, first + 8)
+            b.world[:] = value
+            b.status[:] = 0
+            sink.send(b)
+        seq, status, world = ctl.pull()
+    finally:
+        sink.close()
+        ctl.close()
+    assert sink.counters["blocks"] == 2
+    np.testing.assert_array_equal(seq, np.arange(12))
+    np.testing.assert_array_equal(world[:, 0, 0], [1.0] * 8 + [2.0] * 4)

@@ -11,7 +11,6 @@ from typing import Any
 import numpy as np
 from quatd.drivers.modbus.config import ModbusConfig
 from quatd.drivers.modbus.link import Fault, PymodbusLink, TcpLink
-from quatd.drivers.modbus.plan import MAX_READ, MAX_WRITE
 
 from quatd.stream.support import Backoff, throttled
 
@@ -80,14 +79,6 @@ class ClientIO:
     def wait_s(self) -> float:
         return self.backoff.wait_s()
 
-    def _request(self, what: str, call: Any, address: int, n: int) -> bool:
-        """One request, ``call()``: False when it failed (``_failed``)."""
-        try:
-            call()
-        except (Fault, OSError) as exc:
-            return self._failed(exc, what, address, n)
-        return True
-
     def _failed(self, exc: Exception, what: str, address: int, n: int) -> bool:
         """Count and log a failed request with its address; a transport failure or a reply
         out of step drops the connection.  Returns False."""
@@ -101,21 +92,6 @@ class ClientIO:
             self._count("timeouts")
         self._lost(f"{what} of {n} registers at {address} failed: {exc}")
         return False
-
-    def read_into(self, table: str, unit: int, address: int, count: int,
-                  out: np.ndarray) -> bool:
-        """``count`` (≤ 125) registers from ``address`` into ``out``."""
-        if not self.ensure():
-            return False
-        return self._request("read", lambda: self.link.read(table, unit, address, count,
-                                                            out), address, count)
-
-    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
-        """``regs`` (≤ 123) into holding registers from ``address``."""
-        if not self.ensure():
-            return False
-        return self._request("write", lambda: self.link.write(unit, address, regs), address,
-                             len(regs))
 
     def run(self, ops: list[tuple]) -> bool:
         """Reads and writes in order (``TcpLink.run``; pipelined up to ``pipeline``)."""
@@ -133,20 +109,6 @@ class ClientIO:
                     else first[0])
             return self._failed(exc, what, address, n)
         return True
-
-    def read(self, table: str, address: int, count: int) -> np.ndarray | None:
-        """Any number of registers (in requests of at most 125)."""
-        out = np.empty(count, dtype=np.uint16)
-        for a in range(0, count, MAX_READ):
-            n = min(MAX_READ, count - a)
-            if not self.read_into(table, -1, address + a, n, out[a:a + n]):
-                return None
-        return out
-
-    def write(self, address: int, regs: np.ndarray) -> bool:
-        """Any number of registers (in requests of at most 123)."""
-        return all(self.write_from(-1, address + a, regs[a:a + MAX_WRITE])
-                   for a in range(0, len(regs), MAX_WRITE))
 
     def close(self) -> None:
         if self.link is not None:
@@ -231,19 +193,15 @@ class ServerIO:
                                                [int(x) for x in regs]))
         return True
 
-    def read_into(self, table: str, unit: int, address: int, count: int,
-                  out: np.ndarray) -> bool:
-        out[:count] = self.read(table, address, count)
-        return True
-
-    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
-        return self.write(address, regs)
-
     def run(self, ops: list[tuple]) -> bool:
+        """``ClientIO.run``'s operations on the served map (every unit id is this one;
+        coils are refused by check-config in server mode)."""
         for o in ops:
-            ok = self.read_into(*o[1:]) if o[0] == "read" else self.write_from(*o[1:])
-            if not ok:
-                return False
+            if o[0] == "read":
+                _, table, _, address, count, out = o
+                out[:count] = self.read(table, address, count)
+            else:
+                self.write(o[2], o[3])
         return True
 
     def close(self) -> None:
@@ -295,26 +253,9 @@ class ClientUse:
     def wait_s(self) -> float:
         return self.io.wait_s()
 
-    def read(self, table: str, address: int, count: int) -> np.ndarray | None:
-        self._mine()
-        return self.io.read(table, address, count)
-
-    def read_into(self, table: str, unit: int, address: int, count: int,
-                  out: np.ndarray) -> bool:
-        self._mine()
-        return self.io.read_into(table, unit, address, count, out)
-
-    def write_from(self, unit: int, address: int, regs: np.ndarray) -> bool:
-        self._mine()
-        return self.io.write_from(unit, address, regs)
-
     def run(self, ops: list[tuple]) -> bool:
         self._mine()
         return self.io.run(ops)
-
-    def write(self, address: int, regs: np.ndarray) -> bool:
-        self._mine()
-        return self.io.write(address, regs)
 
     def close(self) -> None:
         entry = _CLIENTS.get(self.key)

@@ -99,23 +99,20 @@ class ModbusSink(Sink):
         else:
             self.io.ensure()
 
-    def _fill(self, rows: np.ndarray, block: Block, index: np.ndarray, first: int,
-              span: int) -> None:
-        """``rows[:span]`` for samples ``first ..``: the block's samples at ``index`` (their
-        rows), every other row a missing sample."""
-        n = block.n
+    def _fill(self, rows: np.ndarray, block: Block, sel: slice | np.ndarray,
+              index: np.ndarray, first: int, span: int) -> None:
+        """``rows[:span]`` for samples ``first ..``: the block's rows ``sel`` at ``index``,
+        every other row a missing sample."""
+        st = block.status[sel]
         if self.status_col is not None:
             rows[:span, self.status_col] = self.no_sample
-        for _, _, dst in self.picks:
-            rows[:span, dst] = np.nan
+            rows[index, self.status_col] = st
         for name, src, dst in self.picks:
-            ch = block.channels[name].reshape(block.size, -1)
-            rows[np.ix_(index, dst)] = ch[:n, src]
-        if self.status_col is not None:
-            rows[index, self.status_col] = block.status[:n]
+            rows[:span, dst] = np.nan
+            ch = block.channels[name].reshape(block.size, -1)[sel]
+            rows[np.ix_(index, dst)] = ch[:, src]
         for col, mask in self.bits:  # a missing sample's bits are set: it is flagged
             rows[:span, col] = 1.0
-            st = block.status[:n]
             rows[index, col] = ((st & mask) if mask else st) != 0
         if self.tag_col is not None:
             np.add(self.steps[:span], first, out=rows[:span, self.tag_col])
@@ -147,8 +144,7 @@ class ModbusSink(Sink):
         if not self.ring:
             idx = self.slot_index[:1]
             idx[0] = 0
-            one = _Last(block)
-            self._fill(rows, one, idx, last, 1)
+            self._fill(rows, block, slice(n - 1, n), idx, last, 1)  # the newest only
             bad = self.codec.encode(rows, 0, 1, self.image)
             self._encode_counter(last + 1)
             # the counter's request after the others are acknowledged: a reader of the
@@ -162,11 +158,11 @@ class ModbusSink(Sink):
             span = last - first + 1
             idx = self.slot_index[:n]
             np.subtract(block.seq[:n], first, out=idx)
-            keep = idx >= 0
-            if not keep.all():
-                idx = idx[keep]
-                block = _Rows(block, keep)
-            self._fill(rows, block, idx, first, span)
+            sel: slice | np.ndarray = slice(0, n)
+            if idx[0] < 0:  # samples older than the ring holds (seq is increasing)
+                sel = np.flatnonzero(idx >= 0)
+                idx = idx[sel]
+            self._fill(rows, block, sel, idx, first, span)
             reqs: tuple[Request, ...] = ()
             done = 0
             wrap = 1 << fm.counter_bits
@@ -203,24 +199,3 @@ class ModbusSink(Sink):
     def close(self) -> None:
         self.io.close()
 
-
-class _Last:
-    """A block's last sample seen as a block of one (a one-slot map shows the newest)."""
-
-    def __init__(self, block: Block) -> None:
-        n = block.n
-        self.n, self.size = 1, 1
-        self.status = block.status[n - 1:n]
-        self.channels = {k: v.reshape(block.size, -1)[n - 1:n] for k, v in
-                         block.channels.items()}
-
-
-class _Rows:
-    """The samples of a block that still fit the ring (older ones are not written)."""
-
-    def __init__(self, block: Block, keep: np.ndarray) -> None:
-        n = block.n
-        self.n = self.size = int(np.count_nonzero(keep))
-        self.status = block.status[:n][keep]
-        self.channels = {k: v.reshape(block.size, -1)[:n][keep] for k, v in
-                         block.channels.items()}

@@ -12,7 +12,6 @@ from __future__ import annotations
 import numpy as np
 from quatd.drivers.modbus import registers as mr
 from quatd.drivers.modbus.config import RegisterMap
-from quatd.drivers.modbus.plan import MAX_READ, MAX_WRITE  # noqa: F401 - named here too
 
 #: status written into an output ring slot whose sample never reached quatd
 NO_SAMPLE = 0xFFFF
