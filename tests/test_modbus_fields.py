@@ -580,3 +580,4 @@ def test_a_block_reaching_back_before_what_was_written_writes_only_the_new_sampl
     assert sink.counters["blocks"] == 2
     np.testing.assert_array_equal(seq, np.arange(12))
     np.testing.assert_array_equal(world[:, 0, 0], [1.0] * 8 + [2.0] * 4)
+    assert np.all(status == 0)
