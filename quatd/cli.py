@@ -7,6 +7,8 @@
     quatd bench hil --transport {can,modbus,udp} --rate HZ --sensors K --block N
                     --seconds S --rounds R --json PATH [--report PNG]
     quatd demo [--out DIR]         the embedded demonstration (what `make demo` runs)
+    quatd correct INPUT... -o OUT [--config FILE] [--map KEY=NAME ...] [--scheduler ADDR]
+                                   offline correction of recordings and archives
 """
 
 from __future__ import annotations
@@ -120,6 +122,36 @@ def _demo(args: argparse.Namespace) -> int:
     return demo(seconds=args.seconds, out=Path(args.out))
 
 
+def _correct(args: argparse.Namespace) -> int:
+    try:
+        from quatd.offline.batch import job_from_args, run, summary
+        from quatd.offline.formats import InputError
+    except ImportError as exc:
+        print(f"correct: needs the offline extra (pip install 'quatd[offline]'): {exc}",
+              file=sys.stderr)
+        return 1
+    cfg = None
+    if args.config:
+        from quatd.stream.config import ConfigError, load_config
+
+        try:
+            cfg, _ = load_config(args.config)
+        except ConfigError as exc:
+            for p in exc.problems:
+                print(f"{args.config}: {p}", file=sys.stderr)
+            return 2
+    try:
+        job = job_from_args(args, cfg)
+        results = run(job)
+    except InputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    lines, rc = summary(results)
+    for line in lines:
+        print(line, file=sys.stderr if line.startswith("error:") else sys.stdout)
+    return rc
+
+
 def main(argv: list[str] | None = None) -> int:
     from quatd.drivers.peer import peer_names
 
@@ -175,6 +207,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="quatd-demo",
                    help="folder for the report (demo.png) and the results (demo.json)")
     p.set_defaults(fn=_demo)
+
+    p = sub.add_parser("correct", help="correct recordings and archives offline (Zarr, "
+                                       "HDF5, CSV, .mat) with Dask")
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="files: .zarr (a quatd recording or any store), .h5, .csv, .mat")
+    p.add_argument("-o", "--out", required=True,
+                   help="the output file (one input, with a .zarr / .h5 / .csv suffix) or a "
+                        "folder (one <name>.zarr per input)")
+    p.add_argument("--config", help="take the table's order, mounting, gravity, angle "
+                                    "units, limits and [offline] map from this file")
+    p.add_argument("--map", action="append", metavar="KEY=NAME",
+                   help="which column / dataset holds what: accel.0.x=ax0, "
+                        "attitude.roll=roll, accel=/data/acc, t=time (repeatable)")
+    p.add_argument("--format", choices=["zarr", "hdf5", "csv"], help="output format")
+    p.add_argument("--order", help="rotation order: body, world or a permutation of xyz")
+    p.add_argument("--angle-units", choices=["rad", "deg"],
+                   help="what the files' angles are in, when they do not say")
+    p.add_argument("--gravity", type=float, help="subtract from world z (acceleration units)")
+    p.add_argument("--chunk", type=int, help="time rows per chunk")
+    p.add_argument("--threads", type=int, help="threads (per worker with --workers)")
+    p.add_argument("--workers", type=int, help="a local Dask cluster of this many processes")
+    p.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786")
+    p.add_argument("--resume", action="store_true",
+                   help="skip inputs already corrected (their .done marker exists)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--progress", action="store_true", default=None,
+                   help="a progress bar (default: when stderr is a terminal)")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.set_defaults(fn=_correct)
 
     args = ap.parse_args(argv)
     return int(args.fn(args))

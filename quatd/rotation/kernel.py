@@ -543,3 +543,10 @@ def correct_block_quat(quat, accel, out, status, n, plan, scratch):  # pragma: n
     if plan[PLAN_PASSTHROUGH] != 0.0:
         passthrough_rows(status, PASSTHROUGH_BIT, accel, out, n)
     return bad
+
+
+@nb.njit(cache=True, nogil=True)
+def correct_block_quat_released(quat, accel, out, status, n, plan,
+                                scratch):  # pragma: no cover - compiled
+    """``correct_block_quat`` with the GIL released (offline correction's threads)."""
+    return correct_block_quat(quat, accel, out, status, n, plan, scratch)

@@ -177,6 +177,29 @@ class AssemblerConfig(Strict):
     angle_limit_deg: float = Field(360.0, gt=0, le=1e6)
 
 
+#: a key of an offline file mapping (``[offline] map``, ``quatd correct --map``)
+MAP_KEY = re.compile(r"accel(\.\d+\.[xyz])?|attitude(\.(roll|pitch|yaw))?|t|seq|status")
+MAP_KEYS_SAID = ("expected accel, accel.<k>.<x|y|z>, attitude, attitude.<roll|pitch|yaw>, t, "
+                 "seq or status")
+
+
+class OfflineConfig(Strict):
+    """``quatd correct``'s reading of files that are not quatd recordings."""
+
+    #: which column / dataset / variable holds what, in the drivers' vocabulary:
+    #: ``"accel.0.x" = "ax0"``, ``"attitude.roll" = "roll_deg"``, ``accel = "/data/acc"``,
+    #: ``t``, ``seq``, ``status`` (``quatd.offline.formats``)
+    map: dict[str, str] = Field(default_factory=dict)
+
+    @field_validator("map")
+    @classmethod
+    def _keys(cls, v: dict[str, str]) -> dict[str, str]:
+        bad = [k for k in v if not MAP_KEY.fullmatch(k)]
+        if bad:
+            raise ValueError(f"{bad[0]!r}: {MAP_KEYS_SAID}")
+        return v
+
+
 class RigidBodyConfig(Strict):
     """The rigid-body stage (``quatd.stream.rigid``): the table's 6-DOF motion from the
     sensors at their ``[table] position``."""
@@ -251,6 +274,7 @@ class Config(Strict):
     assembler: AssemblerConfig = Field(default_factory=AssemblerConfig)
     rigid_body: RigidBodyConfig = Field(default_factory=RigidBodyConfig)
     daemon: DaemonConfig = Field(default_factory=DaemonConfig)
+    offline: OfflineConfig = Field(default_factory=OfflineConfig)
     source: list[DriverSection] = Field(min_length=1)
     #: stages after the corrector, in order (``quatd.stream.plugins.Stage``)
     stage: list[DriverSection] = Field(default_factory=list)

@@ -32,12 +32,9 @@ class Corrector(Stage):
     def __init__(self, table: TableConfig, assembler: AssemblerConfig,
                  counters: Counters | None = None) -> None:
         super().__init__(self.Config(), table)
-        self.plan = kernel.make_plan(
-            parse_order(table.order), table.sensors,
-            None if not table.mount else normalize_mount(table.mount_quaternions(),
-                                                         table.sensors),
-            gravity=float(table.gravity), accel_limit=assembler.accel_limit,
-            angle_limit=np.radians(assembler.angle_limit_deg), passthrough=True)
+        self.plan = correction_plan(table.order, table.sensors, table.mount_quaternions(),
+                                    float(table.gravity), assembler.accel_limit,
+                                    assembler.angle_limit_deg)
         self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(table.block_size, kernel.CHUNK))
         self.totals = counters or Counters()
         #: per block slot: the kernel bound to that block's types (``quatd.rotation.compiled``)
@@ -71,6 +68,23 @@ class Corrector(Stage):
         finally:
             block.n = n
             block.status[:] = 0
+
+
+def correction_plan(order: str, sensors: int, mount: object | None = None,
+                    gravity: float = 0.0, accel_limit: float = np.inf,
+                    angle_limit_deg: float = np.inf) -> np.ndarray:
+    """The block kernel's plan for a table: what the daemon's corrector runs, and what
+    offline correction (``quatd.offline``) runs to give the same output bit for bit.
+
+    ``mount`` (K, 4) scalar-first quaternions or None, ``gravity`` and ``accel_limit`` in
+    the acceleration units, ``angle_limit_deg`` in degrees; rows flagged ``PASSTHROUGH``
+    keep their body-frame input.
+    """
+    return kernel.make_plan(
+        parse_order(order), sensors,
+        None if mount is None else normalize_mount(mount, sensors),
+        gravity=float(gravity), accel_limit=accel_limit,
+        angle_limit=np.radians(angle_limit_deg), passthrough=True)
 
 
 def _dispatcher(block: Block) -> Callable[..., int]:

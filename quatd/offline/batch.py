@@ -1,0 +1,305 @@
+"""``quatd correct INPUT... -o OUT``: offline correction of recordings and archives.
+
+Each input is opened lazily (``quatd.offline.formats``), corrected with
+``quatd.offline.correct.correct_dataset`` (the daemon's kernel, one call per time chunk) and
+written to its output under a temporary name; only when everything is written is it renamed
+into place and its success marker (``<output>.done``, JSON: what went in, what came out,
+the quatd version) written, last.  So an interrupted batch leaves no output that looks
+complete, and ``--resume`` skips exactly the inputs whose marker exists.
+
+Scheduling: Dask's threaded scheduler on this machine by default (``threads``), a local
+cluster of ``workers`` processes, or an existing Dask distributed scheduler at ``scheduler``
+(``tcp://HOST:8786``): the same graph either way.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from quatd.offline.correct import DatasetError, correct_dataset
+from quatd.offline.formats import (
+    OUTPUT_SUFFIX,
+    SUFFIXES,
+    InputError,
+    kind_of,
+    open_input,
+    write_output,
+)
+
+log = logging.getLogger("quatd.offline")
+MARKER = ".done"
+
+
+@dataclass
+class Job:
+    """One ``quatd correct`` run: what goes in, how it is corrected, where it goes."""
+
+    inputs: list[Path]
+    out: Path
+    fmt: str | None = None  # "zarr" | "hdf5" | "csv"; None: by -o's suffix, else zarr
+    mapping: dict[str, str] = field(default_factory=dict)
+    angle_units: str | None = None  # what the user says the files hold (--angle-units)
+    default_units: str | None = None  # when neither the file nor the user says (the config)
+    order: str = "body"
+    mount: Any = None
+    gravity: float = 0.0
+    accel_limit: float = math.inf
+    angle_limit_deg: float = math.inf
+    sensors: int | None = None
+    chunk: int | None = None  # time rows per chunk (None: the file's own, or 262 144)
+    threads: int | None = None
+    workers: int | None = None
+    scheduler: str | None = None
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool = False
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Outcome:
+    path: Path
+    output: Path | None = None
+    state: str = "done"  # done | skipped | input-error | failed
+    message: str = ""
+    samples: int = 0
+    seconds: float = 0.0
+
+
+def outputs(job: Job) -> list[tuple[Path, Path, str]]:
+    """``(input, output, format)`` of each input: ``-o`` is the file itself when there is
+    one input and it has an output suffix, else a folder holding ``<stem><suffix>``."""
+    suffix_kind = {s: k for s, k in SUFFIXES.items() if k in OUTPUT_SUFFIX}
+    if len(job.inputs) == 1 and job.out.suffix.lower() in suffix_kind:
+        kind = job.fmt or suffix_kind[job.out.suffix.lower()]
+        return [(job.inputs[0], job.out, kind)]
+    kind = job.fmt or "zarr"
+    stems: dict[str, Path] = {}
+    rows = []
+    for p in job.inputs:
+        stem = p.name[: -len(p.suffix)] if p.suffix else p.name
+        if stem in stems:
+            raise InputError(f"{p} and {stems[stem]} would both write "
+                             f"{job.out / (stem + OUTPUT_SUFFIX[kind])}")
+        stems[stem] = p
+        rows.append((p, job.out / (stem + OUTPUT_SUFFIX[kind]), kind))
+    return rows
+
+
+def marker_of(output: Path) -> Path:
+    return output.with_name(output.name + MARKER)
+
+
+@contextlib.contextmanager
+def scheduler(job: Job) -> Iterator[Callable[[list], list]]:
+    """A ``compute(list of lazy things) -> list of results`` on the job's scheduler."""
+    import dask
+
+    if job.scheduler or job.workers:
+        from distributed import Client, LocalCluster
+
+        cluster = None
+        if job.scheduler:
+            client = Client(job.scheduler, timeout="20s")
+        else:
+            cluster = LocalCluster(n_workers=job.workers, threads_per_worker=job.threads or 1,
+                                   processes=True, host="127.0.0.1", dashboard_address=None)
+            client = Client(cluster)
+        try:
+            def compute(items: list) -> list:
+                if job.progress:
+                    from distributed import progress
+
+                    futures = client.compute(items)
+                    progress(futures)
+                    return client.gather(futures)
+                return list(client.compute(items, sync=True))
+            yield compute
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(job.threads or os.cpu_count() or 1)
+    try:
+        def compute(items: list) -> list:
+            with dask.config.set(scheduler="threads", pool=pool):
+                if job.progress:
+                    from dask.diagnostics import ProgressBar
+
+                    with ProgressBar(out=sys.stderr):
+                        return list(dask.compute(*items))
+                return list(dask.compute(*items))
+        yield compute
+    finally:
+        pool.shutdown()
+
+
+def run(job: Job) -> list[Outcome]:
+    """Correct every input of ``job``; one ``Outcome`` per input (a broken file does not
+    stop the others)."""
+    plan = outputs(job)
+    results: list[Outcome] = []
+    todo = []
+    for src, dst, kind in plan:
+        if job.resume and marker_of(dst).exists() and dst.exists():
+            results.append(Outcome(src, dst, "skipped", "done before (--resume)"))
+            continue
+        if (dst.exists() or marker_of(dst).exists()) and not (job.overwrite or job.resume):
+            results.append(Outcome(src, dst, "input-error",
+                                   f"{dst} exists: give --overwrite to replace it or "
+                                   "--resume to keep what is complete"))
+            continue
+        todo.append((src, dst, kind))
+    if not todo:
+        return results
+    with scheduler(job) as compute:
+        for src, dst, kind in todo:
+            results.append(correct_one(job, src, dst, kind, compute))
+    return results
+
+
+def correct_one(job: Job, src: Path, dst: Path, kind: str,
+                compute: Callable[[list], list]) -> Outcome:
+    """Correct one input into ``dst``: temporary name, rename, then the marker."""
+    t0 = time.perf_counter()
+    try:
+        ds = open_input(src, job.mapping, job.angle_units, job.sensors, job.default_units)
+        if job.chunk:
+            ds = ds.chunk({"time": job.chunk})
+        out = correct_dataset(ds, job.order, job.mount, job.gravity, job.accel_limit,
+                              job.angle_limit_deg)
+    except (InputError, DatasetError) as exc:
+        return Outcome(src, dst, "input-error", _named(src, exc))
+    from quatd import __version__
+
+    out.attrs.update({"quatd_version": __version__, "source_file": str(src),
+                      "angle_units_in": ds["angles"].attrs["units"], **job.provenance})
+    out.attrs["conventions"] = json.dumps({
+        "order": job.order, "gravity": job.gravity, "units": "table units",
+        "angles": "roll, pitch, yaw about x, y, z", "quaternions": "scalar-first"})
+    if job.mount is not None:
+        out.attrs["mount"] = json.dumps([list(map(float, q)) for q in job.mount])
+    out.attrs = {k: v if isinstance(v, (str, int, float, bool)) else json.dumps(v)
+                 for k, v in out.attrs.items()}
+    tmp = dst.with_name(dst.name + ".partial")
+    _remove(tmp)
+    marker = marker_of(dst)
+    marker.unlink(missing_ok=True)  # an output being replaced is no longer complete
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        write_output(out, tmp, kind, compute)
+    except Exception as exc:
+        _remove(tmp)
+        if src.suffix.lower() == ".zarr":
+            where = damaged_chunk(src)
+            if where:
+                return Outcome(src, dst, "input-error", where)
+        state = "input-error" if isinstance(exc, (InputError, DatasetError)) else "failed"
+        return Outcome(src, dst, state, f"{src}: {type(exc).__name__}: {exc}")
+    _remove(dst)
+    tmp.rename(dst)
+    samples = int(out.sizes["time"])
+    seconds = time.perf_counter() - t0
+    marker.write_text(json.dumps({"input": str(src), "output": str(dst), "format": kind,
+                                  "samples": samples, "seconds": round(seconds, 3),
+                                  "quatd_version": out.attrs["quatd_version"]}) + "\n")
+    return Outcome(src, dst, "done", "", samples, seconds)
+
+
+def _named(src: Path, exc: Exception) -> str:
+    text = str(exc)
+    return text if text.startswith(str(src)) else f"{src}: {text}"
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir():
+        shutil.rmtree(p)
+    elif p.exists():
+        p.unlink()
+
+
+def damaged_chunk(path: Path) -> str | None:
+    """Which array and chunk of a Zarr store cannot be read (the failure path of a run:
+    every chunk of every array read once), or None when all read."""
+    import zarr
+
+    try:
+        root = zarr.open_group(path, mode="r")
+    except Exception as exc:
+        return f"{path}: not a readable Zarr store ({exc})"
+    for name, arr in root.arrays():
+        step = arr.chunks[0] if arr.ndim else 1
+        n = arr.shape[0] if arr.ndim else 1
+        for i, start in enumerate(range(0, max(n, 1), step)):
+            try:
+                arr[start:start + step] if arr.ndim else arr[()]
+            except Exception as exc:
+                last = min(n, start + step) - 1
+                return (f"{path}: array {name!r} chunk {i} (rows {start}..{last}) cannot be "
+                        f"read: {type(exc).__name__}: {exc}")
+    return None
+
+
+def summary(results: Sequence[Outcome]) -> tuple[list[str], int]:
+    """Lines to print and the exit code: 0 all done or skipped, 2 a user's file or
+    mapping was wrong, 1 anything else failed."""
+    lines, rc = [], 0
+    for r in results:
+        if r.state == "done":
+            rate = r.samples / r.seconds if r.seconds else 0.0
+            lines.append(f"{r.path} -> {r.output}: {r.samples} samples in {r.seconds:.2f} s "
+                         f"({rate:.3g} samples/s)")
+        elif r.state == "skipped":
+            lines.append(f"{r.path}: skipped, {r.message}")
+        else:
+            lines.append(f"error: {r.message}")
+            rc = max(rc, 2 if r.state == "input-error" else 1)
+            if r.state == "failed":
+                rc = 1
+    return lines, rc
+
+
+def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
+    """A ``Job`` from ``quatd correct``'s arguments (and the configuration's table,
+    assembler limits and ``[offline] map``)."""
+    from quatd.offline.formats import parse_mapping
+
+    job = Job(inputs=[Path(p) for p in args.inputs], out=Path(args.out), fmt=args.format,
+              chunk=args.chunk, threads=args.threads, workers=args.workers,
+              scheduler=args.scheduler, resume=args.resume, overwrite=args.overwrite,
+              progress=args.progress if args.progress is not None else sys.stderr.isatty())
+    if config is not None:
+        cfg = config
+        job.order = cfg.table.order
+        job.mount = cfg.table.mount_quaternions()
+        job.gravity = float(cfg.table.gravity)
+        job.default_units = cfg.table.angle_units
+        job.sensors = cfg.table.sensors
+        job.accel_limit = cfg.assembler.accel_limit
+        job.angle_limit_deg = cfg.assembler.angle_limit_deg
+        job.mapping = parse_mapping(cfg.offline.map)
+    if args.order:
+        job.order = args.order
+    if args.angle_units:
+        job.angle_units = args.angle_units
+    if args.gravity is not None:
+        job.gravity = args.gravity
+    if args.map:
+        job.mapping = {**job.mapping, **parse_mapping(args.map)}
+    for p in job.inputs:
+        kind_of(p)
+    return job
