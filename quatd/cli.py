@@ -1,6 +1,8 @@
 """Command line.
 
     quatd run --config FILE        run the service for one table
+    quatd record --config FILE --out DIR [--seconds S]
+                                   run it with a record sink added (a Zarr recording)
     quatd check-config FILE [--explain]
                                    exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
@@ -25,6 +27,26 @@ def _run(args: argparse.Namespace) -> int:
 
     logs.setup(args.log_level)
     return Daemon(args.config).run()
+
+
+def _record(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from quatd.service.daemon import Daemon
+
+    out = str(Path(args.out).resolve())
+
+    def add_record_sink(data: dict) -> dict:
+        sinks = data.get("sink") if isinstance(data.get("sink"), list) else []
+        section = {"driver": "record", "path": out}
+        if args.chunk:
+            section["chunk"] = args.chunk
+        if args.if_exists:
+            section["if_exists"] = args.if_exists
+        return {**data, "sink": [*sinks, section]}
+
+    logs.setup(args.log_level)
+    return Daemon(args.config, amend=add_record_sink, max_seconds=args.seconds).run()
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -163,6 +185,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_run)
+
+    p = sub.add_parser("record", help="run the service with a record sink added: every "
+                                      "published sample, every channel, into a Zarr store")
+    p.add_argument("--config", required=True, help="table configuration (TOML)")
+    p.add_argument("--out", required=True, help="the Zarr store (a folder)")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: at SIGTERM "
+                                                 "or when the sources finish)")
+    p.add_argument("--chunk", type=int, help="rows per Zarr chunk (default 16384)")
+    p.add_argument("--if-exists", choices=["append", "fail", "replace"],
+                   help="what an existing store becomes (default append)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_record)
 
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file")

@@ -51,11 +51,12 @@ class Job:
     mapping: dict[str, str] = field(default_factory=dict)
     angle_units: str | None = None  # what the user says the files hold (--angle-units)
     default_units: str | None = None  # when neither the file nor the user says (the config)
-    order: str = "body"
+    # None: the recording's own (its table and assembler sections), else the defaults
+    order: str | None = None
     mount: Any = None
-    gravity: float = 0.0
-    accel_limit: float = math.inf
-    angle_limit_deg: float = math.inf
+    gravity: float | None = None
+    accel_limit: float | None = None
+    angle_limit_deg: float | None = None
     sensors: int | None = None
     chunk: int | None = None  # time rows per chunk (None: the file's own, or 262 144)
     threads: int | None = None
@@ -180,19 +181,20 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
         ds = open_input(src, job.mapping, job.angle_units, job.sensors, job.default_units)
         if job.chunk:
             ds = ds.chunk({"time": job.chunk})
-        out = correct_dataset(ds, job.order, job.mount, job.gravity, job.accel_limit,
-                              job.angle_limit_deg)
+        order, mount, gravity, acc_lim, ang_lim = settings(job, ds)
+        out = correct_dataset(ds.drop_vars("world", errors="ignore"), order, mount, gravity,
+                              acc_lim, ang_lim)
     except (InputError, DatasetError) as exc:
         return Outcome(src, dst, "input-error", _named(src, exc))
     from quatd import __version__
 
     out.attrs.update({"quatd_version": __version__, "source_file": str(src),
                       "angle_units_in": ds["angles"].attrs["units"], **job.provenance})
-    out.attrs["conventions"] = json.dumps({
-        "order": job.order, "gravity": job.gravity, "units": "table units",
+    out.attrs["correction"] = json.dumps({
+        "order": order, "gravity": gravity, "accel_limit": acc_lim,
+        "angle_limit_deg": ang_lim, "mount": None if mount is None else [
+            list(map(float, q)) for q in mount],
         "angles": "roll, pitch, yaw about x, y, z", "quaternions": "scalar-first"})
-    if job.mount is not None:
-        out.attrs["mount"] = json.dumps([list(map(float, q)) for q in job.mount])
     out.attrs = {k: v if isinstance(v, (str, int, float, bool)) else json.dumps(v)
                  for k, v in out.attrs.items()}
     tmp = dst.with_name(dst.name + ".partial")
@@ -218,6 +220,33 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
                                   "samples": samples, "seconds": round(seconds, 3),
                                   "quatd_version": out.attrs["quatd_version"]}) + "\n")
     return Outcome(src, dst, "done", "", samples, seconds)
+
+
+def settings(job: Job, ds: Any) -> tuple[str, Any, float, float, float]:
+    """``(order, mount, gravity, accel_limit, angle_limit_deg)`` for one input: what the
+    job says, else what a quatd recording says its daemon ran with (so its output is the
+    daemon's, bit for bit), else the defaults (body order, no mounting, no gravity, no
+    limits)."""
+    from quatd.stream.config import AssemblerConfig, TableConfig
+
+    table = assembler = None
+    try:
+        if "table_config" in ds.attrs:
+            table = TableConfig.model_validate_json(ds.attrs["table_config"])
+        if "assembler_config" in ds.attrs:
+            assembler = AssemblerConfig.model_validate_json(ds.attrs["assembler_config"])
+    except ValueError as exc:
+        raise InputError(f"the recording's table_config / assembler_config: {exc}") from None
+    order = job.order or (table.order if table else "body")
+    mount = job.mount if job.mount is not None else (
+        table.mount_quaternions() if table else None)
+    gravity = job.gravity if job.gravity is not None else (
+        float(table.gravity) if table else 0.0)
+    acc = job.accel_limit if job.accel_limit is not None else (
+        assembler.accel_limit if assembler else math.inf)
+    ang = job.angle_limit_deg if job.angle_limit_deg is not None else (
+        assembler.angle_limit_deg if assembler else math.inf)
+    return order, mount, gravity, acc, ang
 
 
 def _named(src: Path, exc: Exception) -> str:

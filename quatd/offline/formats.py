@@ -21,6 +21,7 @@ attributes as provenance).
 from __future__ import annotations
 
 import json
+import logging
 import re
 import warnings
 from collections.abc import Callable, Mapping
@@ -35,6 +36,7 @@ from quatd.stream.config import MAP_KEY, MAP_KEYS_SAID
 if TYPE_CHECKING:
     import xarray as xr
 
+log = logging.getLogger("quatd.offline")
 SUFFIXES = {".zarr": "zarr", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5", ".csv": "csv",
             ".mat": "mat"}
 OUTPUT_SUFFIX = {"zarr": ".zarr", "hdf5": ".h5", "csv": ".csv"}
@@ -159,10 +161,39 @@ def _zarr_arrays(path: Path) -> tuple[_Arrays, xr.Dataset]:
     try:
         ds = xr.open_zarr(path, consolidated=False, decode_times=False,
                           mask_and_scale=False)
+    except ValueError as exc:
+        if "conflicting sizes for dimension 'time'" not in str(exc):
+            raise InputError(f"{path}: not a readable Zarr store ({exc})") from None
+        ds = _cut_recording(path, exc)
     except Exception as exc:
         raise InputError(f"{path}: not a readable Zarr store ({exc})") from None
     return _Arrays(path, list(ds.variables), lambda n: ds[n].shape, lambda n: ds[n].dtype,
                    lambda n: ds[n].data, lambda n: dict(ds[n].attrs), "array"), ds
+
+
+def _cut_recording(path: Path, exc: Exception) -> xr.Dataset:
+    """A recording whose writer died mid-append: every channel up to the committed rows."""
+    import dask.array as da
+    import xarray as xr
+    import zarr
+
+    from quatd.offline.layout import FORMAT
+    from quatd.offline.recording import committed_rows
+
+    root = zarr.open_group(path, mode="r")
+    if root.attrs.get("format") != FORMAT:
+        raise InputError(f"{path}: arrays of different lengths along time ({exc})") from None
+    rows = committed_rows(root)
+    data, coords = {}, {}
+    for name, arr in root.arrays():
+        dims = tuple(arr.metadata.dimension_names or ())
+        if dims and dims[0] == "time":
+            data[name] = (dims, da.from_zarr(arr)[:rows], dict(arr.attrs))
+        elif dims:
+            coords[name] = (dims, arr[...])
+    log.warning("%s: arrays of different lengths (a writer that stopped mid-append); "
+                "read up to the %d rows all hold", path, rows)
+    return xr.Dataset(data, coords=coords, attrs=dict(root.attrs))
 
 
 def _mat_arrays(path: Path) -> _Arrays:

@@ -2,9 +2,10 @@
 chunk by chunk while the daemon runs (``quatd record``, the ``record`` sink).
 
 Every channel is one array, chunked along ``time`` only (``chunk`` rows per chunk).  Rows are
-appended a whole chunk at a time, so a crash loses at most the chunk being filled; the
-arrays' lengths are always equal after a write (an interrupted one is trimmed to the
-shortest when the store is opened again to append).  ``close`` writes consolidated
+appended a whole chunk at a time, so a crash loses at most the chunk being filled.  After
+every array has its rows, the ``rows`` attribute is set (the commit); a writer that died
+between the two leaves longer arrays, read (``quatd.offline.formats``) and appended to
+(here) only up to ``rows``.  ``close`` writes consolidated
 metadata, so ``xarray.open_zarr(path)`` opens a finished recording at once.
 
 Attributes: ``format`` ("quatd-recording"), ``format_version``, ``quatd_version``,
@@ -65,7 +66,7 @@ class RecordingStore:
                 dtype=spec.dtype, dimension_names=dims_of(spec, sensors),
                 attributes=_channel_attrs(spec), fill_value=_fill(spec.dtype))
         self.root.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION,
-                                "sensors": sensors, **attrs})
+                                "sensors": sensors, "rows": 0, **attrs})
 
     def _reopen(self, sensors: int) -> None:
         a = self.root.attrs
@@ -87,8 +88,8 @@ class RecordingStore:
         if int(a.get("sensors", sensors)) != sensors:
             raise RecordingError(f"{self.path}: recorded with {a.get('sensors')} sensors, "
                                  f"this table has {sensors}")
-        rows = min(arr.shape[0] for arr in self.arrays.values())
-        for arr in self.arrays.values():  # an interrupted append: keep the rows all have
+        rows = committed_rows(self.root)
+        for arr in self.arrays.values():  # an interrupted append: back to the committed
             if arr.shape[0] != rows:
                 arr.resize((rows, *arr.shape[1:]))
 
@@ -100,6 +101,9 @@ class RecordingStore:
         for name, arr in self.arrays.items():
             arr.resize((stop, *arr.shape[1:]))
             arr[start:stop] = columns[name][:n]
+        # the commit: rows every array holds (a crash before it leaves longer arrays, cut
+        # back to this when the store is read or appended to again)
+        self.root.attrs["rows"] = stop
         self.rows = stop
 
     def close(self) -> None:
@@ -109,6 +113,16 @@ class RecordingStore:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Consolidated metadata")
             zarr.consolidate_metadata(self.path)
+
+
+def committed_rows(root: Any) -> int:
+    """The rows every channel of a recording holds (its ``rows`` attribute; the shortest
+    array when a writer of an older layout left none)."""
+    rows = root.attrs.get("rows")
+    if isinstance(rows, int):
+        return rows
+    return min((a.shape[0] for _, a in root.arrays() if a.ndim and a.metadata.dimension_names
+                and a.metadata.dimension_names[0] == "time"), default=0)
 
 
 def _channel_attrs(spec: ChannelSpec) -> dict[str, Any]:

@@ -30,7 +30,9 @@ import os
 import signal
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from quatd.service import rt
 from quatd.service.control import ControlServer, default_socket_path
@@ -46,8 +48,14 @@ POLL_S = 0.05
 
 
 class Daemon:
-    def __init__(self, config_path: str | Path, notifier: Notifier | None = None) -> None:
+    def __init__(self, config_path: str | Path, notifier: Notifier | None = None,
+                 amend: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+                 max_seconds: float | None = None) -> None:
         self.config_path = Path(config_path)
+        #: changes the file's contents before validation (``quatd record`` / ``replay``)
+        self.amend = amend
+        #: stop after this long (``quatd record --seconds``); None: until a signal
+        self.max_seconds = max_seconds
         self.notifier = notifier or Notifier()
         self.stop_requested = False
         self.reload_requested = False
@@ -70,7 +78,7 @@ class Daemon:
         line naming the section)."""
         try:
             self._config_text = self.config_path.read_text(encoding="utf-8")
-            cfg, options = load_config(self.config_path)
+            cfg, options = load_config(self.config_path, self.amend)
         except ConfigError as exc:
             for p in exc.problems:
                 log.error("%s: %s", self.config_path, p)
@@ -180,6 +188,7 @@ class Daemon:
         now = time.monotonic()
         next_wd = now if wd else float("inf")
         next_status = now + STATUS_INTERVAL_S
+        deadline = now + self.max_seconds if self.max_seconds is not None else float("inf")
         while not self.stop_requested:
             if self.reload_requested:
                 self.reload_requested = False
@@ -197,12 +206,15 @@ class Daemon:
             if p.finished:
                 log.info("every source is finished")
                 break
-            p.step(max(0.0, min(POLL_S, next_wd - now, next_status - now)))
+            if now >= deadline:
+                log.info("%g s have passed (--seconds)", self.max_seconds)
+                break
+            p.step(max(0.0, min(POLL_S, next_wd - now, next_status - now, deadline - now)))
 
     def _reload(self) -> None:
         try:
             text = self.config_path.read_text(encoding="utf-8")
-            load_config(self.config_path)
+            load_config(self.config_path, self.amend)
         except ConfigError as exc:
             log.error("SIGHUP: %s has %d problem(s); keeping the running configuration: %s",
                       self.config_path, len(exc.problems), "; ".join(exc.problems))

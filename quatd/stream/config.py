@@ -21,6 +21,7 @@ import ipaddress
 import math
 import re
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -438,12 +439,48 @@ def config_warnings(cfg: Config) -> list[str]:
     return out
 
 
+def provenance(cfg: Config, options: dict) -> dict[str, str]:
+    """What a recording keeps of the pipeline that made it, each value JSON or text: the
+    configuration, the table and assembler sections (what offline correction needs to
+    give the same output), the conventions, the quatd version, every section's validated
+    options and the text of every DBC file they name."""
+    import json
+
+    from quatd import __version__
+
+    sections, dbc = {}, {}
+    for (kind, idx), opts in options.items():
+        sections[f"{kind}.{idx}"] = {"driver": getattr(cfg, kind)[idx].driver,
+                                     **opts.model_dump(mode="json")}
+        path = getattr(opts, "dbc", None)
+        if isinstance(path, str) and path and Path(path).is_file():
+            dbc[f"{kind}.{idx}"] = Path(path).read_text(encoding="utf-8", errors="replace")
+    return {
+        "quatd_version": __version__,
+        "configuration": cfg.model_dump_json(),
+        "table_config": cfg.table.model_dump_json(),
+        "assembler_config": cfg.assembler.model_dump_json(),
+        "attitude": "quat" if cfg.assembler.join == "time" else "angles",
+        "conventions": json.dumps({
+            "order": cfg.table.order, "angles": "roll, pitch, yaw about x, y, z, rad",
+            "quaternions": "scalar-first (w, x, y, z)", "units": cfg.table.units,
+            "gravity_removed": cfg.table.gravity, "status": "quatd.Status bits"}),
+        "sections": json.dumps(sections, default=str),
+        "dbc": json.dumps(dbc),
+    }
+
+
 def sec_driver(data: dict[str, Any], kind: str, idx: int) -> str:
     return str(data[kind][idx]["driver"])
 
 
-def load_config(path: str | Path) -> tuple[Config, dict]:
-    """Read and validate a TOML file; ``ConfigError`` for a missing file, bad TOML or values."""
+def load_config(path: str | Path,
+                amend: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+                ) -> tuple[Config, dict]:
+    """Read and validate a TOML file; ``ConfigError`` for a missing file, bad TOML or values.
+
+    ``amend`` changes the parsed file before validation (``quatd record`` adds a record
+    sink, ``quatd replay`` replaces the sources)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -453,4 +490,6 @@ def load_config(path: str | Path) -> tuple[Config, dict]:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"invalid TOML: {exc}"], str(p)) from None
+    if amend is not None:
+        data = amend(data)
     return validate(data, str(p), base_dir=p.parent)

@@ -26,7 +26,7 @@ from pydantic import BaseModel
 from quatd.rotation.conventions import warmup
 from quatd.stream.block import Block
 from quatd.stream.channels import ChannelSpec, check_added, table_channels
-from quatd.stream.config import Config
+from quatd.stream.config import Config, provenance
 from quatd.stream.corrector import Corrector
 from quatd.stream.joins import make_assembler
 from quatd.stream.metrics import Counters, Histogram
@@ -91,6 +91,9 @@ class Pipeline:
                    for i, s in enumerate(cfg.source)]
         sinks = [find_driver("sink", s.driver)(options[("sink", i)], t, channels)
                  for i, s in enumerate(cfg.sink)]
+        about = provenance(cfg, options)
+        for d in [*sources, *stages, *sinks]:
+            d.attach(about)
         return cls(cfg, sources, sinks, stages)
 
     def _section_stages(self) -> list[Stage]:

@@ -127,6 +127,12 @@ class Driver(abc.ABC):
         compare (the simulator, memory)."""
         return None
 
+    def attach(self, provenance: Mapping[str, str]) -> None:
+        """Called once before ``warm`` with what the pipeline is (``quatd.stream.config.
+        provenance``: the configuration, the conventions, the quatd version, each
+        section's options and the DBC files it names, as JSON text), for a driver that
+        keeps it (a recording)."""
+
     def warm(self, block: Block) -> None:
         """Load every compiled call this driver makes with ``block``'s arrays (called for
         each block of the pipeline before ``open``)."""

@@ -1,0 +1,223 @@
+"""The ``record`` sink: every published block, every channel, into a Zarr recording.
+
+The block path only copies a block's rows into a preallocated message and hands it to a
+Unix ``SOCK_SEQPACKET`` socket without blocking; a writer *process*
+(``quatd.drivers.record.writer``) appends the rows to the store a chunk at a time.  The
+socket's send buffer is the bounded queue: when the writer falls behind and it is full, the
+block is dropped and counted (``dropped``), never waited for.  A process rather than a
+thread because a thread would hold the daemon's GIL for Zarr's Python work (tens of ms per
+chunk), stalling the block path behind it; the process shares nothing with it but the
+socket.
+
+The writer outlives nothing: it ignores SIGTERM / SIGINT (systemd signals the whole
+service) and ends when the daemon closes the socket (its shutdown, or its death), after
+writing what it holds and consolidating the metadata.  If it dies (a full disk), the sink
+counts ``writer_exits``, drops blocks meanwhile, and starts a new one that appends to the
+same store, after ``restart_s``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from quatd.stream.block import Block
+from quatd.stream.config import Strict, TableConfig
+from quatd.stream.plugins import Sink
+from quatd.stream.support import throttled
+
+log = logging.getLogger("quatd.record")
+
+#: the most bytes one message carries (a block is split into messages of whole rows)
+MESSAGE_BYTES = 1 << 16
+#: message header: the number of rows that follow (int64)
+HEADER = 8
+
+
+class RecordSink(Sink):
+    """Record every block's rows, every channel, into the Zarr store at ``path``."""
+
+    class Config(Strict):
+        #: the Zarr store (a folder; created, parents too)
+        path: str = Field(min_length=1)
+        #: rows per Zarr chunk (along time): a crash loses at most the chunk being filled
+        chunk: int = Field(16384, ge=64, le=1 << 22)
+        #: what an existing store at ``path`` becomes: appended to (the same layout only),
+        #: refused, or replaced
+        if_exists: Literal["append", "fail", "replace"] = "append"
+        #: the bounded queue to the writer, seconds of samples at the table's rate
+        queue_s: float = Field(2.0, gt=0, le=60)
+        #: seconds before a writer that died is started again
+        restart_s: float = Field(1.0, gt=0, le=3600)
+        #: seconds the writer may take to write what it holds when the daemon stops
+        close_timeout_s: float = Field(30.0, gt=0, le=3600)
+
+        @field_validator("path")
+        @classmethod
+        def _path(cls, v: str, info: Any) -> str:
+            base = (info.context or {}).get("base_dir")
+            p = Path(v).expanduser()
+            return str(p if p.is_absolute() or not base else Path(base) / p)
+
+    @classmethod
+    def endpoint(cls, options: Config) -> str | None:
+        return str(Path(options.path).resolve())
+
+    def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
+        super().__init__(options, table, channels)
+        self.specs = list(self.channels.values())
+        row = sum(np.dtype(s.dtype).itemsize * s.width for s in self.specs)
+        self.rows_per_message = max(1, min(table.block_size, (MESSAGE_BYTES - HEADER) // row))
+        self.message = bytearray(HEADER + self.rows_per_message * row)
+        self.count_view = np.frombuffer(self.message, dtype=np.int64, count=1)
+        self.views: list[tuple[str, np.ndarray]] = []
+        off = HEADER
+        for s in self.specs:
+            size = np.dtype(s.dtype).itemsize * s.width * self.rows_per_message
+            self.views.append((s.name, np.frombuffer(self.message, dtype=s.dtype, count=(
+                self.rows_per_message * s.width), offset=off).reshape(
+                    self.rows_per_message, *s.shape)))
+            off += size
+        self.queue_bytes = int(options.queue_s * table.sample_rate_hz * row) + len(
+            self.message)
+        #: what the recording says of itself beside its data (``attach``)
+        self.attrs: dict[str, Any] = {"table_config": table.model_dump_json(),
+                                      "rate_hz": table.sample_rate_hz}
+        self.sock: socket.socket | None = None
+        self.proc: subprocess.Popen | None = None
+        self.if_exists = options.if_exists
+        self._restart_at = 0.0
+        for key in ("blocks", "samples", "dropped", "writer_exits", "start_errors"):
+            self.counters[key] = 0
+
+    def attach(self, provenance: Mapping[str, str]) -> None:
+        """The pipeline's configuration, conventions and the sources' maps, kept as the
+        recording's attributes."""
+        self.attrs.update(provenance)
+
+    # -- the writer process ---------------------------------------------------------------
+
+    def open(self) -> None:
+        self._start(first=True)
+
+    def _start(self, first: bool = False) -> None:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            for s, opt in ((ours, socket.SO_SNDBUF), (theirs, socket.SO_RCVBUF)):
+                s.setsockopt(socket.SOL_SOCKET, opt, self.queue_bytes)
+                force = getattr(socket, "SO_SNDBUFFORCE" if opt == socket.SO_SNDBUF
+                                else "SO_RCVBUFFORCE", None)
+                if force is not None:  # past rmem_max/wmem_max when allowed (root)
+                    with contextlib.suppress(OSError):
+                        s.setsockopt(socket.SOL_SOCKET, force, self.queue_bytes)
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "quatd.drivers.record.writer", str(theirs.fileno())],
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        head = {"path": self.options.path, "chunk": self.options.chunk,
+                "if_exists": self.if_exists, "sensors": self.table.sensors,
+                "rows": self.rows_per_message,
+                "specs": [[s.name, s.dtype, [list(d) for d in s.labels], s.doc]
+                          for s in self.specs], "attrs": self.attrs}
+        ours.sendall(json.dumps(head, default=str).encode())
+        ours.settimeout(max(10.0, self.options.close_timeout_s))
+        try:
+            reply = ours.recv(1 << 16).decode() or "the writer exited"
+        except OSError as exc:
+            reply = f"no answer from the writer ({exc})"
+        if reply != "ok":
+            ours.close()
+            self._reap()
+            raise RuntimeError(f"record {self.options.path}: {reply}")
+        ours.setblocking(False)
+        self.sock = ours
+        # the store exists now: a restarted writer appends to it, whatever if_exists said
+        self.if_exists = "append"
+        if first:
+            log.info("recording to %s (%d rows per chunk)", self.options.path,
+                     self.options.chunk)
+
+    def _reap(self) -> None:
+        if self.proc is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=self.options.close_timeout_s)
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self.proc = None
+
+    def _lost_writer(self, why: str) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+        code = self.proc.poll() if self.proc is not None else None
+        if code is not None:
+            self.proc = None
+        throttled(log, self.counters, "writer_exits", "record %s: the writer stopped (%s, "
+                  "exit %s); restarting in %g s", self.options.path, why, code,
+                  self.options.restart_s)
+        self._restart_at = time.monotonic() + self.options.restart_s
+
+    # -- the block path -------------------------------------------------------------------
+
+    def send(self, block: Block) -> None:
+        n = block.n
+        if self.sock is None:
+            self.count("dropped", n)
+            if time.monotonic() >= self._restart_at:
+                self._restart_at = time.monotonic() + self.options.restart_s
+                if self.proc is not None and self.proc.poll() is None:
+                    return  # the old writer is still finishing
+                self.proc = None
+                try:
+                    self._start()
+                except Exception as exc:
+                    throttled(log, self.counters, "start_errors", "record %s: %s",
+                              self.options.path, exc)
+            return
+        chans = block.channels
+        per = self.rows_per_message
+        for start in range(0, n, per):
+            m = min(per, n - start)
+            self.count_view[0] = m
+            for name, view in self.views:
+                view[:m] = chans[name][start:start + m]
+            try:
+                self.sock.send(self.message)
+            except BlockingIOError:  # the writer is behind: drop, never wait
+                self.count("dropped", m)
+                continue
+            except OSError as exc:
+                self.count("dropped", n - start)
+                self._lost_writer(exc.strerror or str(exc))
+                return
+            self.counters["samples"] += m
+        self.counters["blocks"] += 1
+
+    def close(self) -> None:
+        if self.sock is not None:
+            with contextlib.suppress(OSError):
+                self.sock.shutdown(socket.SHUT_WR)  # the writer's EOF: write, consolidate
+            self.sock.setblocking(True)
+            self.sock.settimeout(self.options.close_timeout_s)
+            with contextlib.suppress(OSError):
+                self.sock.recv(16)  # it answers (or closes) when the store is complete
+            self.sock.close()
+            self.sock = None
+        self._reap()
+

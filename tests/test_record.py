@@ -1,0 +1,180 @@
+"""The record sink and ``quatd record``: what the daemon published, every channel, in a Zarr
+store that xarray opens, and that ``quatd correct`` turns back into the same output bit
+for bit.  The oracle for "what was published" is the memory sink of the same pipeline."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from quatd.cli import main
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
+from quatd.stream.status import Status
+from tests.faults import ROOT, QuatdProcess, sim_config
+
+
+def _pipeline(tmp: Path, join: str = "seq", sim_keys: dict | None = None,
+              **record: object) -> Pipeline:
+    sim = {"driver": "sim", "realtime": False, "duration_s": 2.0, "nan_prob": 0.002,
+           "drop_prob": 0.001, **(sim_keys or {})}
+    if join == "time":
+        sim.update(attitude_rate_hz=500.0, frames="split")
+    data = {"table": {"sensors": 3, "block_size": 48, "sample_rate_hz": 2048.0,
+                      "gravity": 1.0, "mount": [{"euler_deg": [0, 0, 90]}, {"euler_deg": [0, 0, 0]},
+                                {"euler_deg": [180, 0, 0]}]},
+            "assembler": {"join": join, "accel_limit": 50.0},
+            "source": [sim],
+            "sink": [{"driver": "memory"},
+                     {"driver": "record", "path": str(tmp / "rec.zarr"), "chunk": 1000,
+                      **record}]}
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    return p
+
+
+@pytest.mark.parametrize("join", ["seq", "time"])
+def test_the_recording_is_what_was_published_and_corrects_to_it_bit_for_bit(
+        tmp_path: Path, join: str) -> None:
+    p = _pipeline(tmp_path, join)
+    p.run(max_seconds=60)
+    p.close()
+    live = p.sinks[0].arrays()
+    rec = p.sinks[1]
+    assert rec.counters["dropped"] == 0 and rec.counters["samples"] == len(live["seq"]) > 3000
+    ds = xr.open_zarr(tmp_path / "rec.zarr")
+    assert ds["world"].dims == ("time", "sensor", "axis")
+    assert list(ds["axis"].values) == ["x", "y", "z"] and ds["angles"].attrs["units"] == "rad"
+    for name, arr in live.items():
+        assert np.array_equal(ds[name].values, arr, equal_nan=True), name
+    assert ds.attrs["format"] == "quatd-recording"
+    assert ds.attrs["attitude"] == ("quat" if join == "time" else "angles")
+    flagged = live["status"] & (Status.INVALID_INPUT | Status.GAP_BEFORE)
+    assert flagged.any(), "the run should hold invalid and gap rows"
+    # offline, from the recording alone (its table and assembler attributes)
+    assert main(["correct", str(tmp_path / "rec.zarr"), "-o", str(tmp_path / "off.zarr"),
+                 "--no-progress"]) == 0
+    off = xr.open_zarr(tmp_path / "off.zarr")
+    assert np.array_equal(off["world"].values, live["world"], equal_nan=True)
+    assert np.array_equal(off["status"].values, live["status"])
+
+
+def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path: Path) -> None:
+    p = _pipeline(tmp_path, queue_s=0.05)
+    rec = p.sinks[1]
+    os.kill(rec.proc.pid, signal.SIGSTOP)  # a writer that does not read
+    try:
+        t0 = time.perf_counter()
+        p.run(max_seconds=60)
+        ran = time.perf_counter() - t0
+        assert rec.counters["dropped"] > 0
+        total = len(p.sinks[0].arrays()["seq"])
+        assert rec.counters["samples"] + rec.counters["dropped"] == total
+    finally:
+        os.kill(rec.proc.pid, signal.SIGCONT)
+    p.close()
+    assert ran < 10.0
+    ds = xr.open_zarr(tmp_path / "rec.zarr")
+    assert ds.sizes["time"] == rec.counters["samples"]
+    seq = ds["seq"].values
+    assert np.all(np.diff(seq) > 0), "a dropped block leaves a gap, never a repeat"
+
+
+def test_a_writer_that_dies_is_restarted_and_appends(tmp_path: Path) -> None:
+    p = _pipeline(tmp_path, sim_keys={"realtime": True, "duration_s": 1.5}, restart_s=0.01)
+    rec = p.sinks[1]
+    end = time.monotonic() + 0.4
+    while time.monotonic() < end:
+        p.step(0.05)
+    first = rec.proc.pid
+    os.kill(first, signal.SIGKILL)
+    rec.proc.wait(10)
+    for _ in range(3):  # blocks while it is gone: dropped, counted
+        p.step(0.05)
+    time.sleep(0.05)
+    p.run(max_seconds=60)
+    p.close()
+    assert rec.counters["writer_exits"] == 1 and rec.counters["dropped"] > 0
+    ds = xr.open_zarr(tmp_path / "rec.zarr")
+    seq = ds["seq"].values
+    assert np.all(np.diff(seq) > 0)
+    assert ds.sizes["time"] == rec.counters["samples"] - _lost_in_flight(rec, ds)
+
+
+def _lost_in_flight(rec, ds) -> int:
+    """Rows the killed writer held in its unfinished chunk: handed over, never written
+    (at most one chunk, the documented loss of a writer crash)."""
+    lost = rec.counters["samples"] - ds.sizes["time"]
+    assert 0 <= lost <= 1000 + rec.rows_per_message * 8  # one chunk, and what was in the socket
+    return lost
+
+
+def test_a_store_of_another_layout_is_refused_by_name(tmp_path: Path) -> None:
+    p = _pipeline(tmp_path)
+    p.close()
+    data = {"table": {"sensors": 2}, "source": [{"driver": "sim", "realtime": False}],
+            "sink": [{"driver": "record", "path": str(tmp_path / "rec.zarr")}]}
+    cfg, opts = validate(data)
+    q = Pipeline.from_config(cfg, opts)
+    with pytest.raises(RuntimeError, match=r"rec.zarr: .*(accel|sensors)"):
+        q.open()
+    q.close()
+    data["sink"][0]["if_exists"] = "fail"
+    cfg, opts = validate(data)
+    with pytest.raises(RuntimeError, match="a recording exists"):
+        Pipeline.from_config(cfg, opts).open()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig: int) -> None:
+    """``quatd record`` is stopped while running: SIGTERM to the whole group (as systemd
+    stops a service: the writer ignores it) or SIGKILL of the daemon alone (a crash: the
+    writer sees its socket close).  Either way the
+    recording holds every sample the sink handed over, in order, all channels equal
+    length."""
+    out = tmp_path / "live.zarr"
+    q = QuatdProcess(tmp_path, sim_config("127.0.0.1:9", rate=2048, block=32))
+    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+    proc = subprocess.Popen([sys.executable, "-m", "quatd.cli", "record", "--config",
+                             str(q.config), "--out", str(out), "--chunk", "512"],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        end = time.monotonic() + 60
+        while not (out / "zarr.json").exists() and time.monotonic() < end:
+            time.sleep(0.1)
+        snap = q.wait_for(lambda s: s["counters"]["samples_out"] > 4000, timeout=60)
+        sent = snap["sinks"][1]["samples"]
+        if sig == signal.SIGTERM:
+            os.killpg(proc.pid, sig)  # the whole group, as systemd stops a service
+        else:
+            proc.kill()  # the daemon alone dies
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    time.sleep(0.5)  # the writer, after a SIGKILL of the daemon, finishes on its own
+    end = time.monotonic() + 20
+    while time.monotonic() < end:
+        try:
+            ds = xr.open_zarr(out, consolidated=False)
+            if ds.sizes["time"] >= sent:
+                break
+        except Exception:
+            pass
+        time.sleep(0.2)
+    ds = xr.open_zarr(out, consolidated=False)
+    seq = ds["seq"].values
+    assert ds.sizes["time"] >= sent > 4000
+    assert np.array_equal(seq, np.arange(len(seq)))
+    assert {ds[v].shape[0] for v in ds.data_vars} == {len(seq)}
