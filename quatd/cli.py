@@ -1,8 +1,10 @@
 """Command line.
 
     quatd run --config FILE        run the service for one table
-    quatd record --config FILE --out DIR [--seconds S]
+    quatd record --config FILE --out DIR [--seconds S] [--capture LOG.blf]
                                    run it with a record sink added (a Zarr recording)
+    quatd replay FILE --config FILE [--speed X] [--record DIR]
+                                   run its pipeline on a recording or a CAN log
     quatd check-config FILE [--explain]
                                    exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
@@ -30,23 +32,18 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _record(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from quatd.service.daemon import Daemon
-
-    out = str(Path(args.out).resolve())
-
-    def add_record_sink(data: dict) -> dict:
-        sinks = data.get("sink") if isinstance(data.get("sink"), list) else []
-        section = {"driver": "record", "path": out}
-        if args.chunk:
-            section["chunk"] = args.chunk
-        if args.if_exists:
-            section["if_exists"] = args.if_exists
-        return {**data, "sink": [*sinks, section]}
+    from quatd.service.recorder import record
 
     logs.setup(args.log_level)
-    return Daemon(args.config, amend=add_record_sink, max_seconds=args.seconds).run()
+    return record(args.config, args.out, args.seconds, args.chunk, args.if_exists,
+                  args.capture)
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from quatd.service.recorder import replay
+
+    logs.setup(args.log_level)
+    return replay(args.file, args.config, args.speed, args.record)
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -125,7 +122,8 @@ def _bench_hil(args: argparse.Namespace) -> int:
     st = Settings(transport=args.transport, rate=args.rate, sensors=args.sensors,
                   block=args.block, seconds=args.seconds, rounds=args.rounds,
                   with_relay=not args.no_relay, progress=args.progress, pin=not args.no_pin,
-                  wake_per_frame=args.wake_per_frame, rigid=args.rigid_body)
+                  wake_per_frame=args.wake_per_frame, rigid=args.rigid_body,
+                  replay=args.replay)
     res = hil(st, json_path=Path(args.json) if args.json else None,
               report=Path(args.report) if args.report else None)
     print_summary(res)
@@ -195,9 +193,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, help="rows per Zarr chunk (default 16384)")
     p.add_argument("--if-exists", choices=["append", "fail", "replace"],
                    help="what an existing store becomes (default append)")
+    p.add_argument("--capture", metavar="FILE",
+                   help="also capture every CAN source's bus into this python-can log "
+                        "(.blf, .log, .asc, ...)")
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_record)
+
+    p = sub.add_parser("replay", help="run a configuration's pipeline on a recorded test "
+                                      "(a recording, a file quatd correct reads, or a "
+                                      "python-can log through the configured DBC)")
+    p.add_argument("file", help=".zarr / .h5 / .csv / .mat, or a CAN log: .blf, .asc, "
+                                ".log, .trc, .mf4")
+    p.add_argument("--config", required=True, help="table configuration (TOML)")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="1: the recorded pace, 2: twice as fast, 0: as fast as possible")
+    p.add_argument("--record", metavar="DIR", help="add a record sink into this Zarr store")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_replay)
 
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file")
@@ -235,6 +249,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the rigid-body stage on (the sensors on a 1.5 m square 0.5 m below "
                         "the reference point, the motion rigid): its dof checked where the "
                         "transport carries it (udp)")
+    h.add_argument("--replay", metavar="FILE",
+                   help="drive the controller from a recording (or a file quatd correct "
+                        "reads) instead of the simulator: its sensors, rate and length; "
+                        "truth is its recorded world when it has one")
     h.set_defaults(fn=_bench_hil)
 
     p = sub.add_parser("demo", help="simulated controller + daemon over loopback")
@@ -261,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="what the files' angles are in, when they do not say")
     p.add_argument("--gravity", type=float, help="subtract from world z (acceleration units)")
     p.add_argument("--chunk", type=int, help="time rows per chunk")
+    p.add_argument("--keep", metavar="VARS",
+                   help="the input's variables the output carries beside world and status: "
+                        "all (default), none, or a list (t,seq,accel)")
     p.add_argument("--threads", type=int, help="threads (per worker with --workers)")
     p.add_argument("--workers", type=int, help="a local Dask cluster of this many processes")
     p.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786")

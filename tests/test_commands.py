@@ -256,9 +256,49 @@ def _modbus_controller(sc: Scenario, argv: list[str], command: str) -> None:
     sc.start(argv, command, ready="ready")
 
 
+def _record(sc: Scenario, argv: list[str], command: str) -> None:
+    argv = _set(argv, "--seconds", "2")
+    r = sc.run_once(argv, timeout=120)
+    out = sc.site.tmp / argv[argv.index("--out") + 1]
+    assert r.returncode == 0 and (out / "zarr.json").exists(), (command, r.stderr)
+    assert "stopped: " in r.stderr and "dropped" not in r.stderr, (command, r.stderr)
+
+
+def _replay(sc: Scenario, argv: list[str], command: str) -> None:
+    r = sc.run_once(_set(argv, "--speed", "0"), timeout=120)
+    assert r.returncode == 0 and "every source is finished" in r.stderr, (command, r.stderr)
+    if "--record" in argv:
+        assert (sc.site.tmp / argv[argv.index("--record") + 1] / "zarr.json").exists()
+
+
+def _correct(sc: Scenario, argv: list[str], command: str) -> None:
+    import glob
+
+    words = []
+    for w in argv:  # the shell's globbing, in the scenario's folder
+        hits = sorted(glob.glob(str(sc.site.tmp / w))) if "*" in w else []
+        words += [str(Path(h).relative_to(sc.site.tmp)) for h in hits] or [w]
+    cluster = None
+    if "--scheduler" in words:  # the documented `dask scheduler` / `dask worker`, stood in
+        from distributed import LocalCluster
+
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1",
+                               dashboard_address=None, scheduler_port=0)
+        words = _set(words, "--scheduler", cluster.scheduler_address)
+    try:
+        r = sc.run_once(words, timeout=240)
+    finally:
+        if cluster is not None:
+            cluster.close()
+    assert r.returncode == 0 and " samples in " in r.stdout, (command, r.stdout, r.stderr)
+    out = sc.site.tmp / words[words.index("-o") + 1]
+    assert list(out.glob("*.done")) if out.is_dir() else out.exists(), (command, r.stdout)
+
+
 RUNNERS = {"check-config": _check_config, "run": _run, "status": _status,
            "bench hil": _bench, "demo": _demo, "quatd.client": _client,
-           "quatd.drivers.modbus.controller": _modbus_controller}
+           "quatd.drivers.modbus.controller": _modbus_controller, "record": _record,
+           "replay": _replay, "correct": _correct}
 
 
 def test_the_documents_name_commands():

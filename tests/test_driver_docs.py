@@ -65,6 +65,7 @@ def test_the_driver_sample_names_every_key_and_validates(kind, name, cls):
 
 def test_every_transport_folder_has_its_readme_and_sample():
     folders = [p for p in DRIVERS.iterdir() if (p / "__init__.py").exists()]
-    assert {p.name for p in folders} == {"can", "memory", "modbus", "record", "sim", "udp"}
+    assert {p.name for p in folders} == {"can", "memory", "modbus", "record", "replay",
+                                         "sim", "udp"}
     for p in folders:
         assert (p / "README.md").is_file() and (p / "sample.toml").is_file(), p.name

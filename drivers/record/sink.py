@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import socket
 import subprocess
 import sys
@@ -123,7 +124,8 @@ class RecordSink(Sink):
                         s.setsockopt(socket.SOL_SOCKET, force, self.queue_bytes)
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "quatd.drivers.record.writer", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
+                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                preexec_fn=_background)
         except BaseException:
             ours.close()
             raise
@@ -221,3 +223,16 @@ class RecordSink(Sink):
             self.sock = None
         self._reap()
 
+
+def _background() -> None:
+    """The writer's scheduling (run in the child before exec): never the daemon's real-time
+    class, on the CPUs the daemon is not pinned to (when there are any), at a lower
+    priority: its work must never take the block path's CPU."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        others = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
+        if others:
+            os.sched_setaffinity(0, others)
+    with contextlib.suppress(OSError):
+        os.nice(10)

@@ -74,6 +74,12 @@ class Settings:
     #: below the reference point, the simulator's motion rigid (rotations to 2 Hz);
     #: ``dof`` checked where it comes back
     rigid: bool = False
+    #: drive the controller from this recording (or any file ``quatd correct`` reads)
+    #: instead of the simulator; truth is its recorded ``world`` when it has one
+    replay: str | None = None
+    #: table keys the daemon runs with beside the bench's (a recording's order, mounting
+    #: and gravity, so its recorded world is the truth of the same correction)
+    table_extra: dict[str, Any] = field(default_factory=dict)
 
 
 def positions(k: int) -> list[list[float]]:
@@ -93,7 +99,7 @@ def daemon_config(st: Settings, peer: Peer, tmp: Path) -> dict[str, Any]:
     the peer's sources and sinks; validated (``ConfigError`` if the peer's is wrong)."""
     sec = peer.sections()
     table = {"id": f"hil-{st.transport}", "sensors": st.sensors, "sample_rate_hz": st.rate,
-             "block_size": st.block, **sec.get("table", {})}
+             "block_size": st.block, **sec.get("table", {}), **st.table_extra}
     if st.rigid:
         table["position"] = positions(st.sensors)
     data: dict[str, Any] = {
@@ -241,6 +247,7 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
     from quatd.drivers.sim.source import SimSource
 
     tmp = Path(tempfile.mkdtemp(prefix="quatd-hil-"))
+    recorded = replay_truth(st) if st.replay else None
     try:
         tr, config = open_peer(st, tmp)
         rigid = {"rigid": True, "rotation_f_high_hz": 2.0} if st.rigid else {}
@@ -253,7 +260,7 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
                               "sink": [{"driver": "memory"}]})
         sim = SimSource(opts[("source", 0)], cfg.table)
         n = int(st.seconds * st.rate)
-        truth = sim.truth(np.arange(n))
+        truth = recorded if recorded is not None else sim.truth(np.arange(n))
         rounds: list[RoundResult] = []
         progress = printer(st, truth) if st.progress else None
         try:
@@ -274,6 +281,38 @@ def hil(st: Settings, json_path: Path | None = None, report: Path | None = None)
         return result
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def replay_truth(st: Settings) -> dict[str, np.ndarray]:
+    """The controller's samples from ``st.replay`` (``body``, ``angles`` in radians, and
+    ``world`` as recorded, else NaN: no truth); ``st`` takes the recording's sensors, rate,
+    length and, for a quatd recording, its table's order, mounting and gravity."""
+    import json
+
+    from quatd.offline.correct import attitude_of
+    from quatd.offline.formats import open_input
+
+    ds = open_input(st.replay, default_units="rad", with_world=True)
+    st.sensors = int(ds.sizes["sensor"])
+    st.rate = float(ds.attrs.get("rate_hz", st.rate))
+    if "table_config" in ds.attrs:
+        tc = json.loads(ds.attrs["table_config"])
+        st.table_extra = {k: tc[k] for k in ("order", "gravity", "units") if k in tc}
+        if tc.get("mount"):  # as TOML has it: no null keys
+            st.table_extra["mount"] = [{k: v for k, v in m.items() if v is not None}
+                                       for m in tc["mount"]]
+    n = min(int(ds.sizes["time"]), int(st.seconds * st.rate))
+    st.seconds = n / st.rate
+    part = ds.isel(time=slice(0, n))
+    att, _ = attitude_of(part.drop_vars("quat", errors="ignore").assign_attrs(
+        attitude="angles"))
+    body = np.asarray(part["accel"].values, dtype=np.float64)
+    world = (np.asarray(part["world"].values, dtype=np.float64) if "world" in part
+             else np.full_like(body, np.nan))
+    if "world" not in part:
+        print(f"bench: {st.replay} has no world: no truth to compare with (errors NaN)")
+    return {"body": body, "angles": np.asarray(att.values, dtype=np.float64),
+            "world": world}
 
 
 def _worst(values: list[float]) -> float:

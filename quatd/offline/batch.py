@@ -62,6 +62,8 @@ class Job:
     threads: int | None = None
     workers: int | None = None
     scheduler: str | None = None
+    #: the input's variables the output carries beside world and status (None: all)
+    keep: list[str] | None = None
     resume: bool = False
     overwrite: bool = False
     progress: bool = False
@@ -184,6 +186,13 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
         order, mount, gravity, acc_lim, ang_lim = settings(job, ds)
         out = correct_dataset(ds.drop_vars("world", errors="ignore"), order, mount, gravity,
                               acc_lim, ang_lim)
+        if job.keep is not None:
+            unknown = [v for v in job.keep if v not in ds.data_vars]
+            if unknown:
+                raise InputError(f"--keep: no variable {unknown[0]!r} (the input has "
+                                 f"{', '.join(map(str, ds.data_vars))})")
+            out = out[["world", "status", *(v for v in job.keep if v not in ("world",
+                                                                             "status"))]]
     except (InputError, DatasetError) as exc:
         return Outcome(src, dst, "input-error", _named(src, exc))
     from quatd import __version__
@@ -307,7 +316,10 @@ def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
     assembler limits and ``[offline] map``)."""
     from quatd.offline.formats import parse_mapping
 
+    keep = None if args.keep in (None, "all") else [
+        v for v in args.keep.split(",") if v and v != "none"]
     job = Job(inputs=[Path(p) for p in args.inputs], out=Path(args.out), fmt=args.format,
+              keep=keep,
               chunk=args.chunk, threads=args.threads, workers=args.workers,
               scheduler=args.scheduler, resume=args.resume, overwrite=args.overwrite,
               progress=args.progress if args.progress is not None else sys.stderr.isatty())

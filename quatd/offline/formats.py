@@ -212,16 +212,23 @@ def _mat_arrays(path: Path) -> _Arrays:
 
 
 def _csv_arrays(path: Path) -> _Arrays:
+    skip = 0  # comment lines (#) before the header
     try:
         with path.open(encoding="utf-8") as fh:
-            header = fh.readline().strip()
+            header = fh.readline()
+            while header.startswith("#"):
+                skip += 1
+                header = fh.readline()
+            header = header.strip()
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read ({exc})") from None
     names = [c.strip() for c in header.split(",")]
     if not header or len(set(names)) != len(names):
-        raise InputError(f"{path}: line 1: expected a header of distinct column names")
+        raise InputError(f"{path}: line {skip + 1}: expected a header of distinct column "
+                         "names")
     try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
+        data = np.loadtxt(path, delimiter=",", skiprows=skip + 1, ndmin=2, dtype=np.float64,
+                          comments="#")
     except ValueError as exc:
         raise InputError(f"{path}: {exc} (counting from the first line after the header)"
                          ) from None
@@ -265,14 +272,16 @@ def _stack(parts: list[Any]) -> Any:
 
 def open_input(path: str | Path, mapping: Mapping[str, str] | None = None,
                angle_units: str | None = None, sensors: int | None = None,
-               default_units: str | None = None) -> xr.Dataset:
+               default_units: str | None = None, with_world: bool = False) -> xr.Dataset:
     """``path`` as a dataset of the recording layout (lazy where the format allows).
 
     ``mapping`` as in the module doc; ``angle_units`` "rad" or "deg", what the user says the
     file holds (a file's own ``units`` attribute that disagrees is refused);
     ``default_units`` what to assume when neither says (the configuration's
     ``table.angle_units``: a quatd recording says "rad", its angles are converted on
-    arrival); ``sensors`` the K the configuration expects (None: what the file has).
+    arrival); ``sensors`` the K the configuration expects (None: what the file has);
+    ``with_world``: keep a recording's ``world`` (what its daemon published; left out by
+    default, the correction makes its own).
     """
     import xarray as xr
 
@@ -318,7 +327,8 @@ def open_input(path: str | Path, mapping: Mapping[str, str] | None = None,
             ds[key] = ("time", col)
     if zds is not None:  # a recording: its other channels and attributes come along
         for name in zds.data_vars:
-            if name not in ds.variables and name not in m.values() and name != "world":
+            if name not in ds.variables and name not in m.values() and (
+                    with_world or name != "world"):
                 ds[name] = zds[name]
         ds.attrs.update(zds.attrs)
     return ds
