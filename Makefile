@@ -37,6 +37,8 @@ bench: $(STAMP)
 	$(PY) benchmarks/metrics_flood.py
 	$(PY) benchmarks/rigid.py
 	$(PY) benchmarks/modbus_framing.py
+	$(PY) benchmarks/offline.py
+	$(PY) benchmarks/record_roundtrip.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
@@ -46,6 +48,8 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/metrics_flood.py --quick
 	$(PY) benchmarks/rigid.py --quick
 	$(PY) benchmarks/modbus_framing.py --quick
+	$(PY) benchmarks/offline.py --quick
+	$(PY) benchmarks/record_roundtrip.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

@@ -9,7 +9,10 @@ round (best round of each):
   no math (the I/O floor);
 * ``correct (world)``: ``quatd correct archive -o out --keep none``: read accel and angles,
   the kernel, write world and status (about the bytes the copy writes);
-* ``correct (all)``: ``quatd correct`` as shipped: world and status and the inputs again;
+* ``correct (default)``: ``quatd correct`` as shipped (world, status and the input's
+  per-sample scalars: here none);
+* ``correct (all)``: ``--keep all``: world and status and the inputs written again (twice
+  the bytes the copy writes);
 * ``cluster``: ``correct (world)`` through a ``dask.distributed`` LocalCluster of 2
   workers reached by ``--scheduler tcp://127.0.0.1:PORT``; its output is checked equal,
   bit for bit, to the threaded one.
@@ -60,7 +63,11 @@ def make_archive(path: Path, samples: int, chunk: int) -> None:
             first = False
         else:
             ds[["accel", "angles"]].to_zarr(path, append_dim="time", consolidated=False)
-    zarr.consolidate_metadata(path)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Consolidated metadata")
+        zarr.consolidate_metadata(path)
 
 
 def timed(fn: Callable[[], object]) -> float:
@@ -109,6 +116,7 @@ def main(argv: list[str] | None = None) -> dict:
 
         paths = {"copy": copy,
                  "correct (world)": lambda: correct("none", "world.zarr"),
+                 "correct (default)": lambda: correct("t,seq,recv_ns", "default.zarr"),
                  "correct (all)": lambda: correct("all", "all.zarr")}
         best: dict[str, float] = {}
         for _ in range(args.rounds):
@@ -142,4 +150,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(0 if main()["cluster_equal"] else 1)

@@ -180,4 +180,9 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    res = main()
+    trip = res["round_trip"]
+    ok = (trip["recorded_samples"] == trip["sent"] and res["plain"]["lost"] == 0
+          and res["record"]["lost"] == 0
+          and all(trip[k]["bit_for_bit"] for k in ("replay_blf", "replay_zarr", "correct")))
+    sys.exit(0 if ok else 1)

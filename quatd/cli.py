@@ -281,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chunk", type=int, help="time rows per chunk")
     p.add_argument("--keep", metavar="VARS",
                    help="the input's variables the output carries beside world and status: "
-                        "all (default), none, or a list (t,seq,accel)")
+                        "none, all, or a list (accel,angles); default t,seq,recv_ns (the "
+                        "inputs stay in their file, named by the source_file attribute)")
     p.add_argument("--threads", type=int, help="threads (per worker with --workers)")
     p.add_argument("--workers", type=int, help="a local Dask cluster of this many processes")
     p.add_argument("--scheduler", help="a Dask distributed scheduler, tcp://HOST:8786")

@@ -263,3 +263,15 @@ def test_a_distributed_cluster_gives_the_same_output(tmp_path: Path) -> None:
     for name in ("world", "status"):
         assert np.array_equal(a[name][...], b[name][...], equal_nan=True)
     assert a["world"].dtype == np.float32
+
+
+def test_keep_says_what_the_output_carries_of_its_input(tmp_path: Path, capsys) -> None:
+    acc, ang = _data(n=200, k=1)
+    p = _files(tmp_path, acc, np.degrees(ang))
+    base = ["correct", str(p["csv"]), "--angle-units", "deg", "--no-progress"]
+    assert main([*base, "-o", str(tmp_path / "d.zarr")]) == 0
+    assert set(xr.open_zarr(tmp_path / "d.zarr").data_vars) == {"world", "status", "t"}
+    assert main([*base, "-o", str(tmp_path / "a.zarr"), "--keep", "all"]) == 0
+    assert {"accel", "angles", "t"} <= set(xr.open_zarr(tmp_path / "a.zarr").data_vars)
+    assert main([*base, "-o", str(tmp_path / "b.zarr"), "--keep", "accel,bogus"]) == 2
+    assert "--keep: no variable 'bogus'" in capsys.readouterr().err

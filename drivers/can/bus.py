@@ -56,15 +56,13 @@ class BusHandle:
                             self.name, exc)
 
     def _raise_rcvbuf(self) -> None:
-        sock = getattr(self.bus, "socket", None)
-        mc = getattr(self.bus, "_multicast", None)
-        sock = sock or getattr(mc, "_socket", None)
-        if sock is None:
-            return
         try:
-            self.counters["rcvbuf"] = set_rcvbuf(sock, self.rcvbuf)
+            granted = raise_rcvbuf(self.bus, self.rcvbuf)
         except OSError as exc:
             log.warning("%s: could not raise the receive buffer: %s", self.name, exc)
+            return
+        if granted is not None:
+            self.counters["rcvbuf"] = granted
 
     def get(self) -> can.BusABC | None:
         """The bus, reopening it when its backoff has passed; None while it is down."""
@@ -99,3 +97,12 @@ class BusHandle:
             except Exception as exc:
                 log.debug("%s: shutdown: %s", self.name, exc)
             self.bus = None
+
+
+def raise_rcvbuf(bus: can.BusABC, size: int) -> int | None:
+    """Ask for a ``size``-byte receive buffer on ``bus``'s socket (socketcan, udp_multicast);
+    what the kernel granted, or None for a bus without one.  ``OSError`` if refused."""
+    sock = getattr(bus, "socket", None)
+    mc = getattr(bus, "_multicast", None)
+    sock = sock or getattr(mc, "_socket", None)
+    return None if sock is None else set_rcvbuf(sock, size)

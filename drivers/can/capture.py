@@ -18,12 +18,14 @@ import signal
 import sys
 
 import can
+from quatd.drivers.can.bus import raise_rcvbuf
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="quatd.drivers.can.capture")
     ap.add_argument("--bus", required=True, help="python-can bus keywords, JSON")
     ap.add_argument("--out", required=True, help="the log file (format by suffix)")
+    ap.add_argument("--rcvbuf", type=int, default=32 << 20, help="receive buffer, bytes")
     args = ap.parse_args(argv)
     stop = False
 
@@ -36,6 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     n = 0
     try:
         with can.Bus(**json.loads(args.bus)) as bus, can.Logger(args.out) as logger:
+            # a frame arrives every ~120 µs at 8 kHz: the buffer rides out a slow write
+            raise_rcvbuf(bus, args.rcvbuf)
             print("ready", flush=True)
             while not stop:
                 msg = bus.recv(0.2)

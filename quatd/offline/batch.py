@@ -39,6 +39,8 @@ from quatd.offline.formats import (
 
 log = logging.getLogger("quatd.offline")
 MARKER = ".done"
+#: what an output carries of its input by default beside world and status
+DEFAULT_KEEP = ("t", "seq", "recv_ns")
 
 
 @dataclass
@@ -62,8 +64,9 @@ class Job:
     threads: int | None = None
     workers: int | None = None
     scheduler: str | None = None
-    #: the input's variables the output carries beside world and status (None: all)
-    keep: list[str] | None = None
+    #: the input's variables the output carries beside world and status (None: all; the
+    #: default: its per-sample scalars, t, seq, recv_ns: the inputs stay in their file)
+    keep: list[str] | None = field(default_factory=lambda: list(DEFAULT_KEEP))
     resume: bool = False
     overwrite: bool = False
     progress: bool = False
@@ -187,12 +190,13 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
         out = correct_dataset(ds.drop_vars("world", errors="ignore"), order, mount, gravity,
                               acc_lim, ang_lim)
         if job.keep is not None:
-            unknown = [v for v in job.keep if v not in ds.data_vars]
+            wanted = [v for v in job.keep if v in ds.data_vars or v not in DEFAULT_KEEP]
+            unknown = [v for v in wanted if v not in ds.data_vars]
             if unknown:
                 raise InputError(f"--keep: no variable {unknown[0]!r} (the input has "
                                  f"{', '.join(map(str, ds.data_vars))})")
-            out = out[["world", "status", *(v for v in job.keep if v not in ("world",
-                                                                             "status"))]]
+            out = out[["world", "status", *(v for v in wanted if v not in ("world",
+                                                                           "status"))]]
     except (InputError, DatasetError) as exc:
         return Outcome(src, dst, "input-error", _named(src, exc))
     from quatd import __version__
@@ -316,8 +320,8 @@ def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
     assembler limits and ``[offline] map``)."""
     from quatd.offline.formats import parse_mapping
 
-    keep = None if args.keep in (None, "all") else [
-        v for v in args.keep.split(",") if v and v != "none"]
+    keep = (list(DEFAULT_KEEP) if args.keep is None else None if args.keep == "all"
+            else [v for v in args.keep.split(",") if v and v != "none"])
     job = Job(inputs=[Path(p) for p in args.inputs], out=Path(args.out), fmt=args.format,
               keep=keep,
               chunk=args.chunk, threads=args.threads, workers=args.workers,
