@@ -178,3 +178,40 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
     assert ds.sizes["time"] >= sent > 4000
     assert np.array_equal(seq, np.arange(len(seq)))
     assert {ds[v].shape[0] for v in ds.data_vars} == {len(seq)}
+
+
+def test_the_rigid_body_channels_are_recorded_and_made_again_offline_bit_for_bit(
+        tmp_path: Path) -> None:
+    """A rigid-body run (noisy sensors against a tight residual limit: some samples
+    flagged and held; NaN readings skipped by the fit), recorded with blocks of 64;
+    ``quatd correct`` on the recording runs the stage over chunks of 1000 rows, its state
+    carried from chunk to chunk: the same dof, omega, lever, residual, inconsistent and
+    status, bit for bit."""
+    data = {"table": {"sensors": 4, "block_size": 64, "sample_rate_hz": 2048.0,
+                      "gravity": 1.0, "position": [[0.75, 0.75, -0.5], [-0.75, 0.75, -0.5],
+                                                   [-0.75, -0.75, -0.5],
+                                                   [0.75, -0.75, -0.5]]},
+            "rigid_body": {"enabled": True, "residual_limit": 0.0025, "hold_s": 0.01,
+                           "channels": ["dof", "omega", "lever", "residual"]},
+            "source": [{"driver": "sim", "realtime": False, "duration_s": 2.0,
+                        "rigid": True, "gravity": 1.0, "rotation_f_high_hz": 2.0,
+                        "nan_prob": 0.001, "noise": 0.001}],
+            "sink": [{"driver": "memory"},
+                     {"driver": "record", "path": str(tmp_path / "rec.zarr"),
+                      "chunk": 1000}]}
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    p.run(max_seconds=60)
+    p.close()
+    live = p.sinks[0].arrays()
+    assert (live["status"] & Status.INVALID_INPUT).any()
+    flagged = (live["status"] & Status.SENSOR_INCONSISTENT) != 0
+    assert 0 < flagged.sum() < len(flagged) / 2, flagged.sum()
+    assert main(["correct", str(tmp_path / "rec.zarr"), "-o", str(tmp_path / "off.zarr"),
+                 "--chunk", "1000", "--no-progress"]) == 0
+    off = xr.open_zarr(tmp_path / "off.zarr")
+    assert off["dof"].dims == ("time", "dof_0") and list(off["dof_0"].values) == [
+        "x", "y", "z", "rx", "ry", "rz"]
+    for name in ("world", "status", "dof", "omega", "lever", "residual", "inconsistent"):
+        assert np.array_equal(off[name].values, live[name], equal_nan=True), name

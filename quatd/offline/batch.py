@@ -64,6 +64,9 @@ class Job:
     threads: int | None = None
     workers: int | None = None
     scheduler: str | None = None
+    #: ``(table, [rigid_body])`` of a configuration whose rigid-body stage is on: its
+    #: channels are computed too (None: a recording's own, when its stage was on)
+    rigid: tuple[Any, Any] | None = None
     #: the input's variables the output carries beside world and status (None: all; the
     #: default: its per-sample scalars, t, seq, recv_ns: the inputs stay in their file)
     keep: list[str] | None = field(default_factory=lambda: list(DEFAULT_KEEP))
@@ -189,14 +192,19 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
         order, mount, gravity, acc_lim, ang_lim = settings(job, ds)
         out = correct_dataset(ds.drop_vars("world", errors="ignore"), order, mount, gravity,
                               acc_lim, ang_lim)
+        rigid = job.rigid or recorded_rigid(ds)
+        if rigid is not None:
+            from quatd.offline.rigid import rigid_channels
+
+            out = rigid_channels(out, *rigid)
         if job.keep is not None:
             wanted = [v for v in job.keep if v in ds.data_vars or v not in DEFAULT_KEEP]
             unknown = [v for v in wanted if v not in ds.data_vars]
             if unknown:
                 raise InputError(f"--keep: no variable {unknown[0]!r} (the input has "
                                  f"{', '.join(map(str, ds.data_vars))})")
-            out = out[["world", "status", *(v for v in wanted if v not in ("world",
-                                                                           "status"))]]
+            made = ["world", "status", *(v for v in rigid_names(rigid) if v in out)]
+            out = out[[*made, *(v for v in wanted if v not in made)]]
     except (InputError, DatasetError) as exc:
         return Outcome(src, dst, "input-error", _named(src, exc))
     from quatd import __version__
@@ -260,6 +268,28 @@ def settings(job: Job, ds: Any) -> tuple[str, Any, float, float, float]:
     ang = job.angle_limit_deg if job.angle_limit_deg is not None else (
         assembler.angle_limit_deg if assembler else math.inf)
     return order, mount, gravity, acc, ang
+
+
+def recorded_rigid(ds: Any) -> tuple[Any, Any] | None:
+    """``(table, [rigid_body])`` of a recording whose daemon ran the rigid-body stage."""
+    if "configuration" not in ds.attrs:
+        return None
+    from quatd.stream.config import Config
+
+    try:
+        cfg = Config.model_validate_json(ds.attrs["configuration"])
+    except ValueError as exc:
+        raise InputError(f"the recording's configuration attribute: {exc}") from None
+    return (cfg.table, cfg.rigid_body) if cfg.rigid_body.enabled else None
+
+
+def rigid_names(rigid: tuple[Any, Any] | None) -> list[str]:
+    """The channels the rigid-body stage of ``rigid`` adds (none when None)."""
+    if rigid is None:
+        return []
+    from quatd.stream.rigid import RigidBodyStage
+
+    return [s.name for s in RigidBodyStage.channels(rigid[1], rigid[0])]
 
 
 def _named(src: Path, exc: Exception) -> str:
@@ -337,6 +367,8 @@ def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
         job.accel_limit = cfg.assembler.accel_limit
         job.angle_limit_deg = cfg.assembler.angle_limit_deg
         job.mapping = parse_mapping(cfg.offline.map)
+        if cfg.rigid_body.enabled:
+            job.rigid = (cfg.table, cfg.rigid_body)
     if args.order:
         job.order = args.order
     if args.angle_units:
