@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="what an existing store becomes (default append)")
     p.add_argument("--capture", metavar="FILE",
                    help="also capture every CAN source's bus into this python-can log "
-                        "(.blf, .log, .asc, ...)")
+                        "(BLF unless the name ends .log, .asc, .trc, .csv or .mf4)")
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_record)

@@ -84,6 +84,7 @@ def record(config: str, out: str, seconds: float | None = None, chunk: int | Non
             return 2
         for i, bus in enumerate(buses):
             p = Path(capture)
+            p = p if p.suffix else p.with_suffix(".blf")  # BLF unless the name says
             path = p if len(buses) == 1 else p.with_name(f"{p.stem}-{i + 1}{p.suffix}")
             captures.append(_start_capture(bus, str(path)))
     try:
