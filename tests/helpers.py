@@ -23,6 +23,17 @@ def sim_pipeline(table: dict[str, Any] | None = None, sim: dict[str, Any] | None
     return p
 
 
+def run_config(data: dict[str, Any]) -> tuple[Pipeline, dict]:
+    """Validate ``data``, run its pipeline to the end (finite sources), close it; returns
+    the pipeline and its first sink's arrays (a memory sink's: what was published)."""
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    p.run(max_seconds=60)
+    p.close()
+    return p, p.sinks[0].arrays()
+
+
 def run_sim(**kw: Any) -> tuple[Pipeline, dict, dict]:
     """Run to completion; returns the pipeline, the sink's arrays and the truth for them."""
     p = sim_pipeline(**kw)

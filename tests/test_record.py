@@ -20,6 +20,7 @@ from quatd.stream.config import validate
 from quatd.stream.pipeline import Pipeline
 from quatd.stream.status import Status
 from tests.faults import ROOT, QuatdProcess, sim_config
+from tests.helpers import run_config
 
 
 def _pipeline(tmp: Path, join: str = "seq", sim_keys: dict | None = None,
@@ -199,12 +200,7 @@ def test_the_rigid_body_channels_are_recorded_and_made_again_offline_bit_for_bit
             "sink": [{"driver": "memory"},
                      {"driver": "record", "path": str(tmp_path / "rec.zarr"),
                       "chunk": 1000}]}
-    cfg, opts = validate(data)
-    p = Pipeline.from_config(cfg, opts)
-    p.open()
-    p.run(max_seconds=60)
-    p.close()
-    live = p.sinks[0].arrays()
+    _, live = run_config(data)
     assert (live["status"] & Status.INVALID_INPUT).any()
     flagged = (live["status"] & Status.SENSOR_INCONSISTENT) != 0
     assert 0 < flagged.sum() < len(flagged) / 2, flagged.sum()

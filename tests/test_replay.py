@@ -21,6 +21,7 @@ from quatd.cli import main
 from quatd.stream.config import TableConfig, validate
 from quatd.stream.pipeline import Pipeline
 from quatd.stream.status import Status
+from tests.helpers import run_config
 
 
 def _config(tmp: Path, data: dict) -> Path:
@@ -38,12 +39,7 @@ def test_a_recording_replays_to_what_was_published_bit_for_bit(tmp_path: Path) -
                         "nan_prob": 0.001}],
             "sink": [{"driver": "memory"},
                      {"driver": "record", "path": str(tmp_path / "live.zarr")}]}
-    cfg, opts = validate(data)
-    p = Pipeline.from_config(cfg, opts)
-    p.open()
-    p.run(max_seconds=60)
-    p.close()
-    live = p.sinks[0].arrays()
+    _, live = run_config(data)
     assert (live["status"] & Status.INVALID_INPUT).any()
     config = _config(tmp_path, {**data, "sink": [{"driver": "memory"}]})
     assert main(["replay", str(tmp_path / "live.zarr"), "--config", str(config), "--speed",

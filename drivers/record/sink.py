@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from quatd.stream.block import Block
-from quatd.stream.config import Strict, TableConfig
+from quatd.stream.config import ConfigPath, Strict, TableConfig
 from quatd.stream.plugins import Sink
 from quatd.stream.support import throttled
 
@@ -50,8 +50,8 @@ class RecordSink(Sink):
     """Record every block's rows, every channel, into the Zarr store at ``path``."""
 
     class Config(Strict):
-        #: the Zarr store (a folder; created, parents too)
-        path: str = Field(min_length=1)
+        #: the Zarr store (a folder; created, parents too; relative to the configuration)
+        path: ConfigPath
         #: rows per Zarr chunk (along time): a crash loses at most the chunk being filled
         chunk: int = Field(16384, ge=64, le=1 << 22)
         #: what an existing store at ``path`` becomes: appended to (the same layout only),
@@ -63,13 +63,6 @@ class RecordSink(Sink):
         restart_s: float = Field(1.0, gt=0, le=3600)
         #: seconds the writer may take to write what it holds when the daemon stops
         close_timeout_s: float = Field(30.0, gt=0, le=3600)
-
-        @field_validator("path")
-        @classmethod
-        def _path(cls, v: str, info: Any) -> str:
-            base = (info.context or {}).get("base_dir")
-            p = Path(v).expanduser()
-            return str(p if p.is_absolute() or not base else Path(base) / p)
 
     @classmethod
     def endpoint(cls, options: Config) -> str | None:

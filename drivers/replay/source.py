@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field
 
-from quatd.stream.config import MAP_KEY, MAP_KEYS_SAID, Strict, TableConfig
+from quatd.stream.config import ConfigPath, FileMap, Strict, TableConfig
 from quatd.stream.plugins import Readings, Source
 
 
@@ -36,31 +36,16 @@ class ReplaySource(Source):
 
     class Config(Strict):
         #: the recording or file (relative to the configuration file)
-        path: str = Field(min_length=1)
+        path: ConfigPath
         #: 1.0: the recorded pace; 2.0 twice as fast; 0: as fast as the pipeline goes
         speed: float = Field(1.0, ge=0.0, le=1000.0)
         #: for a file that is not a quatd recording: which column / dataset holds what
         #: (``[offline] map``'s vocabulary)
-        map: dict[str, str] = Field(default_factory=dict)
+        map: FileMap = Field(default_factory=dict)
         #: the file's angle units when it does not say (default: the table's)
         angle_units: Literal["rad", "deg"] | None = None
         #: rows read from the file at a time
         read_rows: int = Field(65536, ge=256, le=1 << 24)
-
-        @field_validator("path")
-        @classmethod
-        def _path(cls, v: str, info: Any) -> str:
-            base = (info.context or {}).get("base_dir")
-            p = Path(v).expanduser()
-            return str(p if p.is_absolute() or not base else Path(base) / p)
-
-        @field_validator("map")
-        @classmethod
-        def _keys(cls, v: dict[str, str]) -> dict[str, str]:
-            bad = [k for k in v if not MAP_KEY.fullmatch(k)]
-            if bad:
-                raise ValueError(f"{bad[0]!r}: {MAP_KEYS_SAID}")
-            return v
 
     @classmethod
     def endpoint(cls, options: Config) -> str | None:

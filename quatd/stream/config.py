@@ -26,7 +26,16 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from quatd.rotation.conventions import ORDERS
 from quatd.stream.block import MAX_BLOCK
@@ -184,21 +193,31 @@ MAP_KEYS_SAID = ("expected accel, accel.<k>.<x|y|z>, attitude, attitude.<roll|pi
                  "seq or status")
 
 
+def _map_keys(v: dict[str, str]) -> dict[str, str]:
+    bad = [k for k in v if not MAP_KEY.fullmatch(k)]
+    if bad:
+        raise ValueError(f"{bad[0]!r}: {MAP_KEYS_SAID}")
+    return v
+
+
+def _relative_to_config(v: str, info: ValidationInfo) -> str:
+    base = (info.context or {}).get("base_dir")
+    p = Path(v).expanduser()
+    return str(p if p.is_absolute() or not base else Path(base) / p)
+
+
+#: which column / dataset / variable of a file holds what, in the drivers' vocabulary:
+#: ``"accel.0.x" = "ax0"``, ``"attitude.roll" = "roll_deg"``, ``accel = "/data/acc"``,
+#: ``t``, ``seq``, ``status`` (``quatd.offline.formats``)
+FileMap = Annotated[dict[str, str], AfterValidator(_map_keys)]
+#: a path in a driver's section: relative to the configuration file's folder
+ConfigPath = Annotated[str, Field(min_length=1), AfterValidator(_relative_to_config)]
+
+
 class OfflineConfig(Strict):
     """``quatd correct``'s reading of files that are not quatd recordings."""
 
-    #: which column / dataset / variable holds what, in the drivers' vocabulary:
-    #: ``"accel.0.x" = "ax0"``, ``"attitude.roll" = "roll_deg"``, ``accel = "/data/acc"``,
-    #: ``t``, ``seq``, ``status`` (``quatd.offline.formats``)
-    map: dict[str, str] = Field(default_factory=dict)
-
-    @field_validator("map")
-    @classmethod
-    def _keys(cls, v: dict[str, str]) -> dict[str, str]:
-        bad = [k for k in v if not MAP_KEY.fullmatch(k)]
-        if bad:
-            raise ValueError(f"{bad[0]!r}: {MAP_KEYS_SAID}")
-        return v
+    map: FileMap = Field(default_factory=dict)
 
 
 class RigidBodyConfig(Strict):
