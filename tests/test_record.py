@@ -129,10 +129,11 @@ def test_a_store_of_another_layout_is_refused_by_name(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"rec.zarr: .*(accel|sensors)"):
         q.open()
     q.close()
-    data["sink"][0]["if_exists"] = "fail"
-    cfg, opts = validate(data)
-    with pytest.raises(RuntimeError, match="a recording exists"):
-        Pipeline.from_config(cfg, opts).open()
+    data["sink"][0]["if_exists"] = "fail"  # refused before anything opens
+    from quatd.stream.config import ConfigError
+
+    with pytest.raises(ConfigError, match="holds a recording"):
+        validate(data)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
@@ -211,3 +212,21 @@ def test_the_rigid_body_channels_are_recorded_and_made_again_offline_bit_for_bit
         "x", "y", "z", "rx", "ry", "rz"]
     for name in ("world", "status", "dof", "omega", "lever", "residual", "inconsistent"):
         assert np.array_equal(off[name].values, live[name], equal_nan=True), name
+
+
+def test_check_config_refuses_a_store_the_writer_could_not_open(tmp_path: Path) -> None:
+    from quatd.stream.config import ConfigError
+
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "old.zarr").mkdir()
+    (tmp_path / "old.zarr" / "zarr.json").write_text("{}")
+    cases = {str(tmp_path / "file"): "is a file, a Zarr store is a folder",
+             str(tmp_path / "file" / "r.zarr"): "cannot be created",
+             str(tmp_path / "old.zarr"): "holds a recording (if_exists = 'fail')"}
+    for path, said in cases.items():
+        data = {"source": [{"driver": "sim"}],
+                "sink": [{"driver": "record", "path": path, "if_exists": "fail"}]}
+        with pytest.raises(ConfigError) as err:
+            validate(data)
+        assert any(p.startswith("sink.0.path: ") and said in p for p in err.value.problems), (
+            err.value.problems)

@@ -233,3 +233,16 @@ def test_the_bench_driven_by_a_recording_compares_with_its_world(tmp_path: Path)
     assert res["sensors"] == 2 and res["sample_rate_hz"] == 1024.0
     assert res["samples_sent"] == 1536 and res["samples_lost"] == 0
     assert res["max_error"] < 1e-12, res["max_error"]  # float64 datagrams: the same numbers
+
+
+def test_check_config_refuses_a_replay_file_it_cannot_read(tmp_path: Path) -> None:
+    from quatd.stream.config import ConfigError
+
+    (tmp_path / "notes.txt").write_text("x")
+    for path, said in ((tmp_path / "none.zarr", "no such file"),
+                       (tmp_path / "notes.txt", "unknown format '.txt'")):
+        with pytest.raises(ConfigError) as err:
+            validate({"source": [{"driver": "replay", "path": str(path)}],
+                      "sink": [{"driver": "memory"}]})
+        assert any(p.startswith("source.0.path: ") and said in p
+                   for p in err.value.problems), err.value.problems

@@ -68,6 +68,21 @@ class RecordSink(Sink):
     def endpoint(cls, options: Config) -> str | None:
         return str(Path(options.path).resolve())
 
+    @classmethod
+    def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
+        """What would stop the writer at start: a path that cannot become a store."""
+        p = Path(options.path)
+        if p.exists() and not p.is_dir():
+            return [f"path: {p} is a file, a Zarr store is a folder"]
+        if (p / "zarr.json").exists() and options.if_exists == "fail":
+            return [f"path: {p} holds a recording (if_exists = 'fail')"]
+        parent = next((a for a in p.parents if a.exists()), None)
+        if not p.exists() and (parent is None or not parent.is_dir()):
+            return [f"path: {p} cannot be created: {parent} is not a folder"]
+        if not os.access(p if p.exists() else parent, os.W_OK):
+            return [f"path: {p if p.exists() else parent} is not writable"]
+        return []
+
     def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         self.specs = list(self.channels.values())

@@ -55,6 +55,12 @@ class ReplaySource(Source):
     def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
         if not Path(options.path).exists():
             return [f"path: {options.path}: no such file"]
+        from quatd.offline.formats import InputError, kind_of
+
+        try:
+            kind_of(Path(options.path))
+        except InputError as exc:
+            return [f"path: {exc}"]
         return []
 
     def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
