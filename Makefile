@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test,offline]'
+	$(PY) -m pip install --quiet -e '.[test,offline,view]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -39,6 +39,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/modbus_framing.py
 	$(PY) benchmarks/offline.py
 	$(PY) benchmarks/record_roundtrip.py
+	$(PY) benchmarks/view.py
 
 bench-quick: $(STAMP)
 	$(PY) benchmarks/kernel.py --quick
@@ -50,6 +51,7 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/modbus_framing.py --quick
 	$(PY) benchmarks/offline.py --quick
 	$(PY) benchmarks/record_roundtrip.py --quick
+	$(PY) benchmarks/view.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

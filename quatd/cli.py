@@ -5,6 +5,8 @@
                                    run it with a record sink added (a Zarr recording)
     quatd replay FILE --config FILE [--speed X] [--record DIR]
                                    run its pipeline on a recording or a CAN log
+    quatd view --config FILE [--listen 127.0.0.1:8088]
+                                   a live web page of the running daemon's stream
     quatd check-config FILE [--explain]
                                    exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
@@ -44,6 +46,17 @@ def _replay(args: argparse.Namespace) -> int:
 
     logs.setup(args.log_level)
     return replay(args.file, args.config, args.speed, args.record)
+
+
+def _view(args: argparse.Namespace) -> int:
+    try:
+        from quatd.view.server import serve
+    except ImportError as exc:
+        print(f"view: needs the view extra (pip install 'quatd[view]'): {exc}",
+              file=sys.stderr)
+        return 1
+    logs.setup(args.log_level)
+    return serve(args.config, args.listen, args.seconds)
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -212,6 +225,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_replay)
+
+    p = sub.add_parser("view", help="a live web page of a running daemon's stream (strip "
+                                    "charts, status bits, latency)")
+    p.add_argument("--config", required=True, help="the running daemon's configuration")
+    p.add_argument("--listen", default="127.0.0.1:8088",
+                   help="where the page is served (default 127.0.0.1:8088; port 0: any)")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: at SIGTERM)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_view)
 
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file")

@@ -295,10 +295,18 @@ def _correct(sc: Scenario, argv: list[str], command: str) -> None:
     assert list(out.glob("*.done")) if out.is_dir() else out.exists(), (command, r.stdout)
 
 
+def _view(sc: Scenario, argv: list[str], command: str) -> None:
+    config = argv[argv.index("--config") + 1]
+    sc.daemon(config)
+    argv = _set(_set(argv, "--listen", "127.0.0.1:0"), "--seconds", "3")
+    r = sc.run_once(argv, timeout=60)
+    assert r.returncode == 0 and "view on http://127.0.0.1:" in r.stdout, (command, r.stderr)
+
+
 RUNNERS = {"check-config": _check_config, "run": _run, "status": _status,
            "bench hil": _bench, "demo": _demo, "quatd.client": _client,
            "quatd.drivers.modbus.controller": _modbus_controller, "record": _record,
-           "replay": _replay, "correct": _correct}
+           "replay": _replay, "correct": _correct, "view": _view}
 
 
 def test_the_documents_name_commands():

@@ -32,4 +32,6 @@ def demo(seconds: float = 8.0, out: Path = Path("quatd-demo")) -> int:
           and res["dof_angular_max_error"] <= 0.01 * res["peak_angular_acceleration"])
     print("result: every sample corrected to the simulator's truth" if ok else
           "result: LOSS OR ERROR — see the figures above")
+    print("\nto watch a running daemon live in a browser: quatd run --config config/sim.toml, "
+          "then quatd view --config config/sim.toml and open http://127.0.0.1:8088/")
     return 0 if ok else 1

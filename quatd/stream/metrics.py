@@ -77,6 +77,11 @@ class Histogram:
         idx = int(np.searchsorted(np.cumsum(self.counts), max(rank, 1)))
         return float(self.edges_ns[min(idx, self.BINS - 1)])
 
+    def bins_us(self) -> list[list[float]]:
+        """The non-empty bins as ``[upper edge µs, count]``, in order (for a plot)."""
+        return [[round(float(self.edges_ns[i]) / 1e3, 3), c]
+                for i, c in enumerate(self.counts) if c]
+
     def summary_us(self) -> dict[str, float]:
         """``{"p50", "p99", "p999", "max", "count"}`` in microseconds (count is a number)."""
         return {"p50": self.percentile(50) / 1e3, "p99": self.percentile(99) / 1e3,

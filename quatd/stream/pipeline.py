@@ -291,6 +291,8 @@ class Pipeline:
             "sinks": [dict(s.counters, driver=type(s).__name__) for s in self.sinks],
             "block_time_us": self.block_hist.summary_us(),
             "latency_us": self.latency_hist.summary_us(),
+            #: the latency histogram's non-empty bins, [upper edge µs, count] (the view)
+            "latency_bins_us": self.latency_hist.bins_us(),
         }
 
 
