@@ -48,13 +48,17 @@ def _replay(args: argparse.Namespace) -> int:
     return replay(args.file, args.config, args.speed, args.record)
 
 
+def _missing_extra(command: str, extra: str, exc: ImportError) -> int:
+    print(f"{command}: needs the {extra} extra (pip install 'quatd[{extra}]'): {exc}",
+          file=sys.stderr)
+    return 1
+
+
 def _view(args: argparse.Namespace) -> int:
     try:
         from quatd.view.server import serve
     except ImportError as exc:
-        print(f"view: needs the view extra (pip install 'quatd[view]'): {exc}",
-              file=sys.stderr)
-        return 1
+        return _missing_extra("view", "view", exc)
     logs.setup(args.log_level)
     return serve(args.config, args.listen, args.seconds)
 
@@ -160,9 +164,7 @@ def _correct(args: argparse.Namespace) -> int:
         from quatd.offline.batch import job_from_args, run, summary
         from quatd.offline.formats import InputError
     except ImportError as exc:
-        print(f"correct: needs the offline extra (pip install 'quatd[offline]'): {exc}",
-              file=sys.stderr)
-        return 1
+        return _missing_extra("correct", "offline", exc)
     cfg = None
     if args.config:
         from quatd.stream.config import ConfigError, load_config

@@ -163,14 +163,12 @@ def _replay_can_log(path: Path, config: str, speed: float, section: dict | None)
     from quatd.drivers.can.layout import compile_layouts
     from quatd.drivers.can.peer import ensure_multicast_route
     from quatd.drivers.peer import free_port
-    from quatd.stream.config import ConfigError, load_config
+    from quatd.stream.config import load_config_or_log
 
-    try:
-        cfg, options = load_config(config)
-    except ConfigError as exc:
-        for p in exc.problems:
-            log.error("%s: %s", config, p)
+    loaded = load_config_or_log(config, log)
+    if loaded is None:
         return 2
+    cfg, options = loaded
     can_sources = [i for i, s in enumerate(cfg.source) if s.driver == "can"]
     if not can_sources:
         log.error("replay: %s is a CAN log but %s has no CAN source", path, config)

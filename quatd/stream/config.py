@@ -18,6 +18,7 @@ strings, all of them.
 from __future__ import annotations
 
 import ipaddress
+import logging
 import math
 import re
 import tomllib
@@ -512,3 +513,16 @@ def load_config(path: str | Path,
     if amend is not None:
         data = amend(data)
     return validate(data, str(p), base_dir=p.parent)
+
+
+def load_config_or_log(path: str | Path, log: logging.Logger,
+                       amend: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
+                       ) -> tuple[Config, dict] | None:
+    """``load_config``, every problem logged as ``path: key.path: message``; None when the
+    file has any (the caller exits 2)."""
+    try:
+        return load_config(path, amend)
+    except ConfigError as exc:
+        for p in exc.problems:
+            log.error("%s: %s", path, p)
+        return None

@@ -114,15 +114,13 @@ def serve(config: str, listen: str = "127.0.0.1:8088", seconds: float | None = N
     """Run the view for the daemon of ``config``; the exit code (2: the configuration,
     1: the daemon or the port)."""
     from quatd.service.control import default_socket_path, query
-    from quatd.stream.config import ConfigError, load_config
+    from quatd.stream.config import load_config_or_log
     from quatd.wire.netaddr import parse_address
 
-    try:
-        cfg, options = load_config(config)
-    except ConfigError as exc:
-        for p in exc.problems:
-            log.error("%s: %s", config, p)
+    loaded = load_config_or_log(config, log)
+    if loaded is None:
         return 2
+    cfg, options = loaded
     sinks = [{"address": options[("sink", i)].address,
               "publish": options[("sink", i)].publish}
              for i, s in enumerate(cfg.sink) if s.driver == "udp"]
