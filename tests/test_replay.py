@@ -199,6 +199,10 @@ def test_record_with_a_capture_then_replay_the_capture_bit_for_bit(
     assert proc.returncode == 0, err
     rec = xr.open_zarr(live)
     assert rec.sizes["time"] == n and np.array_equal(rec["seq"].values, np.arange(n)), err
+    import json
+
+    dbc = json.loads(rec.attrs["dbc"])  # the recording carries the map it was decoded by
+    assert set(dbc) == {"source.0", "sink.0"} and "BO_ 272 ACC_S0" in dbc["source.0"]
     again = tmp_path / "again.zarr"
     assert main(["replay", str(cap), "--config", str(config), "--record", str(again),
                  "--speed", "2"]) == 0

@@ -472,8 +472,8 @@ def provenance(cfg: Config, options: dict) -> dict[str, str]:
     for (kind, idx), opts in options.items():
         sections[f"{kind}.{idx}"] = {"driver": getattr(cfg, kind)[idx].driver,
                                      **opts.model_dump(mode="json")}
-        path = getattr(opts, "dbc", None)
-        if isinstance(path, str) and path and Path(path).is_file():
+        path = getattr(opts, "dbc", None)  # a CAN section's (a Path once validated)
+        if isinstance(path, (str, Path)) and str(path) and Path(path).is_file():
             dbc[f"{kind}.{idx}"] = Path(path).read_text(encoding="utf-8", errors="replace")
     return {
         "quatd_version": __version__,
