@@ -101,7 +101,6 @@ def test_a_writer_that_dies_is_restarted_and_appends(tmp_path: Path) -> None:
     rec.proc.wait(10)
     for _ in range(3):  # blocks while it is gone: dropped, counted
         p.step(0.05)
-    time.sleep(0.05)
     p.run(max_seconds=60)
     p.close()
     assert rec.counters["writer_exits"] == 1 and rec.counters["dropped"] > 0
@@ -165,8 +164,7 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    time.sleep(0.5)  # the writer, after a SIGKILL of the daemon, finishes on its own
-    end = time.monotonic() + 20
+    end = time.monotonic() + 20  # the writer, after a SIGKILL of the daemon, finishes alone
     while time.monotonic() < end:
         try:
             ds = xr.open_zarr(out, consolidated=False)

@@ -48,16 +48,16 @@ def test_a_recording_replays_to_what_was_published_bit_for_bit(tmp_path: Path) -
     assert np.array_equal(again["seq"].values, live["seq"])
     assert np.array_equal(again["world"].values, live["world"], equal_nan=True)
     assert np.array_equal(again["status"].values, live["status"])
-    # at the recorded pace, a second of it takes about a second
+    # at 3x the recorded pace: 3 s of samples arrive over 1 s (their receive times), no
+    # sooner (a paced source releases a sample when it is due) and not at 1x
     short = tmp_path / "short.zarr"
-    import time
-
-    t0 = time.monotonic()
     assert main(["replay", str(tmp_path / "again.zarr"), "--config", str(config), "--speed",
                  "3", "--record", str(short)]) == 0
-    took = time.monotonic() - t0
-    assert 0.9 < took < 6.0, took  # 3 s of samples at 3x the pace, plus start-up
-    assert xr.open_zarr(short).sizes["time"] == len(live["seq"])
+    paced = xr.open_zarr(short)
+    assert paced.sizes["time"] == len(live["seq"])
+    recv = paced["recv_ns"].values
+    span = (recv[-1] - recv[0]) / 1e9
+    assert 0.95 < span < 2.5, span
 
 
 class _LoggedBus:
@@ -192,7 +192,10 @@ def test_record_with_a_capture_then_replay_the_capture_bit_for_bit(
                     time.sleep(0.0002)
                 a = truth["angles"][s] * (1.0 / table.angle_scale)
                 sender.sample(s, s / 1024.0, truth["body"][s], *map(float, a))
-        time.sleep(0.5)
+        end = time.monotonic() + 30  # every sample taken in before the daemon is stopped
+        while (query(str(tmp_path / "q.ctl"))["counters"]["samples_out"] < n
+               and time.monotonic() < end):
+            time.sleep(0.05)
     finally:
         proc.send_signal(signal.SIGTERM)
         err = proc.communicate(timeout=60)[1]

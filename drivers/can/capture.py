@@ -7,7 +7,8 @@ SocketCAN socket sees every frame of the interface) whose frames, with their rec
 timestamps, go through ``can.Logger`` into FILE (the format by its suffix: ``.blf``
 (default), ``.log`` (candump), ``.asc``, ``.trc``, ``.csv``, ``.mf4``).  A separate process:
 python-can's per-frame work never shares the daemon's interpreter.  SIGTERM / SIGINT end
-it, the file closed properly; it prints ``{"frames": N}`` at the end.
+it, once the frames already queued are written and the file is closed; it prints
+``{"frames": N}`` at the end.
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
                 if msg is not None:
                     logger(msg)
                     n += 1
+            while (msg := bus.recv(0.0)) is not None:  # what was queued before the signal
+                logger(msg)
+                n += 1
     except (OSError, ValueError, can.CanError) as exc:
         print(f"capture {args.out}: {exc}", file=sys.stderr)
         return 1

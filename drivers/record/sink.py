@@ -34,6 +34,7 @@ import numpy as np
 from pydantic import Field
 
 from quatd.stream.block import Block
+from quatd.stream.channels import ChannelSpec
 from quatd.stream.config import ConfigPath, Strict, TableConfig
 from quatd.stream.plugins import Sink
 from quatd.stream.support import throttled
@@ -86,24 +87,21 @@ class RecordSink(Sink):
     def __init__(self, options: Config, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         self.specs = list(self.channels.values())
-        row = sum(np.dtype(s.dtype).itemsize * s.width for s in self.specs)
+        row = row_bytes(self.specs)
         self.rows_per_message = max(1, min(table.block_size, (MESSAGE_BYTES - HEADER) // row))
-        self.message = bytearray(HEADER + self.rows_per_message * row)
-        self.count_view = np.frombuffer(self.message, dtype=np.int64, count=1)
-        self.views: list[tuple[str, np.ndarray]] = []
-        off = HEADER
-        for s in self.specs:
-            size = np.dtype(s.dtype).itemsize * s.width * self.rows_per_message
-            self.views.append((s.name, np.frombuffer(self.message, dtype=s.dtype, count=(
-                self.rows_per_message * s.width), offset=off).reshape(
-                    self.rows_per_message, *s.shape)))
-            off += size
+        self.message, self.count_view, self.views = message_layout(self.specs,
+                                                                   self.rows_per_message)
+        #: per block slot, when a whole block fits one message: (message view, channel)
+        #: pairs copied with ``np.copyto`` (no slicing, no object per channel and block)
+        self.whole: list[list[tuple[np.ndarray, np.ndarray]] | None] = []
         self.queue_bytes = int(options.queue_s * table.sample_rate_hz * row) + len(
             self.message)
         #: what the recording says of itself beside its data (``attach``)
         self.attrs: dict[str, Any] = {"table_config": table.model_dump_json(),
                                       "rate_hz": table.sample_rate_hz}
         self.sock: socket.socket | None = None
+        #: a restarted writer's socket until it answers ``ok`` (never waited for)
+        self.starting: socket.socket | None = None
         self.proc: subprocess.Popen | None = None
         self.if_exists = options.if_exists
         self._restart_at = 0.0
@@ -115,12 +113,46 @@ class RecordSink(Sink):
         recording's attributes."""
         self.attrs.update(provenance)
 
+    def warm(self, block: Block) -> None:
+        while len(self.whole) <= block.slot:
+            self.whole.append(None)
+        if block.size <= self.rows_per_message:
+            self.whole[block.slot] = [(view[:block.size], block.channels[name])
+                                      for name, view in self.views]
+
     # -- the writer process ---------------------------------------------------------------
 
     def open(self) -> None:
-        self._start(first=True)
+        """Start the writer and wait for its answer: a store it cannot open fails here,
+        at start-up, naming why."""
+        self._spawn()
+        ours, self.starting = self.starting, None
+        ours.settimeout(max(10.0, self.options.close_timeout_s))
+        try:
+            reply = ours.recv(1 << 16).decode() or "the writer exited"
+        except OSError as exc:
+            reply = f"no answer from the writer ({exc})"
+        self._answered(ours, reply)
+        log.info("recording to %s (%d rows per chunk)", self.options.path,
+                 self.options.chunk)
 
-    def _start(self, first: bool = False) -> None:
+    def _answered(self, ours: socket.socket, reply: str, reap: bool = True) -> None:
+        """The writer's answer: take its socket, or raise with its reason (``reap``: wait
+        for it to exit, at start-up; a restart leaves that to the next attempt, which
+        looks whether it has)."""
+        if reply != "ok":
+            ours.close()
+            if reap:
+                self._reap()
+            raise RuntimeError(f"record {self.options.path}: {reply}")
+        ours.setblocking(False)
+        self.sock = ours
+        # the store exists now: a restarted writer appends to it, whatever if_exists said
+        self.if_exists = "append"
+
+    def _spawn(self) -> None:
+        """Start a writer and send it the header; its socket waits in ``starting`` (the
+        answer is read by ``open`` or, after a restart, by the block path when it comes)."""
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             for s, opt in ((ours, socket.SO_SNDBUF), (theirs, socket.SO_RCVBUF)):
@@ -145,22 +177,8 @@ class RecordSink(Sink):
                 "specs": [[s.name, s.dtype, [list(d) for d in s.labels], s.doc]
                           for s in self.specs], "attrs": self.attrs}
         ours.sendall(json.dumps(head, default=str).encode())
-        ours.settimeout(max(10.0, self.options.close_timeout_s))
-        try:
-            reply = ours.recv(1 << 16).decode() or "the writer exited"
-        except OSError as exc:
-            reply = f"no answer from the writer ({exc})"
-        if reply != "ok":
-            ours.close()
-            self._reap()
-            raise RuntimeError(f"record {self.options.path}: {reply}")
         ours.setblocking(False)
-        self.sock = ours
-        # the store exists now: a restarted writer appends to it, whatever if_exists said
-        self.if_exists = "append"
-        if first:
-            log.info("recording to %s (%d rows per chunk)", self.options.path,
-                     self.options.chunk)
+        self.starting = ours
 
     def _reap(self) -> None:
         if self.proc is not None:
@@ -185,20 +203,48 @@ class RecordSink(Sink):
 
     # -- the block path -------------------------------------------------------------------
 
+    def _restart(self) -> None:
+        """No writer: look for the answer of one starting, or start one when it is time.
+        Never waits (the block that called is dropped and counted meanwhile)."""
+        if self.starting is not None:
+            try:
+                reply = self.starting.recv(1 << 16).decode() or "the writer exited"
+            except BlockingIOError:
+                return  # still importing: the next block looks again
+            except OSError as exc:
+                reply = str(exc)
+            ours, self.starting = self.starting, None
+            try:
+                self._answered(ours, reply, reap=False)
+            except RuntimeError as exc:
+                throttled(log, self.counters, "start_errors", "%s", exc)
+                self._restart_at = time.monotonic() + self.options.restart_s
+            return
+        if time.monotonic() < self._restart_at:
+            return
+        self._restart_at = time.monotonic() + self.options.restart_s
+        if self.proc is not None and self.proc.poll() is None:
+            return  # the old writer is still finishing
+        self.proc = None
+        try:
+            self._spawn()
+        except Exception as exc:
+            throttled(log, self.counters, "start_errors", "record %s: %s",
+                      self.options.path, exc)
+
     def send(self, block: Block) -> None:
         n = block.n
         if self.sock is None:
             self.count("dropped", n)
-            if time.monotonic() >= self._restart_at:
-                self._restart_at = time.monotonic() + self.options.restart_s
-                if self.proc is not None and self.proc.poll() is None:
-                    return  # the old writer is still finishing
-                self.proc = None
-                try:
-                    self._start()
-                except Exception as exc:
-                    throttled(log, self.counters, "start_errors", "record %s: %s",
-                              self.options.path, exc)
+            self._restart()
+            return
+        whole = self.whole[block.slot] if block.slot < len(self.whole) else None
+        if whole is not None and n == block.size:  # the usual block: one message
+            self.count_view[0] = n
+            for dst, src in whole:
+                np.copyto(dst, src)
+            self._send(n, n)
+            self.counters["blocks"] += 1
             return
         chans = block.channels
         per = self.rows_per_message
@@ -207,19 +253,29 @@ class RecordSink(Sink):
             self.count_view[0] = m
             for name, view in self.views:
                 view[:m] = chans[name][start:start + m]
-            try:
-                self.sock.send(self.message)
-            except BlockingIOError:  # the writer is behind: drop, never wait
-                self.count("dropped", m)
-                continue
-            except OSError as exc:
-                self.count("dropped", n - start)
-                self._lost_writer(exc.strerror or str(exc))
+            if not self._send(m, n - start):
                 return
-            self.counters["samples"] += m
         self.counters["blocks"] += 1
 
+    def _send(self, m: int, left: int) -> bool:
+        """Send the message of ``m`` rows; False when the writer is gone (the ``left``
+        rows of the block not sent are dropped and counted)."""
+        try:
+            self.sock.send(self.message)
+        except BlockingIOError:  # the writer is behind: drop, never wait
+            self.count("dropped", m)
+            return True
+        except OSError as exc:
+            self.count("dropped", left)
+            self._lost_writer(exc.strerror or str(exc))
+            return False
+        self.counters["samples"] += m
+        return True
+
     def close(self) -> None:
+        if self.starting is not None:
+            self.starting.close()  # a writer that never answered: its EOF
+            self.starting = None
         if self.sock is not None:
             with contextlib.suppress(OSError):
                 self.sock.shutdown(socket.SHUT_WR)  # the writer's EOF: write, consolidate
@@ -230,6 +286,24 @@ class RecordSink(Sink):
             self.sock.close()
             self.sock = None
         self._reap()
+
+
+def row_bytes(specs: list[ChannelSpec]) -> int:
+    """Bytes of one sample of every channel in a message."""
+    return sum(np.dtype(s.dtype).itemsize * s.width for s in specs)
+
+
+def message_layout(specs: list[ChannelSpec], rows: int
+                   ) -> tuple[bytearray, np.ndarray, list[tuple[str, np.ndarray]]]:
+    """A message of ``rows`` rows, as the sink writes it and the writer reads it: the
+    buffer, its row count (int64, first), and each channel's ``(rows, *shape)`` view."""
+    message = bytearray(HEADER + rows * row_bytes(specs))
+    views, off = [], HEADER
+    for s in specs:
+        views.append((s.name, np.frombuffer(message, dtype=s.dtype, count=rows * s.width,
+                                            offset=off).reshape(rows, *s.shape)))
+        off += np.dtype(s.dtype).itemsize * s.width * rows
+    return message, np.frombuffer(message, dtype=np.int64, count=1), views
 
 
 def _background() -> None:

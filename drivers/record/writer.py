@@ -18,7 +18,7 @@ import socket
 import sys
 
 import numpy as np
-from quatd.drivers.record.sink import HEADER
+from quatd.drivers.record.sink import message_layout
 
 from quatd.offline.recording import RecordingStore
 from quatd.stream.channels import ChannelSpec
@@ -39,14 +39,7 @@ def main(fd: int) -> int:
         sock.send(f"{type(exc).__name__}: {exc}".encode()[:60000])
         return 2
     sock.send(b"ok")
-    message = bytearray(HEADER + sum(np.dtype(s.dtype).itemsize * s.width for s in specs)
-                        * per)
-    count = np.frombuffer(message, dtype=np.int64, count=1)
-    views, off = [], HEADER
-    for s in specs:
-        views.append((s.name, np.frombuffer(message, dtype=s.dtype, count=per * s.width,
-                                            offset=off).reshape(per, *s.shape)))
-        off += np.dtype(s.dtype).itemsize * s.width * per
+    message, count, views = message_layout(specs, per)
     held = {s.name: np.zeros((chunk, *s.shape), dtype=s.dtype) for s in specs}
     filled = 0
     while True:

@@ -88,9 +88,9 @@ class ReplaySource(Source):
             ds["accel"] = ds["accel"].astype(self.table.dtype)
         self.ds = ds
         self.rows = int(ds.sizes["time"])
+        first = int(ds["seq"][0]) if "seq" in ds and self.rows else 0
+        self.seq0 = max(first, 0)
         self._load(0)
-        seq = self.buf["seq"]
-        self.seq0 = int(seq[0]) if len(seq) and seq[0] >= 0 else 0
 
     def _load(self, start: int) -> None:
         """Rows ``start`` .. of the file into memory (seq, t, accel, angles in radians)."""
@@ -102,9 +102,13 @@ class ReplaySource(Source):
         # joined again here, the interpolated attitude came from frames not recorded
         att, _ = attitude_of(part.drop_vars("quat", errors="ignore").assign_attrs(
             attitude="angles"))
+        rows = np.arange(start, stop, dtype=np.int64)
+        seq = part["seq"].values.astype(np.int64) if "seq" in part else rows
         self.buf = {
-            "seq": (part["seq"].values.astype(np.int64) if "seq" in part
-                    else np.arange(start, stop, dtype=np.int64)),
+            "seq": seq,
+            # when each row is due, in samples of the recorded counter (a row without
+            # one: its place after the first)
+            "due": np.where(seq >= 0, seq, self.seq0 + rows),
             "t": (part["t"].values.astype(np.float64) if "t" in part
                   else np.arange(start, stop) / self.rate),
             "accel": np.ascontiguousarray(part["accel"].values),
@@ -129,26 +133,20 @@ class ReplaySource(Source):
             due_seq = self.seq0 + int((now - self.t_start) * self.rate * speed)
             stop = self._rows_due(due_seq)
             if stop <= self.next:
-                nxt = self._seq_at(self.next) - self.seq0
+                nxt = int(self.buf["due"][self.next - self.buf_start]) - self.seq0
                 wait = nxt / (self.rate * speed) - (now - self.t_start)
                 time.sleep(max(0.0, min(timeout, wait)))
                 return 0
         return self._push(into, stop)
 
-    def _seq_at(self, row: int) -> int:
-        if not self.buf_start <= row < self.buf_start + len(self.buf["seq"]):
-            self._load(row)
-        s = int(self.buf["seq"][row - self.buf_start])
-        return s if s >= 0 else self.seq0 + row
-
     def _rows_due(self, due_seq: int) -> int:
-        """The first row (from ``next``) whose sample is not yet due at ``due_seq``."""
-        row = self.next
-        while row < self.rows and self._seq_at(row) <= due_seq:
-            row += 1
-            if row - self.next >= 4096:  # bounded work per read
-                break
-        return row
+        """The first row from ``next`` whose sample is not yet due at ``due_seq``, within
+        the rows in memory (the read after them loads the next ones)."""
+        if not self.buf_start <= self.next < self.buf_start + len(self.buf["seq"]):
+            self._load(self.next)
+        later = self.buf["due"][self.next - self.buf_start:] > due_seq
+        ahead = int(np.argmax(later)) if later.any() else len(later)
+        return self.next + ahead
 
     def _push(self, into: Readings, stop: int) -> int:
         pushed = 0

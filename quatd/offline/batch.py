@@ -22,10 +22,10 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from quatd.offline.correct import DatasetError, correct_dataset
 from quatd.offline.formats import (
@@ -36,6 +36,9 @@ from quatd.offline.formats import (
     open_input,
     write_output,
 )
+
+if TYPE_CHECKING:
+    from quatd.stream.config import Config
 
 log = logging.getLogger("quatd.offline")
 MARKER = ".done"
@@ -73,7 +76,6 @@ class Job:
     resume: bool = False
     overwrite: bool = False
     progress: bool = False
-    provenance: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -210,7 +212,7 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
     from quatd import __version__
 
     out.attrs.update({"quatd_version": __version__, "source_file": str(src),
-                      "angle_units_in": ds["angles"].attrs["units"], **job.provenance})
+                      "angle_units_in": ds["angles"].attrs["units"]})
     out.attrs["correction"] = json.dumps({
         "order": order, "gravity": gravity, "accel_limit": acc_lim,
         "angle_limit_deg": ang_lim, "mount": None if mount is None else [
@@ -329,7 +331,7 @@ def damaged_chunk(path: Path) -> str | None:
 def summary(results: Sequence[Outcome]) -> tuple[list[str], int]:
     """Lines to print and the exit code: 0 all done or skipped, 2 a user's file or
     mapping was wrong, 1 anything else failed."""
-    lines, rc = [], 0
+    lines = []
     for r in results:
         if r.state == "done":
             rate = r.samples / r.seconds if r.seconds else 0.0
@@ -339,13 +341,11 @@ def summary(results: Sequence[Outcome]) -> tuple[list[str], int]:
             lines.append(f"{r.path}: skipped, {r.message}")
         else:
             lines.append(f"error: {r.message}")
-            rc = max(rc, 2 if r.state == "input-error" else 1)
-            if r.state == "failed":
-                rc = 1
-    return lines, rc
+    states = {r.state for r in results}
+    return lines, 1 if "failed" in states else 2 if "input-error" in states else 0
 
 
-def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
+def job_from_args(args: Any, cfg: Config | None = None) -> Job:
     """A ``Job`` from ``quatd correct``'s arguments (and the configuration's table,
     assembler limits and ``[offline] map``)."""
     from quatd.offline.formats import parse_mapping
@@ -357,8 +357,7 @@ def job_from_args(args: Any, config: Mapping[str, Any] | None = None) -> Job:
               chunk=args.chunk, threads=args.threads, workers=args.workers,
               scheduler=args.scheduler, resume=args.resume, overwrite=args.overwrite,
               progress=args.progress if args.progress is not None else sys.stderr.isatty())
-    if config is not None:
-        cfg = config
+    if cfg is not None:
         job.order = cfg.table.order
         job.mount = cfg.table.mount_quaternions()
         job.gravity = float(cfg.table.gravity)

@@ -122,14 +122,14 @@ def correct_dataset(ds: xr.Dataset, order: str = "body", mount: object | None = 
     else:
         st = xr.zeros_like(acc.isel(sensor=0, axis=0, drop=True), dtype=STATUS_DTYPE)
     # one chunking for the three inputs (the accel's along time, or DEFAULT_CHUNK rows)
-    chunks = acc.chunks[0] if acc.chunks else _even(acc.shape[0], DEFAULT_CHUNK)
+    chunks = acc.chunks[0] if acc.chunks else even_chunks(acc.shape[0], DEFAULT_CHUNK)
     acc_d = _dask(acc.data, da).rechunk({0: chunks, 1: -1, 2: -1})
     att_d = _dask(att.data, da).rechunk({0: chunks, 1: -1})
     st_d = _dask(st.data, da).rechunk({0: chunks})
     # one Dask task per chunk returns both outputs: the kernel runs once per chunk
     world_d, status_d = da.apply_gufunc(
-        _kernel_chunk, "(b),(s,a),()->(s,a),()", att_d.astype(np.float64, copy=False),
-        acc_d, st_d, plan=plan, quat=quat, output_dtypes=[acc_d.dtype, STATUS_DTYPE])
+        _kernel_chunk, "(b),(s,a),()->(s,a),()", att_d, acc_d, st_d, plan=plan, quat=quat,
+        output_dtypes=[acc_d.dtype, STATUS_DTYPE])
     out = ds.copy()
     out["world"] = xr.DataArray(world_d, dims=acc.dims, coords=acc.coords, attrs={
         "frame": "world", "units": acc.attrs.get("units", ""),
@@ -145,7 +145,8 @@ def _dask(a: object, da: object) -> object:
     return a if hasattr(a, "dask") else da.from_array(a, chunks=-1)
 
 
-def _even(n: int, size: int) -> tuple[int, ...]:
+def even_chunks(n: int, size: int) -> tuple[int, ...]:
+    """Chunks of ``size`` rows (the last shorter) covering ``n``: Dask's chunk tuple."""
     if n == 0:
         return (0,)
     return tuple(min(size, n - i) for i in range(0, n, size))

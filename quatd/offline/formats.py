@@ -447,6 +447,7 @@ def write_output(ds: xr.Dataset, path: Path, kind: str,
                     out[name][start:stop] = part
         return
     columns = _csv_columns(ds, names)
+    fmt = ["%.17g" if ds[name].dtype.kind == "f" else "%d" for _, name, _ in columns]
     with path.open("w", encoding="utf-8") as fh:
         fh.write(",".join(c for c, _, _ in columns) + "\n")
         for start, stop in chunks:
@@ -454,7 +455,6 @@ def write_output(ds: xr.Dataset, path: Path, kind: str,
                              strict=True))
             table = np.column_stack([parts[name].reshape(stop - start, -1)[:, i]
                                      for _, name, i in columns])
-            fmt = ["%.17g" if ds[name].dtype.kind == "f" else "%d" for _, name, _ in columns]
             np.savetxt(fh, table, delimiter=",", fmt=fmt)
 
 

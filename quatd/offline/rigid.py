@@ -70,7 +70,7 @@ def rigid_channels(ds: xr.Dataset, table: TableConfig, options: RigidBodyConfig
     import dask.array as da
     import xarray as xr
 
-    from quatd.offline.correct import attitude_of
+    from quatd.offline.correct import attitude_of, even_chunks
     from quatd.offline.formats import labels_coords
     from quatd.stream.rigid import RigidBodyStage
 
@@ -82,8 +82,7 @@ def rigid_channels(ds: xr.Dataset, table: TableConfig, options: RigidBodyConfig
     acc = acc if hasattr(acc, "dask") else da.from_array(acc, chunks=(-1, -1, -1))
     # chunks of whole blocks of the daemon's size, from the first sample: its boundaries
     block = table.block_size
-    rows = max(block, acc.chunks[0][0] // block * block)
-    chunks = tuple(min(rows, acc.shape[0] - i) for i in range(0, acc.shape[0], rows)) or (0,)
+    chunks = even_chunks(acc.shape[0], max(block, acc.chunks[0][0] // block * block))
     att_d = da.asarray(att.data).rechunk({0: chunks, 1: -1})
     st_d = da.asarray(ds["status"].data).rechunk({0: chunks})
     acc_d = acc.rechunk({0: chunks, 1: -1, 2: -1})

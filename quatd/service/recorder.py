@@ -10,7 +10,8 @@
   private udp_multicast group on loopback (nothing reaches the configured bus, a real one
   included), the other sources removed, and the log played onto that group by
   ``quatd.drivers.can.player`` once the daemon is ready; the frames are decoded by the
-  configured DBC layouts as live.  The daemon stops half a second after the last frame.
+  configured DBC layouts as live.  The daemon stops once the player has finished and no
+  sample has come in for a moment (the frames still queued are taken first).
 
 Sinks stay as configured (give a configuration whose sinks are not the live control
 loop's); ``record_out`` adds a record sink to either replay.
@@ -49,8 +50,10 @@ def is_can_log(path: Path) -> bool:
         with path.open(encoding="utf-8", errors="replace") as fh:
             return fh.readline().strip().replace(" ", "") == CAN_CSV_HEADER
     return suffix in CAN_LOGS
-#: seconds of silence after the player's last frame before the replay stops
-QUIET_S = 0.5
+#: after the player's last frame, the replay stops once no sample has come in for this
+#: long (the frames still in the socket are taken first), at most ``DRAIN_MAX_S`` later
+QUIET_S = 0.3
+DRAIN_MAX_S = 30.0
 
 
 def record_sink(out: str, chunk: int | None = None, if_exists: str | None = None
@@ -132,6 +135,8 @@ class _StartsPlayer(Notifier):
         self.start = start
         self.player: subprocess.Popen | None = None
         self.said = ""
+        #: the samples the daemon has taken in so far (set once the daemon exists)
+        self.taken: Callable[[], int] = lambda: 0
 
     def ready(self, status: str = "") -> bool:
         self.player = self.start()
@@ -140,7 +145,13 @@ class _StartsPlayer(Notifier):
 
     def _wait(self) -> None:
         self.said = self.player.communicate()[0]
-        time.sleep(QUIET_S)
+        end = time.monotonic() + DRAIN_MAX_S
+        last, still = -1, time.monotonic()
+        while time.monotonic() < end and time.monotonic() - still < QUIET_S:
+            now = self.taken()
+            if now != last:
+                last, still = now, time.monotonic()
+            time.sleep(0.02)
         os.kill(os.getpid(), signal.SIGTERM)
 
 
@@ -206,7 +217,9 @@ def _replay_can_log(path: Path, config: str, speed: float, section: dict | None)
                                 stdout=subprocess.PIPE, text=True)
 
     notifier = _StartsPlayer(start)
-    rc = Daemon(config, notifier=notifier, amend=swap).run()
+    daemon = Daemon(config, notifier=notifier, amend=swap)
+    notifier.taken = lambda: daemon.pipeline.counters.samples_in if daemon.pipeline else 0
+    rc = daemon.run()
     player = notifier.player
     if player is None:
         return rc

@@ -40,11 +40,10 @@ class Trace:
         self.n = 0  # rows written in all (the ring's position is n % size)
 
     def add(self, seq: np.ndarray, values: np.ndarray) -> None:
-        for s, v in zip(seq, values, strict=True):
-            i = self.n % self.size
-            self.seq[i] = s
-            self.values[i] = v
-            self.n += 1
+        at = (self.n + np.arange(len(seq))) % self.size
+        self.seq[at] = seq
+        self.values[at] = values
+        self.n += len(seq)
 
     def since(self, after: int) -> tuple[list[int], list[list[float | None]]]:
         """The rows with a counter above ``after``, oldest first (JSON-ready)."""
