@@ -6,6 +6,10 @@ Public API::
     quatd.correct(vectors, angles, order="body", inverse=False, out=None, mount=None)
     quatd.rigid_body(vectors, angles, positions, order="body", rate_hz=4096.0)
                                                           # dof, omega, lever, residual
+    quatd.identify_convention(vectors, angles, rate_hz, positions=None)
+                                                          # which convention a controller sends
+    quatd.find_mountings(vectors, angles, rate_hz, positions=None)
+                                                          # each sensor's mounting, from data
     quatd.warmup()                                        # compile every kernel signature
     quatd.Status                                          # per-sample status bits
 
@@ -13,9 +17,11 @@ Angles are (roll, pitch, yaw) in radians; see ``quatd.rotation.conventions`` for
 """
 
 from quatd.rotation.conventions import ORDERS, correct, euler_to_quaternion, parse_order, warmup
+from quatd.rotation.identify import identify_convention
+from quatd.rotation.mounting import find_mountings
 from quatd.rotation.rigid import RigidBody, rigid_body
 from quatd.stream.status import Status
 
-__all__ = ["ORDERS", "RigidBody", "Status", "correct", "euler_to_quaternion", "parse_order",
-           "rigid_body", "warmup"]
+__all__ = ["ORDERS", "RigidBody", "Status", "correct", "euler_to_quaternion",
+           "find_mountings", "identify_convention", "parse_order", "rigid_body", "warmup"]
 __version__ = "0.1.0"

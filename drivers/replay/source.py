@@ -112,9 +112,18 @@ class ReplaySource(Source):
             "t": (part["t"].values.astype(np.float64) if "t" in part
                   else np.arange(start, stop) / self.rate),
             "accel": np.ascontiguousarray(part["accel"].values),
-            "angles": np.ascontiguousarray(np.asarray(att.values, dtype=np.float64)),
+            "angles": np.ascontiguousarray(self._as_received(
+                np.asarray(att.values, dtype=np.float64))),
         }
         self.buf_start = start
+
+    def _as_received(self, angles: np.ndarray) -> np.ndarray:
+        """A quatd recording holds (roll, pitch, yaw): given back as the columns the
+        configuration's ``angle_permutation`` / ``angle_signs`` map onto them again (another
+        file holds its columns as received)."""
+        if "table_config" in self.ds.attrs:
+            return self.table.received_angles(angles)
+        return angles
 
     @property
     def finished(self) -> bool:

@@ -9,17 +9,23 @@ the same stream):
   ``period_s``), ``random`` (band-limited: a sum of sines in ``[f_low_hz, f_high_hz]``,
   soft-limited so the peak is never exceeded) or ``seismic`` (the random motion under a
   rise / strong-motion / decay envelope, one event every ``period_s``);
-* sensor k's world-frame truth is the table's acceleration scaled by ``1 + 0.1·k`` (so a
-  sensor mix-up is visible) plus ``gravity`` along world +z (a DC-coupled sensor at rest
-  measures +1 g up); or, with ``rigid = true``, each sensor is a point of a rigid table at
-  its ``[table] position`` r_k and reads ``a_O + α × r_k + ω × (ω × r_k)`` (plus gravity),
+* sensor k's world-frame truth is the table's acceleration scaled by ``1 + s·k``, s =
+  ``sensitivity_spread`` (so a sensor mix-up is visible) plus ``gravity`` along world +z
+  (a DC-coupled sensor at rest measures +1 g up; ``gravity = 0`` is an AC-coupled one);
+  or, with ``rigid = true``, each sensor is a point of a rigid table at its
+  ``[table] position`` r_k and reads ``a_O + α × r_k + ω × (ω × r_k)`` (plus gravity),
   with ω from the angles' analytic rates (ω_b = (R_b R_c)ᵀ e_a θ̇_a + R_cᵀ e_b θ̇_b + e_c θ̇_c
   for order "abc") and α its derivative (a 4th-order central difference of that analytic
   ω, step 10 µs); the truth then has ``dof``, ``omega`` and ``lever`` too;
 * body-frame readings are computed from the truth with *rotation matrices* built from the
   elementary rotations (article Eq. 1; not quaternions, so the simulator is independent of
   the kernel it checks): ``body_k = M_kᵀ · Rᵀ · world_k`` with ``R = R_a R_b R_c`` for
-  order ``"abc"`` and ``M_k`` the sensor's mounting rotation.
+  order ``"abc"`` and ``M_k`` the sensor's mounting rotation (``sensor_mount``, or the
+  table's);
+* the angles are sent in the controller's convention (``controller_*``, default the
+  table's): R is the product of ``controller_order`` of the physical (roll, pitch, yaw), its
+  transpose for a controller sending world → body angles (``controller_inverse``: order
+  reversed, angles negated), and column p[i] carries s[i]·angle i in its units.
 
 Delivery options reproduce what real links do: noise, dropped / duplicated / reordered
 frames, attitude at its own rate (time join) or delayed by whole samples, the attitude
@@ -35,10 +41,10 @@ import time
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from quatd.drivers.sim.motion import Motion, elementary, quaternion_matrix, table_matrices
 
-from quatd.stream.config import Strict, TableConfig
+from quatd.stream.config import Mount, Strict, TableConfig, as_tuple
 from quatd.stream.plugins import Readings, Source
 
 
@@ -56,6 +62,8 @@ class SimSource(Source):
         chunk: int = Field(256, ge=1, le=65536)
         accel_amplitude: float = Field(0.5, gt=0)
         rotation_deg: float = Field(10.0, ge=0, le=45)
+        #: each angle's share of ``rotation_deg`` (roll, pitch, yaw): [1, 0, 0] rolls only
+        rotation_axes: tuple[float, float, float] = (1.0, 1.0, 1.0)
         f_low_hz: float = Field(0.5, gt=0)
         f_high_hz: float = Field(20.0, gt=0)
         period_s: float = Field(20.0, gt=0)
@@ -74,20 +82,49 @@ class SimSource(Source):
         attitude_delay_samples: int = Field(0, ge=0, le=1000)
         #: the attitude stream stops after this many seconds of sample time
         attitude_stop_s: float | None = Field(None, ge=0)
+        #: sensor k's share of the table's translation is 1 + spread·k (a mix-up shows)
+        sensitivity_spread: float = Field(0.1, ge=0.0, le=1.0)
         #: the sensors are points of a rigid table at ``[table] position`` (module doc)
         rigid: bool = False
         #: the rotations' highest frequency (default ``f_high_hz``): a table rotating at
         #: 20 Hz by 12° would spin its sensors 1 m out at hundreds of g
         rotation_f_high_hz: float | None = Field(None, gt=0)
+        #: the convention the simulated controller *sends* its angles in (module doc);
+        #: None: the table's ``order`` / ``angle_units`` (the controller quatd expects)
+        controller_order: str | None = None
+        controller_permutation: tuple[int, int, int] | None = None
+        controller_signs: tuple[int, int, int] | None = None
+        controller_angle_units: Literal["rad", "deg"] | None = None
+        controller_inverse: bool = False
+        #: how the sensors are really bolted (sensor → table); empty: the table's ``mount``
+        sensor_mount: list[Mount] = Field(default_factory=list)
+        #: readings and angles quantised to this many bits (0: not quantised); the
+        #: readings over ±``quantize_range`` table units, the angles over ±180°
+        quantize_bits: int = Field(0, ge=0, le=32)
+        quantize_range: float = Field(4.0, gt=0)
+
+        _tuples = field_validator("controller_permutation", "controller_signs",
+                                  "rotation_axes", mode="before")(as_tuple)
 
         @model_validator(mode="after")
         def _band(self):
             if self.f_high_hz <= self.f_low_hz:
                 raise ValueError("f_high_hz must be above f_low_hz")
+            if self.controller_permutation is not None and sorted(
+                    self.controller_permutation) != [0, 1, 2]:
+                raise ValueError("controller_permutation: a permutation of [0, 1, 2]")
+            if self.controller_signs is not None and any(
+                    s not in (1, -1) for s in self.controller_signs):
+                raise ValueError("controller_signs: each 1 or -1")
+            if self.controller_order is not None and self.controller_order.lower() not in (
+                    "body", "world", "xyz", "xzy", "yxz", "yzx", "zxy", "zyx"):
+                raise ValueError(f"controller_order: unknown order {self.controller_order!r}")
             return self
 
     @classmethod
     def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
+        if options.sensor_mount and len(options.sensor_mount) != table.sensors:
+            return [f"sensor_mount: expected {table.sensors} entries (one per sensor)"]
         if options.rigid and len(table.position) != table.sensors:
             return ["rigid: needs every sensor's [table] position"]
         if options.rigid and options.profile == "sweep":
@@ -110,10 +147,22 @@ class SimSource(Source):
                           else np.zeros((self.k, 3)))
         #: the lever-arm terms are in m/s²: a table in g divides them by standard gravity
         self.lever_scale = 1.0 / 9.80665 if table.units == "g" else 1.0
-        mq = table.mount_quaternions()
+        mq = (np.stack([m.as_quaternion() for m in o.sensor_mount]) if o.sensor_mount
+              else table.mount_quaternions())
+        named = (o.controller_order or table.order).lower()
+        order = {"body": "xyz", "world": "zyx"}.get(named, named)
+        #: the body → world rotation is R_a R_b R_c for order "abc"; a controller sending
+        #: world → body angles means (R_a R_b R_c)ᵀ = R_c(−θc) R_b(−θb) R_a(−θa): the
+        #: reversed order with the angles negated
+        self.order = order[::-1] if o.controller_inverse else order
+        self.direction = -1.0 if o.controller_inverse else 1.0
+        #: peak roll, pitch, yaw (rad)
+        self.amplitude = math.radians(o.rotation_deg) * np.asarray(o.rotation_axes)
+        self.perm = np.asarray(o.controller_permutation or table.angle_permutation)
+        self.col_signs = np.asarray(o.controller_signs or table.angle_signs, dtype=np.float64)
         self.mount_m = (np.stack([quaternion_matrix(q) for q in mq]) if mq is not None
                         else np.tile(np.eye(3), (self.k, 1, 1)))
-        self.scale_k = 1.0 + 0.1 * np.arange(self.k)
+        self.scale_k = 1.0 + o.sensitivity_spread * np.arange(self.k)
         self.rng = np.random.default_rng(o.seed + 1)
         self.total = round(o.duration_s * self.rate) if o.duration_s > 0 else None
         self.next = 0
@@ -125,8 +174,9 @@ class SimSource(Source):
         self.injected: dict[str, list[int]] = {k: [] for k in
                                                ("drop", "attitude_drop", "dup", "reorder",
                                                 "nan")}
-        self.angle_out = 180.0 / math.pi if table.angle_units == "deg" else 1.0
-        self.faulty = any((o.noise, o.drop_prob, o.attitude_drop_prob, o.dup_prob,
+        units = o.controller_angle_units or table.angle_units
+        self.angle_out = 180.0 / math.pi if units == "deg" else 1.0
+        self.faulty = any((o.drop_prob, o.attitude_drop_prob, o.dup_prob,
                            o.reorder_prob, o.nan_prob, o.attitude_rate_hz,
                            o.attitude_delay_samples, o.attitude_stop_s is not None,
                            o.frames != "sample", not o.with_seq))
@@ -143,8 +193,8 @@ class SimSource(Source):
         t = np.asarray(seq, dtype=np.float64) / self.rate
         x = self.motion(t)
         acc = self.options.accel_amplitude * x[:3].T  # (n, 3)
-        ang = math.radians(self.options.rotation_deg) * x[3:].T
-        r = table_matrices(self.table.order, ang)
+        ang = self.amplitude * x[3:].T
+        r = table_matrices(self.order, self.direction * ang)
         out: dict[str, np.ndarray] = {"angles": ang}
         if self.options.rigid:
             w_b = self.body_rate(t)
@@ -169,14 +219,24 @@ class SimSource(Source):
         body = np.einsum("kji,nkj->nki", self.mount_m, table_frame)
         return out | {"world": world, "motion": motion, "body": body}
 
+    def sent(self, rpy: np.ndarray) -> np.ndarray:
+        """The angle columns the controller sends for (roll, pitch, yaw) rows in radians:
+        column p[i] carries s[i]·angle i (so roll = s[0]·a[p[0]] ...), in its units,
+        quantised when asked."""
+        a = np.empty_like(rpy)
+        a[:, self.perm] = rpy * self.col_signs
+        a *= self.angle_out
+        if self.options.quantize_bits:
+            a = _quantize(a, math.pi * self.angle_out, self.options.quantize_bits)
+        return a
+
     def body_rate(self, t: np.ndarray) -> np.ndarray:
         """ω_b (n, 3) rad/s of the attitude at times ``t``, from the angles' analytic
         rates (module doc)."""
-        amp = math.radians(self.options.rotation_deg)
+        amp = self.amplitude * self.direction
         ang = amp * self.motion(t)[3:].T
         rates = amp * self.motion.rate(t)[3:].T
-        o = {"body": "xyz", "world": "zyx"}.get(self.table.order, self.table.order)
-        a, b, c = ("xyz".index(ch) for ch in o)
+        a, b, c = ("xyz".index(ch) for ch in self.order)
         rb, rc = elementary(b, ang[:, b]), elementary(c, ang[:, c])
         e = np.eye(3)
         first = np.einsum("nji,j->ni", rb @ rc, e[a]) * rates[:, a:a + 1]
@@ -210,21 +270,29 @@ class SimSource(Source):
             count = min(count, self.total - self.next)
         return self._emit(into, self.next, self.next + count)
 
-    def _emit(self, into: Readings, s0: int, s1: int) -> int:
+    def readings(self, s0: int, s1: int) -> tuple[np.ndarray, ...]:
+        """Samples ``s0 .. s1 - 1`` as the controller sends them, before any delivery
+        fault: ``seq``, ``t`` (s), body-frame readings (n, K, 3) with noise and quantisation,
+        and the angle columns (n, 3) in the controller's convention (``sent``)."""
         o = self.options
         seq = np.arange(s0, s1)
         tr = self.truth(seq)
-        t = seq / self.rate
         body = tr["body"]
-        angles = tr["angles"] * self.angle_out
+        if o.noise:
+            body = body + self.rng.normal(0.0, o.noise, body.shape)
+        if o.quantize_bits:
+            body = _quantize(body, o.quantize_range, o.quantize_bits)
+        return seq, seq / self.rate, body, self.sent(tr["angles"])
+
+    def _emit(self, into: Readings, s0: int, s1: int) -> int:
+        o = self.options
+        seq, t, body, angles = self.readings(s0, s1)
         self.next = s1
         if not self.faulty:
             into.samples(seq, t, body, angles)
             return len(seq)
         n = len(seq)
         rng = self.rng
-        if o.noise:
-            body = body + rng.normal(0.0, o.noise, body.shape)
         body = body.copy()
         for r in range(n):  # NaN bursts
             if self.nan_left == 0 and rng.random() < o.nan_prob:
@@ -279,7 +347,7 @@ class SimSource(Source):
                 self.injected["attitude_drop"].append(self.next_att - 1)
                 continue
             x = self.motion(np.array([ta]))
-            ang = math.radians(o.rotation_deg) * x[3:, 0] * self.angle_out
+            ang = self.sent(self.amplitude * x[3:, 0][None])[0]
             self._push(ta * self.rate + delay + 0.5, ("att", None, ta, ang))
 
     def _push(self, key: float, ev: tuple) -> None:
@@ -300,3 +368,10 @@ class SimSource(Source):
             return self.k
         into.accel_all(seq, float(t), payload)
         return 1
+
+
+def _quantize(x: np.ndarray, full_scale: float, bits: int) -> np.ndarray:
+    """``x`` rounded to the steps of a ``bits``-bit converter over ±``full_scale``, clipped."""
+    lsb = 2.0 * full_scale / (1 << bits)
+    top = full_scale - lsb
+    return np.clip(np.round(x / lsb) * lsb, -full_scale, top)

@@ -550,3 +550,14 @@ def correct_block_quat_released(quat, accel, out, status, n, plan,
                                 scratch):  # pragma: no cover - compiled
     """``correct_block_quat`` with the GIL released (offline correction's threads)."""
     return correct_block_quat(quat, accel, out, status, n, plan, scratch)
+
+
+@nb.njit(cache=True, nogil=True)
+def map_angles(angles, n, perm, signs):  # pragma: no cover - compiled
+    """Rows ``angles[:n]`` from received columns ``a`` to (roll, pitch, yaw) in place:
+    angle i = signs[i]·a[perm[i]] (``[table] angle_permutation`` / ``angle_signs``)."""
+    for r in range(n):
+        a0, a1, a2 = angles[r, 0], angles[r, 1], angles[r, 2]
+        for i in range(3):
+            p = perm[i]
+            angles[r, i] = signs[i] * (a0 if p == 0 else (a1 if p == 1 else a2))

@@ -110,6 +110,12 @@ class TableConfig(Strict):
     order: str = "body"
     units: Literal["g", "m/s^2"] = "g"
     angle_units: Literal["rad", "deg"] = "rad"
+    #: which received attitude column is which angle, and its sign: roll =
+    #: angle_signs[0]·a[angle_permutation[0]], pitch = angle_signs[1]·a[angle_permutation[1]],
+    #: yaw = angle_signs[2]·a[angle_permutation[2]] for the columns ``a`` a source decodes
+    #: (``quatd doctor`` finds them); applied once, before the rotation
+    angle_permutation: tuple[int, int, int] = (0, 1, 2)
+    angle_signs: tuple[int, int, int] = (1, 1, 1)
     block_size: int = Field(64, ge=1, le=MAX_BLOCK)
     dtype: Literal["float32", "float64"] = "float64"
     #: subtracted from world z after correction, in ``units`` (1.0 for DC-coupled sensors in
@@ -120,6 +126,40 @@ class TableConfig(Strict):
     #: ``[[x, y, z], ...]``, one per sensor (for stages that need the geometry)
     position: list[tuple[FiniteMetres, FiniteMetres, FiniteMetres]] = Field(
         default_factory=list)
+
+    _angle_map = field_validator("angle_permutation", "angle_signs", mode="before")(as_tuple)
+
+    @field_validator("angle_permutation")
+    @classmethod
+    def _permutation(cls, v: tuple[int, int, int]) -> tuple[int, int, int]:
+        if sorted(v) != [0, 1, 2]:
+            raise ValueError(f"expected a permutation of [0, 1, 2], got {list(v)}")
+        return v
+
+    @field_validator("angle_signs")
+    @classmethod
+    def _angle_signs(cls, v: tuple[int, int, int]) -> tuple[int, int, int]:
+        if any(x not in (1, -1) for x in v):
+            raise ValueError(f"expected each of 1 or -1, got {list(v)}")
+        return v
+
+    @property
+    def angle_map(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(permutation int64 (3,), signs float64 (3,))``, or None for the identity."""
+        if self.angle_permutation == (0, 1, 2) and self.angle_signs == (1, 1, 1):
+            return None
+        return (np.asarray(self.angle_permutation, dtype=np.int64),
+                np.asarray(self.angle_signs, dtype=np.float64))
+
+    def received_angles(self, rpy: np.ndarray) -> np.ndarray:
+        """The columns as received (radians) for (roll, pitch, yaw) rows: ``angle_map``
+        undone (exact: only a reordering and signs)."""
+        m = self.angle_map
+        if m is None:
+            return rpy
+        out = np.empty_like(rpy)
+        out[..., m[0]] = rpy * m[1]
+        return out
 
     @field_validator("position", mode="before")
     @classmethod
@@ -483,6 +523,8 @@ def provenance(cfg: Config, options: dict) -> dict[str, str]:
         "attitude": "quat" if cfg.assembler.join == "time" else "angles",
         "conventions": json.dumps({
             "order": cfg.table.order, "angles": "roll, pitch, yaw about x, y, z, rad",
+            "angle_permutation": list(cfg.table.angle_permutation),
+            "angle_signs": list(cfg.table.angle_signs),
             "quaternions": "scalar-first (w, x, y, z)", "units": cfg.table.units,
             "gravity_removed": cfg.table.gravity, "status": "quatd.Status bits"}),
         "sections": json.dumps(sections, default=str),

@@ -36,6 +36,10 @@ class Corrector(Stage):
                                     float(table.gravity), assembler.accel_limit,
                                     assembler.angle_limit_deg)
         self.scratch = np.empty(kernel.SCRATCH_PER_SAMPLE * min(table.block_size, kernel.CHUNK))
+        #: ``[table] angle_permutation`` / ``angle_signs``: the received columns become
+        #: (roll, pitch, yaw) here, in place, once (a time join maps them itself, before
+        #: its quaternions)
+        self.angle_map = table.angle_map
         self.totals = counters or Counters()
         #: per block slot: the kernel bound to that block's types (``quatd.rotation.compiled``)
         self._kernels: list[Callable[..., int] | None] = []
@@ -47,6 +51,8 @@ class Corrector(Stage):
         """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
         kernels, slot = self._kernels, block.slot
         kern = kernels[slot] if slot < len(kernels) else None
+        if self.angle_map is not None and not block.use_quat:
+            kernel.map_angles(block.angles, block.n, *self.angle_map)
         return (kern or _dispatcher(block))(block.quat if block.use_quat else block.angles,
                                             block.accel, block.world, block.status, block.n,
                                             self.plan, self.scratch)
@@ -62,6 +68,8 @@ class Corrector(Stage):
                                  self.plan, self.scratch)
             kern(block.quat if block.use_quat else block.angles, block.accel, block.world,
                  block.status, block.n, self.plan, self.scratch)
+            if self.angle_map is not None:
+                kernel.map_angles(block.angles, block.n, *self.angle_map)
             while len(self._kernels) <= block.slot:
                 self._kernels.append(None)
             self._kernels[block.slot] = kern

@@ -43,6 +43,9 @@ class Join:
         self.scale = table.angle_scale
         self.angle_limit = math.radians(cfg.angle_limit_deg)
         self.signs = parse_order(table.order)
+        m = table.angle_map
+        self.angle_map = None if m is None else (tuple(int(i) for i in m[0]),
+                                                 tuple(float(x) for x in m[1]))
 
     def _angles_rad(self, r: float, p: float, y: float) -> tuple[float, float, float]:
         s = self.scale

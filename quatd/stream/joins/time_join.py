@@ -206,6 +206,9 @@ class TimeAssembler(Join):
         """The attitude reading (table units) as a quaternion; NaN beyond the angle limit
         (the kernel flags every sample that uses it)."""
         r, p, y = self._angles_rad(roll, pitch, yaw)
+        if self.angle_map is not None:  # the corrector maps only blocks of angles
+            a, (perm, sg) = (r, p, y), self.angle_map
+            r, p, y = sg[0] * a[perm[0]], sg[1] * a[perm[1]], sg[2] * a[perm[2]]
         lim = self.angle_limit
         if abs(r) > lim or abs(p) > lim or abs(y) > lim:
             r = _NAN

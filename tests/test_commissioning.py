@@ -1,0 +1,291 @@
+"""Commissioning: the table's angle map, finding the controller's convention and the sensors'
+mountings from data (``quatd.identify_convention``, ``quatd.rotation.mounting``).
+
+Oracles: scipy's ``Rotation`` for every candidate's rotation and for the mountings'
+quaternions, and the simulator's truth, built with matrices in the convention it was told to
+send (``drivers/sim``), for what the doctor must find.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from quatd.drivers.sim.source import SimSource
+from scipy.spatial.transform import Rotation
+
+import quatd
+from quatd.rotation import identify as ident
+from quatd.rotation import mounting
+from quatd.stream.config import TableConfig
+from tests.helpers import run_sim
+
+POSITIONS = [[0.5, 0.5, 0.0], [-0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], [0.5, -0.5, 0.3]]
+ORDERS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
+SIGNS = list(itertools.product((1, -1), repeat=3))
+
+
+# -- the table's angle map ------------------------------------------------------------------
+
+@pytest.mark.parametrize("join", ["seq", "time"])
+def test_a_controller_sending_other_columns_and_signs_is_corrected_exactly_once_mapped(
+        join: str) -> None:
+    table = {"order": "zxy", "angle_units": "deg", "angle_permutation": [2, 0, 1],
+             "angle_signs": [-1, 1, -1], "gravity": 1.0}
+    sim = {"gravity": 1.0, "controller_permutation": [2, 0, 1],
+           "controller_signs": [-1, 1, -1]}
+    assembler = {}
+    if join == "time":
+        sim |= {"attitude_rate_hz": 1024.0, "frames": "split"}
+        assembler = {"join": "time"}
+    _, out, truth = run_sim(table=table, sim=sim, assembler=assembler)
+    assert len(out["seq"]) > 900
+    joined = int(quatd.Status.INTERPOLATED | quatd.Status.EXTRAPOLATED)  # the time join's
+    good = (out["status"].astype(np.int64) & ~joined) == 0
+    assert good.mean() > 0.95
+    # the published angles are (roll, pitch, yaw), not the columns as received
+    if join == "seq":
+        np.testing.assert_allclose(out["angles"][good], truth["angles"][good], atol=1e-12)
+    if join == "seq":
+        np.testing.assert_allclose(out["world"][good], truth["motion"][good], atol=1e-9)
+    else:  # the time join extrapolates its attitude a fraction of a sample: the same
+        # motion sent in the plain convention to a plain table is corrected the same
+        plain = {k: v for k, v in sim.items() if not k.startswith("controller")}
+        _, ref, _ = run_sim(table={"order": "zxy", "angle_units": "deg", "gravity": 1.0},
+                            sim=plain, assembler=assembler)
+        np.testing.assert_allclose(out["world"], ref["world"], atol=1e-12)
+        np.testing.assert_allclose(out["world"][good], truth["motion"][good], atol=5e-3)
+
+
+def test_without_the_map_the_same_controller_is_corrected_wrongly() -> None:
+    """The check above can fail: the same stream with the identity map is far off."""
+    sim = {"gravity": 1.0, "controller_permutation": [2, 0, 1],
+           "controller_signs": [-1, 1, -1]}
+    _, out, truth = run_sim(table={"gravity": 1.0}, sim=sim)
+    assert np.max(np.abs(out["world"] - truth["motion"])) > 0.05
+
+
+def test_received_angles_undo_the_map_exactly() -> None:
+    t = TableConfig(angle_permutation=(1, 2, 0), angle_signs=(1, -1, -1))
+    rpy = np.random.default_rng(0).normal(size=(50, 3))
+    raw = t.received_angles(rpy)
+    a = rpy.copy()
+    quatd.rotation.kernel.map_angles(raw, len(raw), *t.angle_map)
+    assert np.array_equal(raw, a)
+
+
+@pytest.mark.parametrize("bad", [{"angle_permutation": [0, 0, 1]}, {"angle_signs": [1, 0, 1]},
+                                 {"angle_permutation": [0, 1]}])
+def test_a_bad_angle_map_is_refused_naming_the_key(bad: dict) -> None:
+    from quatd.stream.config import ConfigError, validate
+
+    with pytest.raises(ConfigError) as e:
+        validate({"table": bad, "source": [{"driver": "sim"}], "sink": [{"driver": "memory"}]})
+    assert f"table.{next(iter(bad))}" in str(e.value)
+
+
+# -- candidates --------------------------------------------------------------------------
+
+def test_the_1152_spellings_fall_into_576_classes_each_with_its_inverse() -> None:
+    classes = ident.candidates()
+    assert len(classes) == 576
+    assert sum(len(c.names) for c in classes) == 1152
+    by_name = {n: c for c in classes for n in c.names}
+    # the article's example: the inverse of order xyz is order zyx with every angle negated
+    assert by_name["xyz roll=+a0 pitch=+a1 yaw=+a2 rad inverse"] is \
+        by_name["zyx roll=-a0 pitch=-a1 yaw=-a2 rad"]
+    assert all(not c.inverse for c in classes), "every class has a spelling without inverse"
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_every_candidate_is_the_rotation_scipy_gives_for_its_spelling(order: str) -> None:
+    rng = np.random.default_rng(3)
+    raw = rng.uniform(-0.5, 0.5, (20, 3))
+    for c in ident.candidates():
+        if c.order != order:
+            continue
+        scale = math.pi / 180 if c.angle_units == "deg" else 1.0
+        rpy = np.stack([c.signs[i] * raw[:, c.permutation[i]] * scale for i in range(3)], 1)
+        # order "abc" = R_a(θa) R_b(θb) R_c(θc): scipy's intrinsic upper-case sequence
+        ref = Rotation.from_euler(order.upper(), rpy[:, ["xyz".index(a) for a in order]])
+        np.testing.assert_allclose(c.rotation(raw), ref.as_matrix(), atol=1e-12)
+        for name in c.names:  # every spelling of the class: the same rotation
+            o, *cols, units = name.split()[:5]
+            inv = name.endswith("inverse")
+            p = tuple(int(x[-1]) for x in cols)
+            s = tuple(1 if x.split("=")[1][0] == "+" else -1 for x in cols)
+            alt = ident.Candidate(o, p, s, units, inv)
+            np.testing.assert_allclose(alt.rotation(raw), c.rotation(raw), atol=1e-12)
+
+
+def test_the_config_lines_of_a_candidate_configure_its_rotation() -> None:
+    import tomllib
+
+    rng = np.random.default_rng(5)
+    raw = rng.uniform(-0.3, 0.3, (10, 3))
+    v = rng.normal(size=(10, 3))
+    for c in ident.candidates()[::37]:
+        t = TableConfig(**tomllib.loads(c.config()))
+        rpy = raw * t.angle_scale
+        a = rpy.copy()
+        if t.angle_map is not None:
+            quatd.rotation.kernel.map_angles(a, len(a), *t.angle_map)
+        got = quatd.correct(v, a, order=t.order)
+        np.testing.assert_allclose(got, np.einsum("nij,nj->ni", c.rotation(raw), v),
+                                   atol=1e-12)
+
+
+# -- identification ----------------------------------------------------------------------
+
+def _record(order: str, signs: tuple, units: str, inverse: bool, *, rigid: bool,
+            seconds: float = 20.0, rate: float = 512.0, seed: int = 0, **sim: object):
+    """A simulated record as received: (body vectors, angle columns, the sim)."""
+    table = TableConfig(sensors=4, sample_rate_hz=rate, position=POSITIONS)
+    opts = SimSource.Config(profile="seismic", duration_s=seconds, rotation_deg=8.0,
+                            rotation_f_high_hz=2.0, accel_amplitude=0.1, seed=seed,
+                            gravity=0.0 if rigid else 1.0, rigid=rigid, noise=0.0005,
+                            quantize_bits=16, quantize_range=8.0, controller_order=order,
+                            controller_signs=signs, controller_angle_units=units,
+                            controller_inverse=inverse, **sim)
+    src = SimSource(opts, table)
+    _, _, body, angles = src.readings(0, int(seconds * rate))
+    return body, angles, src
+
+
+def _judge(res: ident.Identification, truth: str) -> str:
+    """"first", "ambiguous" (the truth among the tied) or "wrong"."""
+    if res.ambiguous:
+        return "ambiguous" if any(truth in c.names for c in res.tied) else "wrong"
+    return "first" if truth in res.best.names else "wrong"
+
+
+@pytest.mark.parametrize("rigid", [False, True], ids=["dc-gravity", "ac-positions"])
+def test_all_192_conventions_are_found_or_honestly_ambiguous(rigid: bool) -> None:
+    """6 orders × 8 sign patterns × 2 units × 2 directions written by the simulator: never a
+    wrong answer without "ambiguous"; with positions, always first.  Shorter records than
+    the issue's (20 s at 512 Hz); ``benchmarks/commissioning.py`` runs its 60 s at 4096 Hz."""
+    results = {"first": 0, "ambiguous": 0, "wrong": 0}
+    for order, inverse in itertools.product(ORDERS, (False, True)):
+        body, _, src = _record(order, (1, 1, 1), "rad", inverse, rigid=rigid)
+        rpy = src.truth(np.arange(body.shape[0]))["angles"]
+        for signs, units in itertools.product(SIGNS, ("rad", "deg")):
+            # the same motion sent in this case's columns: signs and units change only what
+            # is sent (the sim's ``sent``, checked against a sim of the case itself below)
+            case = SimSource(src.options.model_copy(update={
+                "controller_signs": signs, "controller_angle_units": units}), src.table)
+            angles = case.sent(rpy)
+            res = quatd.identify_convention(body, angles, 512.0,
+                                            POSITIONS if rigid else None)
+            truth = ident.spell(order, (0, 1, 2), signs, units, inverse)
+            verdict = _judge(res, truth)
+            results[verdict] += 1
+            assert verdict != "wrong", (truth, res.best.names, res.reason)
+            if rigid:
+                assert verdict == "first", (truth, res.reason)
+                assert res.confidence > 0.5
+    assert sum(results.values()) == 192
+    if not rigid:  # gravity tells units, signs of the tilt, which column is which
+        assert results["first"] + results["ambiguous"] == 192
+
+
+def test_sent_is_what_a_sim_of_that_case_sends() -> None:
+    body, angles, src = _record("yzx", (1, -1, 1), "deg", True, rigid=False, seconds=2.0)
+    case = SimSource(src.options.model_copy(update={"controller_signs": (1, 1, 1),
+                                                    "controller_angle_units": "rad"}),
+                     src.table)
+    body2, _, _ = _record("yzx", (1, 1, 1), "rad", True, rigid=False, seconds=2.0)
+    np.testing.assert_array_equal(body, body2)  # signs and units do not change the physics
+    rpy = case.truth(np.arange(len(angles)))["angles"]
+    np.testing.assert_array_equal(src.sent(rpy), angles)
+
+
+def test_a_dc_only_record_that_cannot_see_the_order_says_so_and_what_would() -> None:
+    body, angles, _ = _record("xyz", (1, 1, 1), "rad", False, rigid=False)
+    res = quatd.identify_convention(body, angles, 512.0)
+    assert res.ambiguous and res.confidence == 0.0
+    assert "two axes at once" in res.reason
+    assert any("xyz roll=+a0 pitch=+a1 yaw=+a2 rad" in c.names for c in res.tied)
+
+
+def test_roll_only_motion_is_ambiguous_or_right() -> None:
+    body, angles, _ = _record("zyx", (1, -1, 1), "deg", True, rigid=True,
+                              rotation_axes=(1.0, 0.0, 0.0))
+    res = quatd.identify_convention(body, angles, 512.0, POSITIONS)
+    verdict = _judge(res, ident.spell("zyx", (0, 1, 2), (1, -1, 1), "deg", True))
+    assert verdict in ("first", "ambiguous")
+    if verdict == "ambiguous":
+        assert "a1, a2 moved less than 3°" in res.reason  # the columns that did not move
+
+
+def test_bad_input_is_named() -> None:
+    v = np.zeros((100, 2, 3))
+    with pytest.raises(ValueError, match="angles: expected shape"):
+        quatd.identify_convention(v, np.zeros((99, 3)), 100.0)
+    with pytest.raises(ValueError, match="too short"):
+        quatd.identify_convention(v + np.array([0, 0, 1]), np.zeros((100, 3)), 100.0)
+    with pytest.raises(ValueError, match="neither check"):
+        quatd.identify_convention(np.zeros((20000, 2, 3)), np.zeros((20000, 3)), 1000.0)
+    nan = np.zeros((20000, 2, 3))
+    nan[::3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        quatd.identify_convention(nan, np.zeros((20000, 3)), 1000.0)
+
+
+# -- mountings ---------------------------------------------------------------------------
+
+def test_matrix_quaternion_agrees_with_scipy() -> None:
+    rots = Rotation.random(200, random_state=1)
+    for r in rots:
+        q = mounting.matrix_quaternion(r.as_matrix())
+        ref = np.roll(r.as_quat(), 1)  # scipy is scalar-last
+        ref = ref if ref[0] >= 0 else -ref
+        np.testing.assert_allclose(q, ref, atol=1e-12)
+    np.testing.assert_allclose(mounting.quaternion_matrices(np.roll(rots.as_quat(), 1, axis=1)),
+                               rots.as_matrix(), atol=1e-12)
+
+
+def test_there_are_24_axis_aligned_mountings_and_their_words() -> None:
+    mats = mounting.axis_aligned()
+    assert len(mats) == 24
+    assert len({m.tobytes() for m in mats}) == 24
+    assert mounting.describe(np.eye(3)) == "aligned"
+    swap = np.array([[0.0, 1, 0], [1, 0, 0], [0, 0, -1]])  # x ↔ y, z inverted
+    assert mounting.describe(swap) == "x and y swapped, z inverted"
+    off = Rotation.from_euler("z", 5, degrees=True).as_matrix() @ swap
+    assert mounting.describe(off) == "x and y swapped, z inverted, 5.0° off"
+
+
+@pytest.mark.parametrize("rigid", [False, True], ids=["dc", "ac-positions"])
+def test_each_of_the_24_mountings_with_5_degrees_more_is_recovered_to_half_a_degree(
+        rigid: bool) -> None:
+    mats = mounting.axis_aligned()
+    extra = Rotation.from_rotvec(np.radians(5.0) * np.array([0.6, -0.48, 0.64])).as_matrix()
+    worst = 0.0
+    for i, m in enumerate(mats):
+        true_m = m @ extra
+        q = mounting.matrix_quaternion(true_m)
+        mount = [{"quaternion": [1.0, 0, 0, 0]}] * 4
+        mount = [*mount[:2], {"quaternion": list(q)}, mount[3]]
+        # one compact array (every sensor reads the same translation) or a rigid one
+        body, angles, _ = _record("xyz", (1, 1, 1), "rad", False, rigid=rigid,
+                                  seconds=10.0, seed=i, sensor_mount=mount,
+                                  sensitivity_spread=0.0)
+        res = quatd.find_mountings(body, angles, 512.0, POSITIONS if rigid else None)
+        got = res[2]
+        assert not got.refused
+        err = mounting.angle_between(got.matrix, true_m)
+        worst = max(worst, err)
+        assert err <= 0.5, (i, err, got.words)
+        for j in (0, 1, 3):
+            assert mounting.angle_between(res[j].matrix, np.eye(3)) <= 0.5
+    assert worst > 0.0
+
+
+def test_a_still_table_leaves_a_mounting_undetermined_and_says_so() -> None:
+    body = np.tile([0.0, 0.0, 1.0], (5000, 3, 1)) + np.random.default_rng(0).normal(
+        0, 1e-4, (5000, 3, 3))
+    res = mounting.estimate_mounts(body)
+    assert all(m.refused for m in res)
+    assert "fewer than three directions" in res[0].refused
