@@ -7,6 +7,9 @@
                                    run its pipeline on a recording or a CAN log
     quatd view --config FILE [--listen 127.0.0.1:8088]
                                    a live web page of the running daemon's stream
+    quatd doctor [RECORDING] --config FILE [--live S] [--png FILE] [--json FILE]
+                                   which angle convention and mountings a recorded test
+                                   shows, against the configuration's
     quatd check-config FILE [--explain]
                                    exit 0 if valid, else 2 and every problem as key.path: msg
     quatd status [--socket PATH | --config FILE] [--json]
@@ -46,6 +49,15 @@ def _replay(args: argparse.Namespace) -> int:
 
     logs.setup(args.log_level)
     return replay(args.file, args.config, args.speed, args.record)
+
+
+def _doctor(args: argparse.Namespace) -> int:
+    try:
+        from quatd.service.doctor import doctor
+    except ImportError as exc:
+        return _missing_extra("doctor", "offline", exc)
+    logs.setup(args.log_level)
+    return doctor(args.recording, args.config, args.live, args.png, args.json)
 
 
 def _missing_extra(command: str, extra: str, exc: ImportError) -> int:
@@ -237,6 +249,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_view)
+
+    p = sub.add_parser("doctor", help="find the controller's angle convention and each "
+                       "sensor's mounting from a recorded test, and judge the configuration "
+                       "by them (exit 0 agrees, 1 contradicted, 2 cannot tell)")
+    p.add_argument("recording", nargs="?", help="a quatd recording (.zarr), a file quatd "
+                   "correct reads, or a python-can log (.blf, .asc, .log, ...)")
+    p.add_argument("--config", required=True, help="table configuration (TOML)")
+    p.add_argument("--live", type=float, metavar="SECONDS", help="record this long from "
+                   "the configured source instead (publishing nothing)")
+    p.add_argument("--png", help="write what each candidate would publish here")
+    p.add_argument("--json", help="write the diagnosis as JSON here")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_doctor)
 
     p = sub.add_parser("check-config", help="validate a configuration file")
     p.add_argument("file")

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from quatd.rotation import mounting
 from quatd.stream.config import TableConfig
 from tests.helpers import run_sim
 
+ROOT = Path(__file__).resolve().parent.parent
 POSITIONS = [[0.5, 0.5, 0.0], [-0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], [0.5, -0.5, 0.3]]
 ORDERS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
 SIGNS = list(itertools.product((1, -1), repeat=3))
@@ -289,3 +291,165 @@ def test_a_still_table_leaves_a_mounting_undetermined_and_says_so() -> None:
     res = mounting.estimate_mounts(body)
     assert all(m.refused for m in res)
     assert "fewer than three directions" in res[0].refused
+
+
+# -- quatd doctor ------------------------------------------------------------------------
+
+def _commissioning(tmp: Path) -> Path:
+    """config/commissioning.toml with its control socket in ``tmp``."""
+    text = (ROOT / "config" / "commissioning.toml").read_text()
+    path = tmp / "commissioning.toml"
+    path.write_text(f'{text}\n[daemon]\ncontrol_socket = "{tmp / "q.sock"}"\n')
+    return path
+
+
+def _fixed(config: Path, lines: list[str], out: Path, **extra: object) -> Path:
+    """``config`` with the ``[table]`` lines the doctor printed (``key = value``)."""
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(config.read_text())
+    data["table"] |= tomllib.loads("\n".join(x.strip() for x in lines)) | extra
+    out.write_text(tomli_w.dumps(data))
+    return out
+
+
+def _table_lines(report: list[str]) -> list[str]:
+    i = next(i for i, x in enumerate(report) if x.endswith("Use in [table]:"))
+    return report[i + 1:i + 5]
+
+
+def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
+        tmp_path: Path) -> None:
+    import json
+
+    import xarray as xr
+
+    from quatd.cli import main
+    from tests.helpers import run_config
+
+    config = _commissioning(tmp_path)
+    rec, report, png = tmp_path / "c.zarr", tmp_path / "d.json", tmp_path / "d.png"
+    assert main(["record", "--config", str(config), "--out", str(rec), "--seconds",
+                 "60"]) == 0
+    assert main(["doctor", str(rec), "--config", str(config), "--json", str(report),
+                 "--png", str(png)]) == 1
+    doc = json.loads(report.read_text())
+    assert doc["verdict"] == "contradicted" and not doc["ambiguous"]
+    best = doc["ranking"][0]
+    # what config/commissioning.toml's simulated controller sends
+    assert (best["order"], best["permutation"], best["signs"], best["angle_units"]) == (
+        "zxy", [1, 0, 2], [-1, 1, 1], "deg")
+    assert doc["confidence"] > 0.9 and doc["configured_rank"] > 100
+    assert png.stat().st_size > 20_000
+    # the lines it printed make the configuration agree, and correct to the truth
+    fixed = _fixed(config, _table_lines(doc["report"]), tmp_path / "fixed.toml")
+    assert main(["doctor", str(rec), "--config", str(fixed)]) == 0
+    import tomllib
+
+    data = tomllib.loads(fixed.read_text())
+    data["sink"] = [{"driver": "memory"}]
+    data["source"][0]["duration_s"] = 3.0
+    p, out = run_config(data)
+    truth = p.sources[0].truth(out["seq"])
+    assert not out["status"].any()
+    err = out["world"] - truth["motion"]  # 0.5 mg of noise, 16-bit readings
+    assert np.sqrt(np.mean(err ** 2)) < 1e-3 and np.abs(err).max() < 5e-3
+    assert xr.open_zarr(rec).sizes["time"] == 30 * 1024
+
+
+def test_the_doctor_reads_a_can_log_through_the_configured_layouts(
+        tmp_path: Path, multicast_on_loopback) -> None:
+    """A python-can log of a controller that sends roll with the wrong sign: found through
+    the configuration's own DBC, nothing published (the sinks are left out)."""
+    import tomllib
+
+    import can
+    import tomli_w
+    from quatd.drivers.can.config import CanConfig
+    from quatd.drivers.can.sender import CanReadingsSender
+
+    from quatd.cli import main
+    from tests.test_replay import _classic, _LoggedBus
+
+    data, config = _classic(tmp_path)
+    table = TableConfig.model_validate(data["table"])
+    sim = SimSource(SimSource.Config(realtime=False, duration_s=20.0, gravity=1.0,
+                                     rotation_deg=8.0, rotation_f_high_hz=2.0,
+                                     accel_amplitude=0.1, controller_signs=(-1, 1, 1)), table)
+    options = CanConfig.model_validate({k: v for k, v in data["source"][0].items()
+                                        if k != "driver"})
+    log = tmp_path / "controller.blf"
+    _, t, body, angles = sim.readings(0, int(20.0 * table.sample_rate_hz))
+    with can.Logger(str(log)) as logger:
+        bus = _LoggedBus(logger)
+        sender = CanReadingsSender(options, table, bus=bus)
+        for s in range(len(t)):
+            bus.now = 1_700_000_000.0 + t[s]
+            sender.sample(s, t[s], body[s], *map(float, angles[s] / table.angle_scale))
+    data["table"]["gravity"] = 1.0
+    config.write_text(tomli_w.dumps(data))
+    report = tmp_path / "d.json"
+    rc = main(["doctor", str(log), "--config", str(config), "--json", str(report)])
+    import json
+
+    doc = json.loads(report.read_text())
+    assert rc == 1 and doc["verdict"] == "contradicted", doc["report"]
+    # DC sensors only: the order and yaw's sign may stay open, roll's sign may not
+    for c in doc["tied"] or doc["ranking"][:1]:
+        assert c["signs"][0] == -1 and c["permutation"][:2] == [0, 1]
+    assert any(n == "zyx roll=-a0 pitch=+a1 yaw=+a2 rad"
+               for c in (doc["tied"] or doc["ranking"][:1]) for n in c["names"])
+    assert tomllib.loads(config.read_text()) == data  # the file is left as it was
+
+
+def test_the_doctor_live_records_the_configured_source_and_publishes_nothing(
+        tmp_path: Path) -> None:
+    import socket
+    import tomllib
+
+    import tomli_w
+
+    from quatd.cli import main
+
+    data = tomllib.loads(_commissioning(tmp_path).read_text())
+    control_loop = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    control_loop.bind(("127.0.0.1", 0))
+    control_loop.setblocking(False)
+    try:
+        data["sink"] = [{"driver": "udp",
+                         "address": f"127.0.0.1:{control_loop.getsockname()[1]}"}]
+        config = tmp_path / "c.toml"
+        config.write_text(tomli_w.dumps(data))
+        assert main(["doctor", "--live", "60", "--config", str(config)]) == 1
+        with pytest.raises(BlockingIOError):  # the configured sink never ran
+            control_loop.recv(65536)
+        # the same sink does publish when the configuration runs (the check can fail)
+        assert main(["record", "--config", str(config), "--out", str(tmp_path / "r.zarr"),
+                     "--seconds", "60"]) == 0
+        assert control_loop.recv(65536)
+    finally:
+        control_loop.close()
+
+
+def test_the_doctor_says_what_is_wrong_with_its_input(tmp_path: Path, capsys) -> None:
+    from quatd.cli import main
+
+    config = _commissioning(tmp_path)
+    assert main(["doctor", str(tmp_path / "none.zarr"), "--config", str(config)]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["doctor", "--config", str(config)]) == 2
+    short = tmp_path / "short.zarr"
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(config.read_text())
+    data["source"][0]["duration_s"] = 1.0
+    data["daemon"] = {"control_socket": str(tmp_path / "q.sock")}
+    (tmp_path / "s.toml").write_text(tomli_w.dumps(data))
+    assert main(["record", "--config", str(tmp_path / "s.toml"), "--out", str(short),
+                 "--seconds", "30"]) == 0
+    assert main(["doctor", str(short), "--config", str(config)]) == 2
+    assert "record too short" in capsys.readouterr().out

@@ -176,6 +176,10 @@ class Identification:
     tied: list[Candidate] = field(default_factory=list)
     checks: tuple[str, ...] = ()
     motion_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: the paired test's batches: their middle (s from the record's start) and, per
+    #: candidate spelling, each batch's misfit relative to the best's
+    batch_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    batch_misfit: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def best(self) -> Candidate:
@@ -518,7 +522,9 @@ def identify_convention(vectors: object, angles: object, rate_hz: float,
     mean = total.mean(axis=1)
     order = np.argsort(mean)
     best = int(order[0])
-    sep = _separation(total / total[best] - 1.0)
+    # the paired test on each batch's log misfit ratio: a wrong candidate's ratio swings
+    # with the motion by orders of magnitude, its logarithm does not
+    sep = _separation(np.log(np.maximum(total, 1e-300) / np.maximum(total[best], 1e-300)))
     ranking = [replace(cands[i], score=float(mean[i] / mean[best]), separation=float(sep[i]))
                for i in order]
     told = (sep >= SEPARATION) & (mean >= mean[best] * (1.0 + RELATIVE))
@@ -531,13 +537,17 @@ def identify_convention(vectors: object, angles: object, rate_hz: float,
     reason = _reason(tied, checks, motion, best_c) if amb else ""
     second = ranking[1].score if len(ranking) > 1 else math.inf
     conf = 0.0 if amb else float(1.0 - 1.0 / second)
-    return Identification(ranking, conf, amb, reason, tied, checks, motion)
+    rel = total / total[best]
+    mids = (np.flatnonzero(moving) + 0.5) * (len(prep.segment) / prep.batches) / prep.rate \
+        + prep.trim / prep.rate
+    return Identification(ranking, conf, amb, reason, tied, checks, motion, mids,
+                          {c.spelling: rel[i] for i, c in enumerate(cands)})
 
 
 def _separation(diff: np.ndarray) -> np.ndarray:
-    """How far each candidate's excess over the best is from zero, in standard errors: the
-    larger of a paired t statistic over the batches and a sign test's z (the share of
-    batches where the candidate is worse; robust to a motion whose strength varies)."""
+    """How far each candidate's excess over the best (``diff``: per batch, the log of its
+    misfit ratio) is from zero, in standard errors: the larger of a paired t statistic over
+    the batches and a sign test's z (the share of batches where the candidate is worse)."""
     b = diff.shape[1]
     mean = diff.mean(axis=1)
     sd = diff.std(axis=1, ddof=1) / math.sqrt(b)

@@ -219,9 +219,8 @@ def _rigid_mounts(prep, convention, pos: np.ndarray) -> list[Mounting]:
     from quatd.rotation import identify as ident
 
     trim = prep.trim
-    w, al = ident.body_rates(convention, prep.raw[convention.angle_units]
-                             * (math.pi / 180.0 if convention.angle_units == "deg" else 1.0),
-                             prep.rate)
+    # the columns as received, in their units (the candidate converts them)
+    w, al = ident.body_rates(convention, prep.raw[convention.angle_units], prep.rate)
     w, al = w[trim:-trim], al[trim:-trim]
     p = pos[None]
     k = pos.shape[0]

@@ -66,6 +66,14 @@ def record_sink(out: str, chunk: int | None = None, if_exists: str | None = None
     return section
 
 
+def without_sinks(data: dict) -> dict:
+    """The configuration without its sinks, under a table id of its own: a run that only
+    records (``quatd doctor``) publishes nothing to the control loop and takes no running
+    daemon's control socket."""
+    table = data.get("table") if isinstance(data.get("table"), dict) else {}
+    return {**data, "sink": [], "table": {**table, "id": f"{table.get('id', 'table')}-doctor"}}
+
+
 def _with_sink(data: dict, section: dict | None) -> dict:
     if section is None:
         return data
@@ -74,10 +82,12 @@ def _with_sink(data: dict, section: dict | None) -> dict:
 
 
 def record(config: str, out: str, seconds: float | None = None, chunk: int | None = None,
-           if_exists: str | None = None, capture: str | None = None) -> int:
+           if_exists: str | None = None, capture: str | None = None,
+           only_record: bool = False) -> int:
     """Run ``config`` with a record sink into ``out``; ``capture``: a python-can log of
     every CAN source's bus beside it (one file per source: ``-1``, ``-2`` before the
-    suffix when there are several)."""
+    suffix when there are several); ``only_record``: without the configuration's own sinks
+    (``without_sinks``)."""
     section = record_sink(out, chunk, if_exists)
     captures: list[subprocess.Popen] = []
     if capture:
@@ -91,7 +101,8 @@ def record(config: str, out: str, seconds: float | None = None, chunk: int | Non
             path = p if len(buses) == 1 else p.with_name(f"{p.stem}-{i + 1}{p.suffix}")
             captures.append(_start_capture(bus, str(path)))
     try:
-        return Daemon(config, amend=lambda d: _with_sink(d, section),
+        return Daemon(config, amend=lambda d: _with_sink(without_sinks(d) if only_record else d,
+                                                         section),
                       max_seconds=seconds).run()
     finally:
         for proc in captures:
@@ -155,8 +166,10 @@ class _StartsPlayer(Notifier):
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = None) -> int:
-    """Run ``config``'s pipeline on the recorded ``file`` (see the module doc)."""
+def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = None,
+           only_record: bool = False) -> int:
+    """Run ``config``'s pipeline on the recorded ``file`` (see the module doc);
+    ``only_record``: without the configuration's own sinks (``without_sinks``)."""
     path = Path(file).resolve()
     if not path.exists():
         log.error("replay: %s: no such file", file)
@@ -165,12 +178,14 @@ def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = 
     if not is_can_log(path):
         def swap(data: dict) -> dict:
             src = {"driver": "replay", "path": str(path), "speed": speed}
-            return _with_sink({**data, "source": [src]}, section)
+            return _with_sink({**(without_sinks(data) if only_record else data), "source": [src]},
+                              section)
         return Daemon(config, amend=swap).run()
-    return _replay_can_log(path, config, speed, section)
+    return _replay_can_log(path, config, speed, section, only_record)
 
 
-def _replay_can_log(path: Path, config: str, speed: float, section: dict | None) -> int:
+def _replay_can_log(path: Path, config: str, speed: float, section: dict | None,
+                    only_record: bool = False) -> int:
     from quatd.drivers.can.layout import compile_layouts
     from quatd.drivers.can.peer import ensure_multicast_route
     from quatd.drivers.peer import free_port
@@ -196,6 +211,7 @@ def _replay_can_log(path: Path, config: str, speed: float, section: dict | None)
                                "fd": fd}}
 
     def swap(data: dict) -> dict:
+        data = without_sinks(data) if only_record else data
         dropped = [s.get("driver") for s in data["source"] if s.get("driver") != "can"]
         if dropped:
             log.warning("replay: a CAN log feeds the CAN sources only; not running the "
