@@ -135,8 +135,13 @@ def _status(args: argparse.Namespace) -> int:
           f"sink errors {c['sink_errors']}")
     print(f"  latency  p50 {lat['p50']:.0f} µs  p99 {lat['p99']:.0f} µs  "
           f"(block time p99 {blk['p99']:.1f} µs)")
-    for kind in ("sources", "sinks"):
-        for i, e in enumerate(snap[kind]):
+    for kind in ("sources", "stages", "sinks"):
+        for i, e in enumerate(snap.get(kind, [])):
+            if e.get("driver") == "ConventionCheck":  # the live check: its state, and why
+                print(f"  convention {e['state']}: {e['reason']}  (checks {e['checks']}  "
+                      f"fails {e['fails']}  raised {e['raised']}  suspect samples "
+                      f"{e['suspect_samples']})")
+                continue
             items = "  ".join(f"{k} {v}" for k, v in e.items() if k != "driver")
             print(f"  {kind[:-1]} {i} ({e['driver']}): {items}")
     return 0

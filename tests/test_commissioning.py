@@ -453,3 +453,104 @@ def test_the_doctor_says_what_is_wrong_with_its_input(tmp_path: Path, capsys) ->
                  "--seconds", "30"]) == 0
     assert main(["doctor", str(short), "--config", str(config)]) == 2
     assert "record too short" in capsys.readouterr().out
+
+
+def test_the_scoring_kernel_is_the_checks_written_out_in_numpy() -> None:
+    """Both checks of the module doc computed plainly (scipy's matrices, ω from Rᵀ Ṙ)
+    against the compiled kernel's per-batch scores (which builds ω from the angle rates)."""
+    body, angles, _ = _record("yzx", (1, -1, 1), "deg", False, rigid=True, seconds=10.0)
+    body = body + np.array([0.0, 0.0, 1.0])  # and gravity, for the gravity check
+    prep = ident.prepare(body, angles, 512.0, np.asarray(POSITIONS), "g", None)
+    score = ident._Scorer(prep, prep.trim, ("gravity", "rigid"))
+    inner = slice(prep.trim, -prep.trim)
+    truth = next(c for c in ident.candidates()
+                 if ident.spell("yzx", (0, 1, 2), (1, -1, 1), "deg", False) in c.names)
+    for c in [truth, *ident.candidates()[::41]]:
+        got = score(c)
+        scale = math.pi / 180 if c.angle_units == "deg" else 1.0
+        for name, raw in (("gravity", prep.raw[c.angle_units + "/gravity"]),
+                          ("rigid", prep.raw[c.angle_units])):
+            rpy = np.stack([c.signs[i] * raw[:, c.permutation[i]] * scale for i in range(3)], 1)
+            r = Rotation.from_euler(c.order.upper(),
+                                    rpy[:, ["xyz".index(a) for a in c.order]]).as_matrix()
+            if name == "gravity":
+                e = prep.slow - prep.gravity * r[inner, 2, None, :]
+            else:
+                w, al = ident.body_rates(c, raw, prep.rate)
+                w, al = w[inner, None, :], al[inner, None, :]
+                p = np.asarray(POSITIONS)[None]
+                lever = (np.cross(al, p) + np.cross(w, np.cross(w, p))) * prep.lever_scale
+                d = prep.vectors - lever
+                e = d - d.mean(axis=1, keepdims=True)
+            per = np.mean(np.sum(e * e, axis=-1), axis=1)
+            ref = np.bincount(prep.segment, per) / np.bincount(prep.segment)
+            if name == "rigid":
+                ref = ref / prep.diff_energy
+            # ω from the angle rates and from Rᵀ Ṙ differ by their differencing errors,
+            # which grow with the rotation rate: a wild candidate's (a unit misread) most
+            near = ref < 1.0
+            np.testing.assert_allclose(got[name][near], ref[near], rtol=1e-3, atol=1e-12)
+            np.testing.assert_allclose(got[name], ref, rtol=0.05)
+
+
+# -- the live convention check -----------------------------------------------------------
+
+def _live(order: str, seconds: float, still_s: float, **check: object):
+    """A real-time sim whose controller uses order xyz, corrected with ``order``, the
+    convention check on: the pipeline's published arrays and the check's counters."""
+    from quatd.stream.config import validate
+    from quatd.stream.pipeline import Pipeline
+
+    data = {"table": {"sensors": 4, "block_size": 32, "sample_rate_hz": 1024.0,
+                      "order": order, "gravity": 1.0, "position": POSITIONS},
+            "convention_check": {"enabled": True, **check},
+            "source": [{"driver": "sim", "realtime": True, "duration_s": seconds,
+                        "rotation_deg": 8.0, "rotation_f_high_hz": 2.0,
+                        "accel_amplitude": 0.2, "gravity": 1.0, "rigid": True,
+                        "noise": 0.0005, "quantize_bits": 16, "quantize_range": 8.0,
+                        "period_s": 10.0, "controller_order": "xyz", "still_s": still_s}],
+            "sink": [{"driver": "memory"}]}
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    try:
+        p.run(max_seconds=seconds + 30)
+    finally:
+        p.close()
+    out = p.sinks[0].arrays()
+    return p, out, p.stages[1].counters
+
+
+def test_a_wrong_order_raises_convention_suspect_within_5_s_of_motion_and_says_why() -> None:
+    p, out, c = _live("zyx", 24.0, 12.0)
+    truth = p.sources[0].truth(out["seq"])
+    t = out["seq"] / 1024.0
+    moving = t[np.argmax(np.degrees(np.abs(truth["angles"])).max(axis=1) > 1.0)]
+    flagged = (out["status"] & quatd.Status.CONVENTION_SUSPECT) > 0
+    assert flagged.any() and not flagged[t < moving].any(), "never while the table is still"
+    raised = t[np.argmax(flagged)]
+    assert raised - moving <= 5.0, (moving, raised)
+    assert flagged[t > raised + 1.0].all(), "held once raised (hysteresis)"
+    assert c["raised"] == 1 and c["suspect"] == 1 and c["state"] == "suspect"
+    assert "the configured zyx" in c["reason"] and "xyz" in c["best"], c["reason"]
+    assert c["suspect_samples"] == int(flagged.sum())
+    # the rest of the status word is the corrector's as ever: nothing else is set
+    assert not (out["status"] & ~np.uint16(quatd.Status.CONVENTION_SUSPECT)).any()
+
+
+def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() -> None:
+    """40 s here; ``benchmarks/convention_check.py`` runs the issue's 10 minutes."""
+    _, out, c = _live("xyz", 40.0, 5.0)
+    assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()
+    assert c["raised"] == 0 and c["fails"] == 0 and c["checks"] > 40, c
+    _, out, c = _live("zyx", 15.0, 30.0)  # still throughout: never a verdict
+    assert c["checks"] == 0 and c["state"] == "still" and c["raised"] == 0, c
+    assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()
+
+
+def test_the_convention_check_refuses_a_time_join_naming_the_key() -> None:
+    from quatd.stream.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="convention_check: needs join"):
+        validate({"convention_check": {"enabled": True}, "assembler": {"join": "time"},
+                  "source": [{"driver": "sim"}], "sink": [{"driver": "memory"}]})

@@ -37,7 +37,7 @@ from quatd.stream.block import Block
 from quatd.stream.channels import ChannelSpec
 from quatd.stream.config import ConfigPath, Strict, TableConfig
 from quatd.stream.plugins import Sink
-from quatd.stream.support import throttled
+from quatd.stream.support import background_child, throttled
 
 log = logging.getLogger("quatd.record")
 
@@ -165,7 +165,7 @@ class RecordSink(Sink):
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "quatd.drivers.record.writer", str(theirs.fileno())],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
-                preexec_fn=_background)
+                preexec_fn=background_child)
         except BaseException:
             ours.close()
             raise
@@ -304,17 +304,3 @@ def message_layout(specs: list[ChannelSpec], rows: int
                                             offset=off).reshape(rows, *s.shape)))
         off += np.dtype(s.dtype).itemsize * s.width * rows
     return message, np.frombuffer(message, dtype=np.int64, count=1), views
-
-
-def _background() -> None:
-    """The writer's scheduling (run in the child before exec): never the daemon's real-time
-    class, on the CPUs the daemon is not pinned to (when there are any), at a lower
-    priority: its work must never take the block path's CPU."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError):
-        others = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
-        if others:
-            os.sched_setaffinity(0, others)
-    with contextlib.suppress(OSError):
-        os.nice(10)

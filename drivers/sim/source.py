@@ -62,6 +62,9 @@ class SimSource(Source):
         chunk: int = Field(256, ge=1, le=65536)
         accel_amplitude: float = Field(0.5, gt=0)
         rotation_deg: float = Field(10.0, ge=0, le=45)
+        #: the table holds still this long first (seconds of sample time; then the
+        #: profile starts from its time 0: with ``seismic`` it rises from rest smoothly)
+        still_s: float = Field(0.0, ge=0.0)
         #: each angle's share of ``rotation_deg`` (roll, pitch, yaw): [1, 0, 0] rolls only
         rotation_axes: tuple[float, float, float] = (1.0, 1.0, 1.0)
         f_low_hz: float = Field(0.5, gt=0)
@@ -191,7 +194,7 @@ class SimSource(Source):
         (n, K, 3) the noiseless body-frame readings.
         """
         t = np.asarray(seq, dtype=np.float64) / self.rate
-        x = self.motion(t)
+        x = self._motion(t)
         acc = self.options.accel_amplitude * x[:3].T  # (n, 3)
         ang = self.amplitude * x[3:].T
         r = table_matrices(self.order, self.direction * ang)
@@ -219,6 +222,19 @@ class SimSource(Source):
         body = np.einsum("kji,nkj->nki", self.mount_m, table_frame)
         return out | {"world": world, "motion": motion, "body": body}
 
+    def _motion_both(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The motion and its rate at sample times ``t``: still until ``still_s``, then the
+        profile from its own time 0 (a seismic event rises from rest, smoothly)."""
+        still = self.options.still_s
+        if not still:
+            return self.motion.both(t)
+        x, dx = self.motion.both(t - still)
+        moving = (t >= still)[None, :]
+        return x * moving, dx * moving
+
+    def _motion(self, t: np.ndarray) -> np.ndarray:
+        return self._motion_both(t)[0]
+
     def sent(self, rpy: np.ndarray) -> np.ndarray:
         """The angle columns the controller sends for (roll, pitch, yaw) rows in radians:
         column p[i] carries s[i]·angle i (so roll = s[0]·a[p[0]] ...), in its units,
@@ -234,8 +250,8 @@ class SimSource(Source):
         """ω_b (n, 3) rad/s of the attitude at times ``t``, from the angles' analytic
         rates (module doc)."""
         amp = self.amplitude * self.direction
-        ang = amp * self.motion(t)[3:].T
-        rates = amp * self.motion.rate(t)[3:].T
+        x, dx = self._motion_both(t)
+        ang, rates = amp * x[3:].T, amp * dx[3:].T
         a, b, c = ("xyz".index(ch) for ch in self.order)
         rb, rc = elementary(b, ang[:, b]), elementary(c, ang[:, c])
         e = np.eye(3)
@@ -346,7 +362,7 @@ class SimSource(Source):
             if self.rng.random() < o.attitude_drop_prob:
                 self.injected["attitude_drop"].append(self.next_att - 1)
                 continue
-            x = self.motion(np.array([ta]))
+            x = self._motion(np.array([ta]))
             ang = self.sent(self.amplitude * x[3:, 0][None])[0]
             self._push(ta * self.rate + delay + 0.5, ("att", None, ta, ang))
 

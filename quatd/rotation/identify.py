@@ -274,7 +274,7 @@ def prepare(vectors: np.ndarray, angles: np.ndarray, rate_hz: float,
     v, a = vectors[good], angles[good]
     if mount is not None:
         v = np.einsum("kij,nkj->nki", mount, v)
-    trim = max(4, int(0.5 * rate))  # the filter's edges and the derivatives' ends
+    trim = max(4, int(0.25 * rate))  # the filter's edges and the derivatives' ends
     sl = slice(trim, None)
     vw = lowpass(v, rate_hz, cutoff)[::step]
     # each check in the attitude's own band.  Gravity: where the angles have 99.5 % of their
@@ -313,84 +313,71 @@ def prepare(vectors: np.ndarray, angles: np.ndarray, rate_hz: float,
 
 
 @nb.njit(cache=True, nogil=True)
-def _rotate(m, axis, theta):  # pragma: no cover - compiled
-    """m ← m · R_axis(theta) in place (3 × 3)."""
-    c, s = math.cos(theta), math.sin(theta)
-    i, j = (1, 2) if axis == 0 else ((2, 0) if axis == 1 else (0, 1))
-    for r in range(3):
-        a, b = m[r, i], m[r, j]
-        m[r, i] = a * c + b * s
-        m[r, j] = b * c - a * s
+def _turn_back(axis, c, s, v0, v1, v2):  # pragma: no cover - compiled
+    """R_axis(θ)ᵀ · v for c = cos θ, s = sin θ."""
+    if axis == 0:
+        return v0, c * v1 + s * v2, c * v2 - s * v1
+    if axis == 1:
+        return c * v0 - s * v2, v1, c * v2 + s * v0
+    return c * v0 + s * v1, c * v1 - s * v0, v2
 
 
 @nb.njit(cache=True, nogil=True)
-def _matrix(m, a, perm, signs, axes, inverse):  # pragma: no cover - compiled
-    """m ← the candidate's body → world matrix for received columns ``a`` (radians)."""
-    m[:, :] = 0.0
-    m[0, 0] = m[1, 1] = m[2, 2] = 1.0
-    for j in range(3):
-        ax = axes[j]
-        _rotate(m, ax, signs[ax] * a[perm[ax]])
-    if inverse:
-        for r in range(3):
-            for c in range(r + 1, 3):
-                m[r, c], m[c, r] = m[c, r], m[r, c]
+def _score_kernel(cs, cs_g, rate_cols, perm, signs, axes, sum_sq, sum_v, vectors,
+                  positions, lever_scale, gravity, seg, trim, dt, do_gravity, do_rigid,
+                  omega, grav_out, rigid_out, counts):  # pragma: no cover - compiled
+    """Per-batch sums of both checks' squared misfits for one candidate (module doc), for
+    order ``axes`` = (a, b, c): R = R_a R_b R_c (never inverse: every class has a spelling
+    without it).
 
-
-@nb.njit(cache=True, nogil=True)
-def _score_kernel(raw, raw_g, perm, signs, axes, inverse, vectors, slow, positions,
-                  lever_scale, gravity, seg, trim, dt, do_gravity, do_rigid, rot, grot, omega,
-                  grav_out, rigid_out, counts):  # pragma: no cover - compiled
-    """Per-batch sums of both checks' squared misfits for one candidate (module doc).
-
-    ``raw`` / ``raw_g`` (L, 3) the angle columns in radians in each check's band; ``rot`` /
-    ``grot`` (L, 3, 3) and ``omega`` (L, 3) scratch; ``vectors`` / ``slow`` (L − 2·trim, K,
-    3); the outputs are per batch."""
-    n_all = raw.shape[0]
+    ``cs`` / ``cs_g`` (L, 3, 2): the cosines and sines of the received columns in each
+    check's band (a sign flips only the sine); ``rate_cols`` (L, 3) their time derivatives
+    (rad/s).  Gravity: ``Σ_k |f_k − G·Rᵀẑ|² = sum_sq − 2G·(Rᵀẑ · sum_v) + K·G²``, with
+    ``sum_sq`` / ``sum_v`` the readings' Σ_k |f_k|² and Σ_k f_k (L − 2·trim).  Rigid body:
+    ω_b = (R_b R_c)ᵀ e_a θ̇_a + R_cᵀ e_b θ̇_b + e_c θ̇_c, α_b its 4th-order difference
+    (``omega`` (L, 3) scratch)."""
+    n_all = cs.shape[0]
     k = vectors.shape[1]
-    for n in range(n_all):
-        if do_rigid:
-            _matrix(rot[n], raw[n], perm, signs, axes, inverse)
-        if do_gravity:
-            _matrix(grot[n], raw_g[n], perm, signs, axes, inverse)
-    o = np.empty((3, 3))
-    al = np.empty(3)
+    a, b, c = axes[0], axes[1], axes[2]
+    pa, pb, pc = perm[a], perm[b], perm[c]
+    sa, sb, sc = signs[a], signs[b], signs[c]
     if do_rigid:
-        h = 1.0 / (12.0 * dt)
-        for n in range(2, n_all - 2):
-            # Ṙ by the fourth-order central difference, ω_b = vee(Rᵀ Ṙ)
-            o[:, :] = 0.0
-            for r in range(3):
-                for c in range(3):
-                    d = (rot[n - 2, r, c] - 8.0 * rot[n - 1, r, c] + 8.0 * rot[n + 1, r, c]
-                         - rot[n + 2, r, c]) * h
-                    for q in range(3):
-                        o[q, c] += rot[n, r, q] * d
-            omega[n, 0] = 0.5 * (o[2, 1] - o[1, 2])
-            omega[n, 1] = 0.5 * (o[0, 2] - o[2, 0])
-            omega[n, 2] = 0.5 * (o[1, 0] - o[0, 1])
+        for n in range(n_all):
+            ra = sa * rate_cols[n, pa]
+            v0, v1, v2 = _turn_back(b, cs[n, pb, 0], sb * cs[n, pb, 1], ra if a == 0 else 0.0,
+                                    ra if a == 1 else 0.0, ra if a == 2 else 0.0)
+            if b == 0:
+                v0 += sb * rate_cols[n, pb]
+            elif b == 1:
+                v1 += sb * rate_cols[n, pb]
+            else:
+                v2 += sb * rate_cols[n, pb]
+            v0, v1, v2 = _turn_back(c, cs[n, pc, 0], sc * cs[n, pc, 1], v0, v1, v2)
+            omega[n, 0], omega[n, 1], omega[n, 2] = v0, v1, v2
+            omega[n, c] += sc * rate_cols[n, pc]
     grav_out[:] = 0.0
     rigid_out[:] = 0.0
     counts[:] = 0.0
+    al = np.empty(3)
     d = np.empty((k, 3))
     mean = np.empty(3)
     h = 1.0 / (12.0 * dt)
     for n in range(trim, n_all - trim):
         i = n - trim
-        b = seg[i]
-        counts[b] += 1.0
+        bt = seg[i]
+        counts[bt] += 1.0
         if do_gravity:
-            acc = 0.0
-            for s in range(k):
-                for c in range(3):
-                    e = slow[i, s, c] - gravity * grot[n, 2, c]  # Rᵀ ẑ: gravity, table frame
-                    acc += e * e
-            grav_out[b] += acc / k
+            # Rᵀẑ = R_cᵀ R_bᵀ R_aᵀ ẑ: gravity's direction in the table frame
+            g0, g1, g2 = _turn_back(a, cs_g[n, pa, 0], sa * cs_g[n, pa, 1], 0.0, 0.0, 1.0)
+            g0, g1, g2 = _turn_back(b, cs_g[n, pb, 0], sb * cs_g[n, pb, 1], g0, g1, g2)
+            g0, g1, g2 = _turn_back(c, cs_g[n, pc, 0], sc * cs_g[n, pc, 1], g0, g1, g2)
+            dot = g0 * sum_v[i, 0] + g1 * sum_v[i, 1] + g2 * sum_v[i, 2]
+            grav_out[bt] += (sum_sq[i] - 2.0 * gravity * dot + k * gravity * gravity) / k
         if do_rigid:
             w0, w1, w2 = omega[n, 0], omega[n, 1], omega[n, 2]
-            for c in range(3):
-                al[c] = (omega[n - 2, c] - 8.0 * omega[n - 1, c] + 8.0 * omega[n + 1, c]
-                         - omega[n + 2, c]) * h
+            for q in range(3):
+                al[q] = (omega[n - 2, q] - 8.0 * omega[n - 1, q] + 8.0 * omega[n + 1, q]
+                         - omega[n + 2, q]) * h
             mean[:] = 0.0
             for s in range(k):
                 p0, p1, p2 = positions[s, 0], positions[s, 1], positions[s, 2]
@@ -403,14 +390,14 @@ def _score_kernel(raw, raw_g, perm, signs, axes, inverse, vectors, slow, positio
                 d[s, 0] = vectors[i, s, 0] - lx * lever_scale
                 d[s, 1] = vectors[i, s, 1] - ly * lever_scale
                 d[s, 2] = vectors[i, s, 2] - lz * lever_scale
-                for c in range(3):
-                    mean[c] += d[s, c] / k
+                for q in range(3):
+                    mean[q] += d[s, q] / k
             acc = 0.0
             for s in range(k):
-                for c in range(3):
-                    e = d[s, c] - mean[c]
+                for q in range(3):
+                    e = d[s, q] - mean[q]
                     acc += e * e
-            rigid_out[b] += acc / k
+            rigid_out[bt] += acc / k
 
 
 class _Scorer:
@@ -419,28 +406,32 @@ class _Scorer:
     def __init__(self, prep: _Prepared, trim: int, checks: tuple[str, ...]) -> None:
         self.prep, self.trim, self.checks = prep, trim, checks
         n = prep.raw["rad"].shape[0]
-        self.rot = np.empty((n, 3, 3))
-        self.grot = np.empty((n, 3, 3))
         self.omega = np.zeros((n, 3))
         self.grav = np.empty(prep.batches)
         self.rigid = np.empty(prep.batches)
         self.counts = np.empty(prep.batches)
         k = prep.vectors.shape[1]
         self.positions = prep.positions if prep.positions is not None else np.zeros((k, 3))
-        self.raw = {u: np.ascontiguousarray(r * (math.pi / 180.0 if u.startswith("deg")
-                                                  else 1.0)) for u, r in prep.raw.items()}
+        self.sum_sq = np.ascontiguousarray(np.sum(prep.slow ** 2, axis=(1, 2)))
+        self.sum_v = np.ascontiguousarray(prep.slow.sum(axis=1))
+        self.cs, self.rates = {}, {}
+        for u, r in prep.raw.items():
+            rad = r * (math.pi / 180.0 if u.startswith("deg") else 1.0)
+            self.cs[u] = np.ascontiguousarray(np.stack([np.cos(rad), np.sin(rad)], axis=-1))
+            self.rates[u] = np.ascontiguousarray(derivative(rad, 1.0 / prep.rate))
 
     def __call__(self, c: Candidate) -> dict[str, np.ndarray]:
         """Per-batch mean scores of a candidate for each check."""
         p = self.prep
-        _score_kernel(self.raw[c.angle_units], self.raw[c.angle_units + "/gravity"],
+        u = c.angle_units
+        _score_kernel(self.cs[u], self.cs[u + "/gravity"], self.rates[u],
                       np.asarray(c.permutation, dtype=np.int64),
                       np.asarray(c.signs, dtype=np.float64),
                       np.asarray(["xyz".index(ch) for ch in c.order], dtype=np.int64),
-                      c.inverse, p.vectors, p.slow, self.positions, p.lever_scale,
+                      self.sum_sq, self.sum_v, p.vectors, self.positions, p.lever_scale,
                       p.gravity, p.segment, self.trim, 1.0 / p.rate,
-                      "gravity" in self.checks, "rigid" in self.checks, self.rot, self.grot,
-                      self.omega, self.grav, self.rigid, self.counts)
+                      "gravity" in self.checks, "rigid" in self.checks, self.omega,
+                      self.grav, self.rigid, self.counts)
         out = {}
         if "gravity" in self.checks:
             out["gravity"] = self.grav / self.counts
@@ -509,6 +500,9 @@ def identify_convention(vectors: object, angles: object, rate_hz: float,
         raise ValueError("neither check applies: the sensors read no gravity (not DC-coupled) "
                          "and no positions of three sensors off one line are given")
     trim = prep.trim
+    if prep.moving.sum() < 3:
+        raise ValueError(f"the table moved in {int(prep.moving.sum())} of the record's "
+                         f"{BATCH_S:g} s batches: give at least 2 s of motion")
     cands = candidates()
     score = _Scorer(prep, trim, checks)
     per = [score(c) for c in cands]

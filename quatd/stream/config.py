@@ -282,6 +282,24 @@ class RigidBodyConfig(Strict):
     _point = field_validator("reference", mode="before")(as_tuple)
 
 
+class ConventionCheckConfig(Strict):
+    """The live convention check (``quatd.stream.health``): the doctor's two checks on a
+    decimated copy of the stream, in a process of its own, raising ``CONVENTION_SUSPECT``."""
+
+    enabled: bool = False
+    #: seconds of the stream each check looks at (at least 8: the paired test's batches)
+    window_s: float = Field(10.0, ge=8.0, le=600.0)
+    #: seconds between checks
+    interval_s: float = Field(0.5, ge=0.2, le=600.0)
+    #: the decimated copy's rate, Hz (box-car means of the table's samples)
+    rate_hz: float = Field(128.0, ge=32.0, le=4096.0)
+    #: below this peak rotation in the window (degrees) the table is still: no verdict
+    min_motion_deg: float = Field(1.0, gt=0.0, le=45.0)
+    #: consecutive failing checks that raise the bit, passing ones that clear it
+    raise_after: int = Field(2, ge=1, le=100)
+    clear_after: int = Field(3, ge=1, le=100)
+
+
 class DaemonConfig(Strict):
     """Service options (see ``quatd.service.daemon``)."""
 
@@ -334,12 +352,20 @@ class Config(Strict):
     table: TableConfig = Field(default_factory=TableConfig)
     assembler: AssemblerConfig = Field(default_factory=AssemblerConfig)
     rigid_body: RigidBodyConfig = Field(default_factory=RigidBodyConfig)
+    convention_check: ConventionCheckConfig = Field(default_factory=ConventionCheckConfig)
     daemon: DaemonConfig = Field(default_factory=DaemonConfig)
     offline: OfflineConfig = Field(default_factory=OfflineConfig)
     source: list[DriverSection] = Field(min_length=1)
     #: stages after the corrector, in order (``quatd.stream.plugins.Stage``)
     stage: list[DriverSection] = Field(default_factory=list)
     sink: list[DriverSection] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _convention_check(self) -> Config:
+        if self.convention_check.enabled and self.assembler.join == "time":
+            raise ValueError("convention_check: needs join = \"seq\" (a time join corrects "
+                             "with interpolated quaternions, not the angles received)")
+        return self
 
     @model_validator(mode="after")
     def _geometry(self) -> Config:

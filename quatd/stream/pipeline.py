@@ -85,6 +85,11 @@ class Pipeline:
             from quatd.stream.rigid import RigidBodyStage
 
             stages.insert(0, RigidBodyStage(cfg.rigid_body, t))
+        if cfg.convention_check.enabled:  # it reads the angles as the corrector used them
+            from quatd.stream.health import ConventionCheck
+
+            stages.insert(1 if cfg.rigid_body.enabled else 0,
+                          ConventionCheck(cfg.convention_check, t))
         added = [spec for st in stages for spec in type(st).channels(st.options, t)]
         channels = {c.name: c for c in [*table_channels(t.sensors, t.dtype), *added]}
         sources = [find_driver("source", s.driver)(options[("source", i)], t, channels)
@@ -98,9 +103,11 @@ class Pipeline:
 
     def _section_stages(self) -> list[Stage]:
         """The stages of ``[[stage]]`` sections, in order (not the built-in ones)."""
+        from quatd.stream.health import ConventionCheck
         from quatd.stream.rigid import RigidBodyStage
 
-        return [st for st in self.stages[1:] if not isinstance(st, RigidBodyStage)]
+        return [st for st in self.stages[1:]
+                if not isinstance(st, RigidBodyStage | ConventionCheck)]
 
     @property
     def block(self) -> Block:

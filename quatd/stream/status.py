@@ -37,6 +37,10 @@ class Status(enum.IntFlag):
     #: The rigid-body fit found a sensor that disagrees with the others beyond
     #: ``rigid_body.residual_limit`` (which one: the ``inconsistent`` channel).
     SENSOR_INCONSISTENT = 1 << 8
+    #: The live convention check (``[convention_check]``) finds that the configured angle
+    #: convention does not explain the data (``quatd status``: its ``reason``); set on every
+    #: sample published while it holds.
+    CONVENTION_SUSPECT = 1 << 9
 
 
 def describe(word: int) -> str:

@@ -6,11 +6,14 @@
 * ``throttled``: count a recurring problem and log it on its 1st, 2nd, 4th, 8th ...
   occurrence, so a flood of bad frames costs a few log lines, not one per frame.
 * ``SeqUnwrapper``: a wrapping N-bit sample counter as a monotonically increasing number.
+* ``background_child``: a helper process's scheduling, away from the block path.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import time
 
 
@@ -79,3 +82,18 @@ class SeqUnwrapper:
             self.base += self.mod
         self.last = raw
         return self.base + raw
+
+
+def background_child() -> None:
+    """A helper process's scheduling (``preexec_fn``, run in the child before exec: the
+    record writer, the convention check): never the daemon's real-time class, on the CPUs
+    the daemon is not pinned to (when there are any), at a lower priority: its work must
+    never take the block path's CPU."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    with contextlib.suppress(OSError):
+        others = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
+        if others:
+            os.sched_setaffinity(0, others)
+    with contextlib.suppress(OSError):
+        os.nice(10)
