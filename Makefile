@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/rigid.py
 	$(PY) benchmarks/modbus_framing.py
 	$(PY) benchmarks/offline.py
+	$(PY) benchmarks/commissioning.py
 	$(PY) benchmarks/record_roundtrip.py
 	$(PY) benchmarks/view.py
 
@@ -52,6 +53,7 @@ bench-quick: $(STAMP)
 	$(PY) benchmarks/offline.py --quick
 	$(PY) benchmarks/record_roundtrip.py --quick
 	$(PY) benchmarks/view.py --quick
+	$(PY) benchmarks/commissioning.py --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache benchmarks/results build

@@ -324,16 +324,14 @@ def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
         tmp_path: Path) -> None:
     import json
 
-    import xarray as xr
-
     from quatd.cli import main
     from tests.helpers import run_config
 
     config = _commissioning(tmp_path)
-    rec, report, png = tmp_path / "c.zarr", tmp_path / "d.json", tmp_path / "d.png"
-    assert main(["record", "--config", str(config), "--out", str(rec), "--seconds",
-                 "60"]) == 0
-    assert main(["doctor", str(rec), "--config", str(config), "--json", str(report),
+    report, png = tmp_path / "d.json", tmp_path / "d.png"
+    # the configured source, 30 s of it (the sim runs faster than real time), recorded by
+    # the doctor itself with a queue deep enough never to drop
+    assert main(["doctor", "--live", "60", "--config", str(config), "--json", str(report),
                  "--png", str(png)]) == 1
     doc = json.loads(report.read_text())
     assert doc["verdict"] == "contradicted" and not doc["ambiguous"]
@@ -345,7 +343,7 @@ def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
     assert png.stat().st_size > 20_000
     # the lines it printed make the configuration agree, and correct to the truth
     fixed = _fixed(config, _table_lines(doc["report"]), tmp_path / "fixed.toml")
-    assert main(["doctor", str(rec), "--config", str(fixed)]) == 0
+    assert main(["doctor", "--live", "60", "--config", str(fixed)]) == 0
     import tomllib
 
     data = tomllib.loads(fixed.read_text())
@@ -356,7 +354,6 @@ def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
     assert not out["status"].any()
     err = out["world"] - truth["motion"]  # 0.5 mg of noise, 16-bit readings
     assert np.sqrt(np.mean(err ** 2)) < 1e-3 and np.abs(err).max() < 5e-3
-    assert xr.open_zarr(rec).sizes["time"] == 30 * 1024
 
 
 def test_the_doctor_reads_a_can_log_through_the_configured_layouts(
@@ -495,7 +492,8 @@ def test_the_scoring_kernel_is_the_checks_written_out_in_numpy() -> None:
 
 # -- the live convention check -----------------------------------------------------------
 
-def _live(order: str, seconds: float, still_s: float, **check: object):
+def _live(order: str, seconds: float, still_s: float, sim: dict | None = None,
+          **check: object):
     """A real-time sim whose controller uses order xyz, corrected with ``order``, the
     convention check on: the pipeline's published arrays and the check's counters."""
     from quatd.stream.config import validate
@@ -508,7 +506,8 @@ def _live(order: str, seconds: float, still_s: float, **check: object):
                         "rotation_deg": 8.0, "rotation_f_high_hz": 2.0,
                         "accel_amplitude": 0.2, "gravity": 1.0, "rigid": True,
                         "noise": 0.0005, "quantize_bits": 16, "quantize_range": 8.0,
-                        "period_s": 10.0, "controller_order": "xyz", "still_s": still_s}],
+                        "period_s": 10.0, "controller_order": "xyz", "still_s": still_s,
+                        **(sim or {})}],
             "sink": [{"driver": "memory"}]}
     cfg, opts = validate(data)
     p = Pipeline.from_config(cfg, opts)
@@ -548,9 +547,46 @@ def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() ->
     assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()
 
 
+def test_the_live_check_says_which_sensor_is_bolted_otherwise_than_configured() -> None:
+    turned = [{"euler_deg": [0.0, 0.0, 0.0]}] * 4
+    turned[2] = {"euler_deg": [0.0, 0.0, 90.0]}  # sensor 2 turned a quarter about z
+    _, _, c = _live("xyz", 16.0, 0.0, sim={"sensor_mount": turned})
+    assert c["checks"] > 0, c
+    assert abs(c["sensor_2_misalignment_deg"] - 90.0) < 1.0, c
+    assert all(c[f"sensor_{k}_misalignment_deg"] < 1.0 for k in (0, 1, 3)), c
+
+
 def test_the_convention_check_refuses_a_time_join_naming_the_key() -> None:
     from quatd.stream.config import ConfigError, validate
 
     with pytest.raises(ConfigError, match="convention_check: needs join"):
         validate({"convention_check": {"enabled": True}, "assembler": {"join": "time"},
                   "source": [{"driver": "sim"}], "sink": [{"driver": "memory"}]})
+
+
+def test_a_record_with_a_gap_is_scored_on_its_longest_stretch_and_says_so(
+        tmp_path: Path, capsys) -> None:
+    import tomllib
+
+    import xarray as xr
+
+    from quatd.cli import main
+    from tests.helpers import run_config
+
+    config = _commissioning(tmp_path)
+    data = tomllib.loads(config.read_text())
+    data["sink"] = [{"driver": "memory"},
+                    {"driver": "record", "path": str(tmp_path / "r.zarr"), "queue_s": 60.0}]
+    run_config(data)
+    ds = xr.open_zarr(tmp_path / "r.zarr")
+    n = ds.sizes["time"]
+    assert n == 30 * 1024
+    cut = ds.isel(time=np.r_[0:4000, 4100:n]).load()  # 100 samples lost after the 4000th
+    for v in cut.variables.values():
+        v.encoding.clear()
+    cut.to_zarr(tmp_path / "gap.zarr", mode="w")
+    assert main(["doctor", str(tmp_path / "gap.zarr"), "--config", str(config)]) == 1
+    out = capsys.readouterr().out
+    assert "1 gap(s) in the counter; scored the longest stretch without one: samples " \
+           f"4100..{n - 1}" in out, out
+    assert "found: zxy roll=-a1 pitch=+a0 yaw=+a2 deg" in out

@@ -45,6 +45,7 @@ class Received:
     units: str
     angle_units: str
     source: str
+    note: str = ""
 
 
 @dataclass
@@ -106,7 +107,20 @@ def read_received(path: str | Path, table: TableConfig) -> Received:
         rate, units, angle_units = rec.sample_rate_hz, rec.units, rec.angle_units
     t = (np.asarray(ds["t"].values, dtype=np.float64) if "t" in ds
          else np.arange(len(angles)) / rate)
-    return Received(vectors, angles, t, float(rate), units, angle_units, str(path))
+    note = ""
+    if "seq" in ds and len(t) > 1:
+        # the checks differentiate the attitude track: a gap (lost samples, a restart)
+        # would read as a jump, so the longest stretch without one is what is scored
+        seq = np.asarray(ds["seq"].values, dtype=np.int64)
+        cuts = np.flatnonzero(np.diff(seq) != 1) + 1
+        if cuts.size:
+            edges = np.concatenate([[0], cuts, [len(seq)]])
+            i = int(np.argmax(np.diff(edges)))
+            a, b = int(edges[i]), int(edges[i + 1])
+            note = (f"{cuts.size} gap(s) in the counter; scored the longest stretch without "
+                    f"one: samples {seq[a]}..{seq[b - 1]} ({(b - a) / rate:.1f} s)")
+            vectors, angles, t = vectors[a:b], angles[a:b], t[a:b]
+    return Received(vectors, angles, t, float(rate), units, angle_units, str(path), note)
 
 
 def configured_candidate(table: TableConfig) -> ident.Candidate:
@@ -153,25 +167,7 @@ def _configured_matrices(table: TableConfig) -> np.ndarray:
 
 
 def _aligned(found: list[mounting.Mounting], table: TableConfig) -> list[mounting.Mounting]:
-    """The found mountings (each relative to the others) turned as one into the
-    configuration's frame: the common rotation C that best maps them onto the configured
-    ones (an array bolted as configured, all of it turned, is the table's frame, not a
-    mounting error)."""
-    from dataclasses import replace
-
-    conf = _configured_matrices(table)
-    ok = [m for m in found if not m.refused]
-    if not ok:
-        return found
-    h = sum(m.matrix @ conf[m.sensor].T for m in ok)  # Σ found · confᵀ: C = argmax tr(C h)
-    u, _, vt = np.linalg.svd(h)
-    c = vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
-    out = []
-    for m in found:
-        mat = c @ m.matrix
-        out.append(replace(m, matrix=mat, quaternion=mounting.matrix_quaternion(mat),
-                           words=mounting.describe(mat)))
-    return out
+    return mounting.align_to(found, _configured_matrices(table))
 
 
 def _mounts_agree(mounts: list[mounting.Mounting], table: TableConfig) -> bool:
@@ -189,6 +185,7 @@ def _report(rec: Received, table: TableConfig, d: Diagnosis, convention_ok: bool
     lines = [f"{rec.source}: {n} samples, {n / rec.rate_hz:.1f} s at {rec.rate_hz:g} Hz, "
              f"{rec.vectors.shape[1]} sensors; checks: {', '.join(res.checks)}; motion of "
              f"the columns a0, a1, a2: " + ", ".join(f"{x:.1f}°" for x in res.motion_deg),
+             *([f"note: {rec.note}"] if rec.note else []),
              "", "rank  score     separation  convention (every spelling of the same rotation)"]
     for i, c in enumerate(res.ranking[:SHOWN]):
         mark = "  <- configured" if c.spelling == d.configured.spelling else ""

@@ -234,3 +234,37 @@ def _rigid_mounts(prep, convention, pos: np.ndarray) -> list[Mounting]:
         return u + lever[:, j]
 
     return estimate_mounts(prep.vectors, predict)
+
+
+def align_to(found: list[Mounting], configured: np.ndarray,
+             agree_deg: float = 2.0) -> list[Mounting]:
+    """The found mountings (each relative to the others) turned as one into the frame of
+    the ``configured`` ones (K, 3, 3): an array bolted as configured and turned as a whole
+    is the table's frame, not a mounting error.  The common rotation is the one most
+    sensors agree with (each sensor's own proposal, counted by how many others it brings
+    within ``agree_deg``), refined over those: one sensor bolted wrongly does not pull the
+    others along."""
+    from dataclasses import replace
+
+    ok = [m for m in found if not m.refused]
+    if not ok:
+        return found
+
+    def common(ms: list[Mounting]) -> np.ndarray:
+        h = sum(m.matrix @ configured[m.sensor].T for m in ms)  # C = argmax tr(C h)
+        u, _, vt = np.linalg.svd(h)
+        return vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))]) @ u.T
+
+    def agreeing(c: np.ndarray) -> list[Mounting]:
+        return [m for m in ok
+                if angle_between(c @ m.matrix, configured[m.sensor]) <= agree_deg]
+
+    proposals = [configured[m.sensor] @ m.matrix.T for m in ok]
+    best = max(proposals, key=lambda c: len(agreeing(c)))
+    c = common(agreeing(best) or ok)
+    out = []
+    for m in found:
+        mat = c @ m.matrix
+        out.append(replace(m, matrix=mat, quaternion=matrix_quaternion(mat),
+                           words=describe(mat)))
+    return out

@@ -22,6 +22,10 @@ from quatd.service import recorder
 log = logging.getLogger("quatd.doctor")
 
 EXIT = {"consistent": 0, "contradicted": 1, "undetermined": 2}
+#: the doctor's record sink queues this many seconds of samples (the most it takes): a
+#: replay at full speed or a source faster than real time outruns the writer for a while,
+#: and the doctor would rather wait than score a record with gaps
+QUEUE_S = 60.0
 
 
 def doctor(file: str | None, config: str, live: float | None = None,
@@ -43,10 +47,12 @@ def doctor(file: str | None, config: str, live: float | None = None,
         path = Path(tmp) / "doctor.zarr"
         if live is not None:
             log.info("doctor: recording %g s of the configured source", live)
-            rc = recorder.record(config, str(path), seconds=live, only_record=True)
+            rc = recorder.record(config, str(path), seconds=live, only_record=True,
+                                 queue_s=QUEUE_S)
         elif recorder.is_can_log(Path(file)):
             log.info("doctor: replaying %s through the configuration's CAN layouts", file)
-            rc = recorder.replay(file, config, 0.0, str(path), only_record=True)
+            rc = recorder.replay(file, config, 0.0, str(path), only_record=True,
+                                 queue_s=QUEUE_S)
         else:
             path, rc = Path(file), 0
         if rc:

@@ -56,9 +56,11 @@ QUIET_S = 0.3
 DRAIN_MAX_S = 30.0
 
 
-def record_sink(out: str, chunk: int | None = None, if_exists: str | None = None
-                ) -> dict[str, Any]:
+def record_sink(out: str, chunk: int | None = None, if_exists: str | None = None,
+                queue_s: float | None = None) -> dict[str, Any]:
     section: dict[str, Any] = {"driver": "record", "path": str(Path(out).resolve())}
+    if queue_s:
+        section["queue_s"] = queue_s
     if chunk:
         section["chunk"] = chunk
     if if_exists:
@@ -83,12 +85,12 @@ def _with_sink(data: dict, section: dict | None) -> dict:
 
 def record(config: str, out: str, seconds: float | None = None, chunk: int | None = None,
            if_exists: str | None = None, capture: str | None = None,
-           only_record: bool = False) -> int:
+           only_record: bool = False, queue_s: float | None = None) -> int:
     """Run ``config`` with a record sink into ``out``; ``capture``: a python-can log of
     every CAN source's bus beside it (one file per source: ``-1``, ``-2`` before the
     suffix when there are several); ``only_record``: without the configuration's own sinks
-    (``without_sinks``)."""
-    section = record_sink(out, chunk, if_exists)
+    (``without_sinks``); ``queue_s``: the record sink's queue."""
+    section = record_sink(out, chunk, if_exists, queue_s)
     captures: list[subprocess.Popen] = []
     if capture:
         buses = _can_buses(config)
@@ -167,14 +169,15 @@ class _StartsPlayer(Notifier):
 
 
 def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = None,
-           only_record: bool = False) -> int:
+           only_record: bool = False, queue_s: float | None = None) -> int:
     """Run ``config``'s pipeline on the recorded ``file`` (see the module doc);
-    ``only_record``: without the configuration's own sinks (``without_sinks``)."""
+    ``only_record``: without the configuration's own sinks (``without_sinks``);
+    ``queue_s``: the record sink's queue."""
     path = Path(file).resolve()
     if not path.exists():
         log.error("replay: %s: no such file", file)
         return 2
-    section = record_sink(record_out) if record_out else None
+    section = record_sink(record_out, queue_s=queue_s) if record_out else None
     if not is_can_log(path):
         def swap(data: dict) -> dict:
             src = {"driver": "replay", "path": str(path), "speed": speed}

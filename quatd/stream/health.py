@@ -18,8 +18,11 @@ raises it).
 
 Counted (``quatd status``, Prometheus): ``checks``, ``fails``, ``raised``, ``suspect`` (1
 while raised), ``suspect_samples``, ``misfit`` (the configured convention's misfit over the
-best's), ``separation``, ``dropped``, ``worker_exits``; in ``quatd status`` also ``state``
-(``ok``, ``suspect``, ``still``, ``filling``, ``no-check``), ``reason`` and ``best``.
+best's), ``separation``, ``dropped``, ``worker_exits``, and per sensor
+``sensor_K_misalignment_deg`` (its mounting found from the window with the configured
+convention, against its configured one: a sensor turned or flipped on the table; -1 when the
+window cannot determine it); in ``quatd status`` also ``state`` (``ok``, ``suspect``,
+``still``, ``filling``, ``no-check``), ``reason`` and ``best``.
 """
 
 from __future__ import annotations
@@ -186,6 +189,7 @@ class ConventionCheck(Stage):
         was = bool(self.flag)
         c.update({k: a[k] for k in ("checks", "fails", "misfit", "separation", "state",
                                     "reason", "best") if k in a})
+        c.update({k: v for k, v in a.items() if k.startswith("sensor_")})
         now = bool(a.get("suspect"))
         self.flag = SUSPECT if now else 0
         c["suspect"] = int(now)

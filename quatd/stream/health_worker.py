@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 from quatd.rotation import identify as ident
+from quatd.rotation import mounting
 
 
 class Checker:
@@ -32,6 +33,8 @@ class Checker:
         self.positions = np.asarray(head["positions"], dtype=np.float64) if head[
             "positions"] else None
         self.mount = None if head["mount"] is None else np.asarray(head["mount"])
+        self.mount_m = (np.tile(np.eye(3), (self.k, 1, 1)) if self.mount is None
+                        else mounting.quaternion_matrices(self.mount))
         self.window = round(head["window_s"] * self.rate)
         self.interval = max(1, round(head["interval_s"] * self.rate))
         self.min_motion = math.radians(head["min_motion_deg"])
@@ -102,7 +105,21 @@ class Checker:
                       f"misfits {mine.score:.3g} times {res.best.spelling} "
                       f"({mine.separation:.1f} standard errors)")
         return self._answer("suspect" if self.suspect else "ok", reason, misfit=mine.score,
-                            separation=mine.separation, best=res.best.spelling)
+                            separation=mine.separation, best=res.best.spelling,
+                            **self.sensors(vectors, angles))
+
+    def sensors(self, vectors: np.ndarray, angles: np.ndarray) -> dict[str, float]:
+        """Per-sensor consistency: how far (degrees) each sensor's mounting, found from the
+        window with the configured convention, is from its configured one."""
+        try:
+            found = mounting.align_to(mounting.find_mountings(
+                vectors, angles, self.rate, self.positions, convention=self.configured,
+                units=self.units), self.mount_m)
+        except ValueError:
+            return {}
+        return {f"sensor_{m.sensor}_misalignment_deg": (
+            -1.0 if m.refused else mounting.angle_between(m.matrix, self.mount_m[m.sensor]))
+            for m in found}
 
 
 def main(argv: list[str]) -> int:
