@@ -295,6 +295,15 @@ def _correct(sc: Scenario, argv: list[str], command: str) -> None:
     assert list(out.glob("*.done")) if out.is_dir() else out.exists(), (command, r.stdout)
 
 
+def _doctor(sc: Scenario, argv: list[str], command: str) -> None:
+    r = sc.run_once(argv, timeout=240)
+    # 0: the configuration agrees with the record, 1: the record contradicts it (the
+    # documented example's case); both print a verdict
+    assert r.returncode in (0, 1) and "verdict: " in r.stdout, (command, r.stdout, r.stderr)
+    if "--png" in argv:
+        assert (sc.site.tmp / argv[argv.index("--png") + 1]).stat().st_size > 10_000
+
+
 def _view(sc: Scenario, argv: list[str], command: str) -> None:
     config = argv[argv.index("--config") + 1]
     sc.daemon(config)
@@ -306,7 +315,7 @@ def _view(sc: Scenario, argv: list[str], command: str) -> None:
 RUNNERS = {"check-config": _check_config, "run": _run, "status": _status,
            "bench hil": _bench, "demo": _demo, "quatd.client": _client,
            "quatd.drivers.modbus.controller": _modbus_controller, "record": _record,
-           "replay": _replay, "correct": _correct, "view": _view}
+           "replay": _replay, "correct": _correct, "view": _view, "doctor": _doctor}
 
 
 def test_the_documents_name_commands():
