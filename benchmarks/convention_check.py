@@ -27,7 +27,7 @@ import _results
 import numpy as np
 from quatd.drivers.peer import free_port
 
-from quatd.bench.process import cpu_seconds
+from quatd.bench.process import cpu_seconds, run_daemon
 from quatd.service.control import query
 
 
@@ -77,19 +77,8 @@ def _children(pid: int) -> list[int]:
 
 
 def _round(config: Path, seconds: float) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    daemon = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
-                               str(config)], env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    ctl = str(config.parent / "ctl.sock")
+    daemon, ctl = run_daemon(config)
     try:
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            try:
-                query(ctl)
-                break
-            except OSError:
-                time.sleep(0.1)
         time.sleep(1.0)
         pids = [daemon.pid, *_children(daemon.pid)]
         c0 = {p: cpu_seconds(p) for p in pids}

@@ -29,7 +29,7 @@ import _results
 import numpy as np
 from quatd.drivers.peer import free_port
 
-from quatd.bench.process import cpu_seconds
+from quatd.bench.process import cpu_seconds, run_daemon
 from quatd.service.control import query
 
 CHROMIUM = "/usr/bin/chromium"
@@ -74,23 +74,13 @@ def _world(config: Path) -> str:
 
 def _round(config: Path, seconds: float, view: bool) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
-    daemon = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
-                               str(config)], env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    ctl = str(config.parent / "ctl.sock")
+    daemon, ctl = run_daemon(config)
     out: dict = {"view": view}
     # the control loop, in both rounds: a reader of the world stream (quatd.client)
     loop = subprocess.Popen([sys.executable, "-m", "quatd.client", _world(config)], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     procs = [daemon, loop]
     try:
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            try:
-                query(ctl)
-                break
-            except OSError:
-                time.sleep(0.1)
         browser = pw = None
         if view:
             v = subprocess.Popen([sys.executable, "-m", "quatd.cli", "view", "--config",

@@ -19,12 +19,10 @@ same store, after ``restart_s``.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import os
 import socket
 import subprocess
-import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -37,7 +35,7 @@ from quatd.stream.block import Block
 from quatd.stream.channels import ChannelSpec
 from quatd.stream.config import ConfigPath, Strict, TableConfig
 from quatd.stream.plugins import Sink
-from quatd.stream.support import background_child, throttled
+from quatd.stream.support import spawn_helper, throttled
 
 log = logging.getLogger("quatd.record")
 
@@ -153,31 +151,12 @@ class RecordSink(Sink):
     def _spawn(self) -> None:
         """Start a writer and send it the header; its socket waits in ``starting`` (the
         answer is read by ``open`` or, after a restart, by the block path when it comes)."""
-        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        try:
-            for s, opt in ((ours, socket.SO_SNDBUF), (theirs, socket.SO_RCVBUF)):
-                s.setsockopt(socket.SOL_SOCKET, opt, self.queue_bytes)
-                force = getattr(socket, "SO_SNDBUFFORCE" if opt == socket.SO_SNDBUF
-                                else "SO_RCVBUFFORCE", None)
-                if force is not None:  # past rmem_max/wmem_max when allowed (root)
-                    with contextlib.suppress(OSError):
-                        s.setsockopt(socket.SOL_SOCKET, force, self.queue_bytes)
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "quatd.drivers.record.writer", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
-                preexec_fn=background_child)
-        except BaseException:
-            ours.close()
-            raise
-        finally:
-            theirs.close()
         head = {"path": self.options.path, "chunk": self.options.chunk,
                 "if_exists": self.if_exists, "sensors": self.table.sensors,
                 "rows": self.rows_per_message,
                 "specs": [[s.name, s.dtype, [list(d) for d in s.labels], s.doc]
                           for s in self.specs], "attrs": self.attrs}
-        ours.sendall(json.dumps(head, default=str).encode())
-        ours.setblocking(False)
+        self.proc, ours = spawn_helper("quatd.drivers.record.writer", head, self.queue_bytes)
         self.starting = ours
 
     def _reap(self) -> None:

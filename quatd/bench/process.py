@@ -70,3 +70,25 @@ def start_process(cmd: list[str], tmp: Path, kind: str,
 def _log(proc: subprocess.Popen) -> str:
     proc.log.seek(0)  # type: ignore[attr-defined]
     return proc.log.read()  # type: ignore[attr-defined]
+
+
+def run_daemon(config: Path) -> tuple[subprocess.Popen, str]:
+    """``quatd run --config config`` (no sd_notify, output discarded), waited for until its
+    control socket (``<config's folder>/ctl.sock``) answers, at most 60 s."""
+    import sys
+
+    from quatd.service.control import query
+
+    env = {k: v for k, v in os.environ.items() if k != "NOTIFY_SOCKET"}
+    daemon = subprocess.Popen([sys.executable, "-m", "quatd.cli", "run", "--config",
+                               str(config)], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    ctl = str(config.parent / "ctl.sock")
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        try:
+            query(ctl)
+            break
+        except OSError:
+            time.sleep(0.1)
+    return daemon, ctl

@@ -32,7 +32,6 @@ import json
 import logging
 import socket
 import subprocess
-import sys
 import time
 
 import numba as nb
@@ -43,7 +42,7 @@ from quatd.stream.block import Block
 from quatd.stream.config import ConventionCheckConfig, TableConfig
 from quatd.stream.plugins import Stage
 from quatd.stream.status import Status
-from quatd.stream.support import background_child, throttled
+from quatd.stream.support import spawn_helper, throttled
 
 log = logging.getLogger("quatd.convention")
 
@@ -134,20 +133,7 @@ class ConventionCheck(Stage):
         self._spawn()
 
     def _spawn(self) -> None:
-        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "quatd.stream.health_worker", str(theirs.fileno())],
-                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
-                preexec_fn=background_child)
-        except BaseException:
-            ours.close()
-            raise
-        finally:
-            theirs.close()
-        ours.sendall(json.dumps(self.head).encode())
-        ours.setblocking(False)
-        self.sock = ours
+        self.proc, self.sock = spawn_helper("quatd.stream.health_worker", self.head)
 
     def process(self, block: Block) -> None:
         n = block.n

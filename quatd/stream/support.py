@@ -6,14 +6,19 @@
 * ``throttled``: count a recurring problem and log it on its 1st, 2nd, 4th, 8th ...
   occurrence, so a flood of bad frames costs a few log lines, not one per frame.
 * ``SeqUnwrapper``: a wrapping N-bit sample counter as a monotonically increasing number.
-* ``background_child``: a helper process's scheduling, away from the block path.
+* ``background_child``, ``spawn_helper``: a helper process beside the block path (the
+  record writer, the convention check), scheduled away from it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
+import socket
+import subprocess
+import sys
 import time
 
 
@@ -97,3 +102,31 @@ def background_child() -> None:
             os.sched_setaffinity(0, others)
     with contextlib.suppress(OSError):
         os.nice(10)
+
+
+def spawn_helper(module: str, head: dict, buffer_bytes: int | None = None,
+                 ) -> tuple[subprocess.Popen, socket.socket]:
+    """``python -m module FD`` on one end of a ``SOCK_SEQPACKET`` socket pair, scheduled by
+    ``background_child``; ``head`` (JSON) is its first message.  Returns the process and
+    our end, non-blocking.  ``buffer_bytes``: both ends' buffers (forced past the system's
+    maximum where allowed), the bounded queue between the block path and the helper."""
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        if buffer_bytes:
+            for s, opt, force in ((ours, socket.SO_SNDBUF, "SO_SNDBUFFORCE"),
+                                  (theirs, socket.SO_RCVBUF, "SO_RCVBUFFORCE")):
+                s.setsockopt(socket.SOL_SOCKET, opt, buffer_bytes)
+                if hasattr(socket, force):  # past rmem_max / wmem_max when allowed (root)
+                    with contextlib.suppress(OSError):
+                        s.setsockopt(socket.SOL_SOCKET, getattr(socket, force), buffer_bytes)
+        proc = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno())],
+                                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
+                                preexec_fn=background_child)
+        ours.sendall(json.dumps(head, default=str).encode())
+    except BaseException:
+        ours.close()
+        raise
+    finally:
+        theirs.close()
+    ours.setblocking(False)
+    return proc, ours
