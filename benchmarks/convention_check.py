@@ -1,13 +1,13 @@
 """The live convention check's cost, and its false-alarm record with the right convention.
 
-A real ``quatd run`` (the simulated controller at 1024 Hz, 4 sensors at known positions,
-DC-coupled, block 8, seismic motion of ±8°, 0.5 mg noise, 16-bit readings; one udp sink),
-pinned to a core of its own, runs in alternating rounds without and with
-``[convention_check] enabled = true``.  Per round: the daemon's CPU, the check worker's CPU
-(on the other core), the block path's latency p50 / p99 and block time p99 from the control
-socket.  Then one long run with the check on and the right convention configured: how many
-checks ran, how many failed, how often ``CONVENTION_SUSPECT`` was raised (the issue: never
-in 10 minutes).
+A real ``quatd run`` (the simulated controller at 4096 Hz, 4 DC-coupled sensors, block 8,
+seismic motion of ±8°, 0.5 mg noise, 16-bit readings; one udp sink), pinned to a core of
+its own, runs in alternating rounds without and with ``[convention_check] enabled =
+true``.  Per round: the daemon's CPU, the check worker's CPU (on the other core), the block
+path's latency p50 / p99 and block time p99 from the control socket.  Then one long run
+with the check on, the sensors at known positions (both checks; at 1024 Hz, the rigid
+simulator being dear) and the right convention configured: how many checks ran, how many
+failed, how often ``CONVENTION_SUSPECT`` was raised (the issue: never in 10 minutes).
 
     python benchmarks/convention_check.py [--quick] [--seconds 30] [--rounds 2]
                                           [--long 600] [--json PATH]
@@ -31,16 +31,18 @@ from quatd.bench.process import cpu_seconds, run_daemon
 from quatd.service.control import query
 
 
-def _config(tmp: Path, port: int, cpu: int, check: bool) -> Path:
-    path = tmp / f"check-{int(check)}.toml"
+def _config(tmp: Path, port: int, cpu: int, check: bool, rigid: bool) -> Path:
+    path = tmp / f"check-{int(check)}-{int(rigid)}.toml"
+    position = ("position = [[0.5, 0.5, 0.0], [-0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], "
+                "[0.5, -0.5, 0.3]]" if rigid else "")
     path.write_text(f"""
 [table]
 id = "check-bench"
 sensors = 4
-sample_rate_hz = 1024
+sample_rate_hz = 4096
 block_size = 8
 gravity = 1.0
-position = [[0.5, 0.5, 0.0], [-0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], [0.5, -0.5, 0.3]]
+{position}
 
 [daemon]
 control_socket = "{tmp}/ctl.sock"
@@ -57,7 +59,7 @@ rotation_deg = 8.0
 rotation_f_high_hz = 2.0
 accel_amplitude = 0.2
 gravity = 1.0
-rigid = true
+rigid = {str(rigid).lower()}
 noise = 0.0005
 quantize_bits = 16
 quantize_range = 8.0
@@ -114,7 +116,14 @@ def main(argv: list[str] | None = None) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="quatd-check-"))
     cpus = sorted(os.sched_getaffinity(0))
     port = free_port()
-    configs = {check: _config(tmp, port, cpus[-1], check) for check in (False, True)}
+    # the rounds: DC sensors without positions (the gravity check; a point-mass simulator
+    # costs the daemon little, so the block path is not crowded by the source); the long
+    # run: sensors at positions (both checks), at 1024 Hz (the rigid simulator computes
+    # ω and α of every sample in the daemon)
+    configs = {check: _config(tmp, port, cpus[-1], check, False) for check in (False, True)}
+    long_config = _config(tmp, port, cpus[-1], True, True)
+    long_config.write_text(long_config.read_text().replace("sample_rate_hz = 4096",
+                                                           "sample_rate_hz = 1024"))
     if len(cpus) > 1:
         os.sched_setaffinity(0, set(cpus[:-1]))
     rounds = []
@@ -136,7 +145,7 @@ def main(argv: list[str] | None = None) -> dict:
            "worker_cpu_median": float(np.median([r["worker_cpu"] for r in rounds
                                                  if r["check"]]))}
     if args.long:
-        r = _round(configs[True], args.long)
+        r = _round(long_config, args.long)
         st = r["stage"]
         res["long"] = {"seconds": args.long, "checks": st["checks"], "fails": st["fails"],
                        "raised": st["raised"], "suspect_samples": st["suspect_samples"],

@@ -55,11 +55,13 @@ class ReplaySource(Source):
     def check(cls, options: Config, table: TableConfig, channels) -> list[str]:
         if not Path(options.path).exists():
             return [f"path: {options.path}: no such file"]
-        from quatd.offline.formats import InputError, kind_of
+        from quatd.offline.correct import DatasetError
+        from quatd.offline.formats import InputError, open_input
 
-        try:
-            kind_of(Path(options.path))
-        except InputError as exc:
+        try:  # what open would find: the format, the names, the sensors the table has
+            open_input(options.path, options.map, options.angle_units, table.sensors,
+                       table.angle_units)
+        except (InputError, DatasetError) as exc:
             return [f"path: {exc}"]
         return []
 

@@ -138,7 +138,7 @@ class ConventionCheck(Stage):
     def process(self, block: Block) -> None:
         n = block.n
         if self.flag:
-            self.counters["suspect_samples"] += n
+            self._counters["suspect_samples"] += n
         if decimate(block.accel, block.angles, block.status, n, self.step, self.sums,
                     self.state, self.message, self.flag, _UNUSABLE):
             self._send()
@@ -148,12 +148,12 @@ class ConventionCheck(Stage):
         if self.sock is None:
             if time.monotonic() - self.lost_at >= RESTART_S:
                 self._restart()
-            self.counters["dropped"] += 1
+            self._counters["dropped"] += 1
             return
         try:
             self.sock.send(self.message.data)
         except BlockingIOError:
-            self.counters["dropped"] += 1
+            self._counters["dropped"] += 1
         except OSError as exc:
             self._lost(str(exc))
             return
@@ -168,22 +168,42 @@ class ConventionCheck(Stage):
             if not said:
                 self._lost("it closed its socket")
                 break
-            self._answer(json.loads(said))
+            self._answer(said)
 
-    def _answer(self, a: dict) -> None:
-        c = self.counters
+    def _answer(self, said: bytes) -> None:
+        """An answer: its first byte is the verdict (``1``: suspect), read here; the JSON
+        after it is parsed when the counters are read (``quatd status``), not on the block
+        path.  A change of the verdict is logged with its reason."""
+        now = said[:1] == b"1"
         was = bool(self.flag)
-        c.update({k: a[k] for k in ("checks", "fails", "misfit", "separation", "state",
-                                    "reason", "best") if k in a})
-        c.update({k: v for k, v in a.items() if k.startswith("sensor_")})
-        now = bool(a.get("suspect"))
         self.flag = SUSPECT if now else 0
-        c["suspect"] = int(now)
-        if now and not was:
-            c["raised"] += 1
-            log.warning("convention check: CONVENTION_SUSPECT raised: %s", a.get("reason"))
-        elif was and not now:
-            log.info("convention check: cleared (%s)", a.get("reason"))
+        self._said = said
+        self._counters["suspect"] = int(now)
+        if now != was:
+            if now:
+                self._counters["raised"] += 1
+            reason = json.loads(said[1:]).get("reason", "")
+            if now:
+                log.warning("convention check: CONVENTION_SUSPECT raised: %s", reason)
+            else:
+                log.info("convention check: cleared (%s)", reason)
+
+    @property
+    def counters(self) -> dict:
+        """The counters, with the worker's latest answer parsed in (see ``_answer``)."""
+        said, self._said = self._said, b""
+        if said:
+            a = json.loads(said[1:])
+            c = self._counters
+            c.update({k: a[k] for k in ("checks", "fails", "misfit", "separation", "state",
+                                        "reason", "best") if k in a})
+            c.update({k: v for k, v in a.items() if k.startswith("sensor_")})
+        return self._counters
+
+    @counters.setter
+    def counters(self, value: dict) -> None:
+        self._counters = value
+        self._said = b""
 
     def _lost(self, why: str) -> None:
         if self.sock is not None:
@@ -192,7 +212,7 @@ class ConventionCheck(Stage):
         if self.proc is not None and self.proc.poll() is not None:
             self.proc = None
         self.lost_at = time.monotonic()
-        throttled(log, self.counters, "worker_exits", "convention check: the worker stopped "
+        throttled(log, self._counters, "worker_exits", "convention check: the worker stopped "
                   "(%s); restarting in %g s", why, RESTART_S)
 
     def _restart(self) -> None:

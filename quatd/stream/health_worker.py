@@ -22,6 +22,9 @@ import numpy as np
 from quatd.rotation import identify as ident
 from quatd.rotation import mounting
 
+#: the per-sensor mountings are found on every this many checks
+SENSORS_EVERY = 4
+
 
 class Checker:
     """The window, the verdict's hysteresis, and the answer (see the module doc)."""
@@ -45,6 +48,7 @@ class Checker:
         self.fails = self.passes = 0
         self.suspect = False
         self.checks = self.failed = 0
+        self.sensor_state: dict[str, float] = {}
         self.configured = next(c for c in ident.candidates() if ident.spell(
             head["order"], (0, 1, 2), (1, 1, 1), "rad", False) in c.names)
 
@@ -104,9 +108,12 @@ class Checker:
             reason = (f"{' + '.join(res.checks)} check: the configured {mine.spelling} "
                       f"misfits {mine.score:.3g} times {res.best.spelling} "
                       f"({mine.separation:.1f} standard errors)")
+        # the mountings every SENSORS_EVERY checks: a bolt does not turn by itself often
+        if self.checks % SENSORS_EVERY == 1:
+            self.sensor_state = self.sensors(vectors, angles)
         return self._answer("suspect" if self.suspect else "ok", reason, misfit=mine.score,
                             separation=mine.separation, best=res.best.spelling,
-                            **self.sensors(vectors, angles))
+                            **self.sensor_state)
 
     def sensors(self, vectors: np.ndarray, angles: np.ndarray) -> dict[str, float]:
         """Per-sensor consistency: how far (degrees) each sensor's mounting, found from the
@@ -140,7 +147,9 @@ def main(argv: list[str]) -> int:
         if answer is not None:
             # the daemon reads a few times a second: when it is full, the next one will do
             try:
-                sock.send(json.dumps(answer).encode(), socket.MSG_DONTWAIT)
+                # the verdict first (the daemon reads only it on its block path)
+                sock.send((b"1" if answer["suspect"] else b"0") + json.dumps(answer).encode(),
+                          socket.MSG_DONTWAIT)
             except BlockingIOError:
                 continue
             except OSError:  # the daemon has gone
