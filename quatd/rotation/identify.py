@@ -528,7 +528,7 @@ def identify_convention(vectors: object, angles: object, rate_hz: float,
     motion = tuple(float(np.max(np.abs(a[:, j] - np.median(a[:, j]))) * scale)
                    for j in range(3))
     amb = len(tied) > 1
-    reason = _reason(tied, checks, motion, best_c) if amb else ""
+    reason = _reason(tied, checks, motion) if amb else ""
     second = ranking[1].score if len(ranking) > 1 else math.inf
     conf = 0.0 if amb else float(1.0 - 1.0 / second)
     rel = total / total[best]
@@ -551,25 +551,23 @@ def _separation(diff: np.ndarray) -> np.ndarray:
     return np.maximum(t, z)
 
 
-def _reason(tied: list[Candidate], checks: tuple[str, ...], motion: tuple[float, ...],
-            best: Candidate) -> str:
+def _reason(tied: list[Candidate], checks: tuple[str, ...], motion: tuple[float, ...]) -> str:
     """What the tied candidates differ in, and what motion would tell them apart."""
-    differ = []
-    for attr, label in (("order", "the order"), ("permutation", "which column is which angle"),
-                        ("signs", "the signs"), ("angle_units", "the units")):
-        if len({getattr(c, attr) for c in tied}) > 1:
-            differ.append(label)
+    differ = [label for attr, label in (("order", "the order"),
+                                        ("permutation", "which column is which angle"),
+                                        ("signs", "the signs"), ("angle_units", "the units"))
+              if len({getattr(c, attr) for c in tied}) > 1]
     names = ", ".join(c.spelling for c in tied[:6]) + (" …" if len(tied) > 6 else "")
     hints = []
     small = [f"a{j}" for j in range(3) if motion[j] < 3.0]
     if small:
         hints.append(f"column(s) {', '.join(small)} moved less than 3°: rotate the table "
                      "≥ 3° about each axis")
-    if "order" in [d.split()[-1] for d in differ] or any("order" in d for d in differ):
+    if "the order" in differ:
         hints.append("orders differ only when two axes move together: ≥ 3° on two axes at "
                      "once")
     if checks == ("gravity",):
         hints.append("gravity cannot see a rotation about the vertical applied last (yaw "
                      "outermost): give the sensors' [table] position for the rigid-body check")
-    return (f"{len(tied)} candidates cannot be told apart ({'; '.join(differ) or 'scores'} "
-            f"differ): {names}. " + "; ".join(hints))
+    return (f"{len(tied)} candidates cannot be told apart (they differ in "
+            f"{', '.join(differ) or 'nothing the scores see'}): {names}. " + "; ".join(hints))
