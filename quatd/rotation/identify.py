@@ -23,21 +23,25 @@ Two independent checks score a candidate, each where the data carries it:
   wrong candidate adds the gravity it leaks, ``G²·|R_tᵀ ẑ − R_cᵀ ẑ|²``.  Blind to a
   rotation about the vertical done last (yaw outermost): those candidates stay ambiguous.
 * **rigid body** (sensors at known positions, AC- or DC-coupled): with the candidate's
-  attitude track, ω_b = vee(R_cᵀ Ṙ_c) and α_b = ω̇_b; each sensor's reading less its lever
-  terms ``(α_b × r_k + ω_b × (ω_b × r_k)) / s`` must be the same for every sensor (the
-  reference point's motion).  The score is what is left after the common part, relative to
-  the sensors' differential signal: 0 for the right attitude, ~1 for one that explains
-  nothing.  Uniform fields (gravity, a sensor's AC coupling of the common part) cancel.
+  attitude track, ω_b = vee(R_cᵀ Ṙ_c) (computed from the angle rates:
+  ω_b = (R_b R_c)ᵀ e_a θ̇_a + R_cᵀ e_b θ̇_b + e_c θ̇_c for order abc) and α_b = ω̇_b; each
+  sensor's reading less its lever terms ``(α_b × r_k + ω_b × (ω_b × r_k)) / s`` must be the
+  same for every sensor (the reference point's motion).  The score is what is left after
+  the common part, relative to the sensors' differential signal: 0 for the right attitude,
+  ~1 for one that explains nothing.  Uniform fields (gravity, a sensor's AC coupling of
+  the common part) cancel.
 
-Both are computed over low-passed, decimated data (working rate ≥ 256 Hz, band ≤ a quarter
-of it; the rotation of a table lives below ~30 Hz).  The record is cut into batches of ``BATCH_S``
-and a candidate is **told apart** from the best only if its excess score is ``SEPARATION``
-standard errors above zero over the batch means (a paired test: the motion is the same for
-both; a batch is longer than the motion's correlation time, and a motion whose strength
-varies only widens the error, so the test errs towards "ambiguous"), and ``RELATIVE`` of the
-best's score.  Every candidate not told apart from the best
-is reported with it and the result is ``ambiguous``, with what differs and what motion would
-decide it; so a wrong answer is never given without "ambiguous".
+Both are computed over low-passed data decimated to at least ``WORK_RATE`` (or the record's
+own rate below it), gravity's in the band of 99.5 % of the angles' power, the rigid body's
+up to where the angles' spectrum meets its noise floor.  The record is cut into batches of
+``BATCH_S``, those where the table hardly turns left out (``QUIET``), and a candidate is
+**told apart** from the best only if, over the batches, the log of its misfit ratio to the
+best's is ``SEPARATION`` standard errors above zero (the larger of a paired t statistic and
+a sign test: the motion is the same for both, and a motion whose strength varies only
+widens the error, so the test errs towards "ambiguous"), and it misfits ``RELATIVE`` more.
+Every candidate not told apart from the best is reported with it and the result is
+``ambiguous``, with what differs and what motion would decide it; so a wrong answer is never
+given without "ambiguous".
 """
 
 from __future__ import annotations
@@ -58,10 +62,10 @@ RELATIVE = 0.02
 #: the working rate's floor (Hz); the paired test's batch length (s) and fewest batches
 WORK_RATE = 256.0
 BATCH_S = 0.5
+MIN_BATCHES = 12
 #: batches whose attitude moves less than this share of the most moving one are left out
 #: of the test (chosen from the angles alone, so the choice cannot favour a candidate)
 QUIET = 0.1
-MIN_BATCHES = 12
 G0 = 9.80665
 _ANGLE = ("roll", "pitch", "yaw")
 
