@@ -531,6 +531,7 @@ def test_a_wrong_order_raises_convention_suspect_within_5_s_of_motion_and_says_w
     assert raised - moving <= 5.0, (moving, raised)
     assert flagged[t > raised + 1.0].all(), "held once raised (hysteresis)"
     assert c["raised"] == 1 and c["suspect"] == 1 and c["state"] == "suspect"
+    assert c["convention_health"] < 0.5 and c["misfit"] > 2.0
     assert "the configured zyx" in c["reason"] and "xyz" in c["best"], c["reason"]
     assert c["suspect_samples"] == int(flagged.sum())
     # the rest of the status word is the corrector's as ever: nothing else is set
@@ -542,6 +543,7 @@ def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() ->
     _, out, c = _live("xyz", 40.0, 5.0)
     assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()
     assert c["raised"] == 0 and c["fails"] == 0 and c["checks"] > 40, c
+    assert c["convention_health"] > 0.5, c
     _, out, c = _live("zyx", 15.0, 30.0)  # still throughout: never a verdict
     assert c["checks"] == 0 and c["state"] == "still" and c["raised"] == 0, c
     assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()

@@ -18,11 +18,14 @@ raises it).
 
 Counted (``quatd status``, Prometheus): ``checks``, ``fails``, ``raised``, ``suspect`` (1
 while raised), ``suspect_samples``, ``misfit`` (the configured convention's misfit over the
-best's), ``separation``, ``dropped``, ``worker_exits``, and per sensor
-``sensor_K_misalignment_deg`` (its mounting found from the window with the configured
-convention, against its configured one: a sensor turned or flipped on the table; -1 when the
-window cannot determine it); in ``quatd status`` also ``state`` (``ok``, ``suspect``,
-``still``, ``filling``, ``no-check``), ``reason`` and ``best``.
+best's: gravity leakage for DC sensors, angular-acceleration disagreement for positioned
+ones, both when both apply), ``convention_health`` (its inverse: 1 when the configured
+convention explains the window as well as any, towards 0 as it leaks), ``separation``,
+``dropped``, ``worker_exits``, and per sensor ``sensor_K_misalignment_deg`` (its mounting
+found from the window with the configured convention, against its configured one: a sensor
+turned or flipped on the table; -1 when the window cannot determine it); in ``quatd
+status`` also ``state`` (``ok``, ``suspect``, ``still``, ``filling``, ``no-check``),
+``reason`` and ``best``.
 """
 
 from __future__ import annotations
@@ -118,7 +121,8 @@ class ConventionCheck(Stage):
         for key in ("checks", "fails", "raised", "suspect", "suspect_samples", "dropped",
                     "worker_exits"):
             self.counters[key] = 0
-        self.counters |= {"misfit": 0.0, "separation": 0.0, "state": "filling",
+        self.counters |= {"misfit": 0.0, "convention_health": 1.0, "separation": 0.0,
+                          "state": "filling",
                           "reason": "", "best": ""}
 
     def warm(self, block: Block) -> None:
@@ -195,8 +199,8 @@ class ConventionCheck(Stage):
         if said:
             a = json.loads(said[1:])
             c = self._counters
-            c.update({k: a[k] for k in ("checks", "fails", "misfit", "separation", "state",
-                                        "reason", "best") if k in a})
+            c.update({k: a[k] for k in ("checks", "fails", "misfit", "convention_health",
+                                        "separation", "state", "reason", "best") if k in a})
             c.update({k: v for k, v in a.items() if k.startswith("sensor_")})
         return self._counters
 

@@ -112,6 +112,7 @@ class Checker:
         if self.checks % SENSORS_EVERY == 1:
             self.sensor_state = self.sensors(vectors, angles)
         return self._answer("suspect" if self.suspect else "ok", reason, misfit=mine.score,
+                            convention_health=1.0 / mine.score,
                             separation=mine.separation, best=res.best.spelling,
                             **self.sensor_state)
 
