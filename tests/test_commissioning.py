@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 import quatd
 from quatd.rotation import identify as ident
 from quatd.rotation import mounting
+from quatd.rotation.rigid import mount_matrices
 from quatd.stream.config import TableConfig
 from tests.helpers import run_sim
 
@@ -244,8 +245,8 @@ def test_matrix_quaternion_agrees_with_scipy() -> None:
         ref = np.roll(r.as_quat(), 1)  # scipy is scalar-last
         ref = ref if ref[0] >= 0 else -ref
         np.testing.assert_allclose(q, ref, atol=1e-12)
-    np.testing.assert_allclose(mounting.quaternion_matrices(np.roll(rots.as_quat(), 1, axis=1)),
-                               rots.as_matrix(), atol=1e-12)
+    q = np.roll(rots.as_quat(), 1, axis=1)
+    np.testing.assert_allclose(mount_matrices(q, len(q)), rots.as_matrix(), atol=1e-12)
 
 
 def test_there_are_24_axis_aligned_mountings_and_their_words() -> None:

@@ -26,6 +26,7 @@ import numpy as np
 from quatd.rotation import identify as ident
 from quatd.rotation import mounting
 from quatd.rotation.conventions import canonical_order
+from quatd.rotation.rigid import mount_matrices
 from quatd.stream.config import TableConfig
 
 #: ranked candidates shown in the report and the PNG
@@ -161,9 +162,7 @@ def diagnose(rec: Received, table: TableConfig) -> Diagnosis:
 
 
 def _configured_matrices(table: TableConfig) -> np.ndarray:
-    conf = table.mount_quaternions()
-    return (mounting.quaternion_matrices(conf) if conf is not None
-            else np.tile(np.eye(3), (table.sensors, 1, 1)))
+    return mount_matrices(table.mount_quaternions(), table.sensors)
 
 
 def _aligned(found: list[mounting.Mounting], table: TableConfig) -> list[mounting.Mounting]:
@@ -248,7 +247,7 @@ def plot(rec: Received, d: Diagnosis, path: str | Path) -> None:
     mq = np.stack([m.quaternion for m in d.mountings]) if d.mountings and not any(
         m.refused for m in d.mountings) else None
     v = rec.vectors if mq is None else np.einsum(
-        "kij,nkj->nki", mounting.quaternion_matrices(mq), rec.vectors)
+        "kij,nkj->nki", mount_matrices(mq, len(mq)), rec.vectors)
     slow = ident.lowpass(v.mean(axis=1), rec.rate_hz, 5.0)[::step]
     raw = ident.lowpass(rec.angles, rec.rate_hz, 5.0)[::step]
     fig, axes = plt.subplots(len(shown), 2, figsize=(12, 2.2 * len(shown)), sharex=True,

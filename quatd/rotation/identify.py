@@ -53,6 +53,8 @@ from itertools import permutations, product
 import numba as nb
 import numpy as np
 
+from quatd.rotation.rigid import mount_matrices
+
 #: the six products of elementary rotations (``quatd.correct``'s ``order``)
 ORDERS = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
 #: a candidate is told apart from the best beyond this many standard errors ...
@@ -201,14 +203,17 @@ def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
     return np.fft.irfft(spec, n, axis=0) + line
 
 
-def _signal_edge(a: np.ndarray, rate_hz: float) -> float:
-    """The highest frequency (Hz) where the angles' spectrum (smoothed over 1 Hz, trend
-    removed) stands 10 dB above its noise floor (the median of its top third) and within
-    80 dB of its peak."""
+def _spectrum(a: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """The angles' power (trend removed, summed over the columns) and its frequencies (Hz)."""
     n = a.shape[0]
     x = a - (a[:1] + (a[-1:] - a[:1]) * np.linspace(0.0, 1.0, n)[:, None])
-    p = (np.abs(np.fft.rfft(x, axis=0)) ** 2).sum(axis=1)
-    f = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    return (np.fft.rfftfreq(n, 1.0 / rate_hz),
+            (np.abs(np.fft.rfft(x, axis=0)) ** 2).sum(axis=1))
+
+
+def _signal_edge(f: np.ndarray, p: np.ndarray) -> float:
+    """The highest frequency (Hz) where the spectrum ``p`` (smoothed over 1 Hz) stands 10 dB
+    above its noise floor (the median of its top third) and within 80 dB of its peak."""
     width = max(1, int(1.0 / max(f[1], 1e-12)))
     sm = np.convolve(p, np.ones(width) / width, mode="same")
     floor = float(np.median(sm[int(len(sm) * 2 / 3):]))
@@ -216,15 +221,12 @@ def _signal_edge(a: np.ndarray, rate_hz: float) -> float:
     return float(f[above[-1]]) if above.size else 0.0
 
 
-def _band_edge(a: np.ndarray, rate_hz: float, share: float = 0.995) -> float:
-    """The frequency (Hz) below which ``share`` of the angles' power (trend removed) lies."""
-    n = a.shape[0]
-    x = a - (a[:1] + (a[-1:] - a[:1]) * np.linspace(0.0, 1.0, n)[:, None])
-    p = (np.abs(np.fft.rfft(x, axis=0)) ** 2).sum(axis=1)
+def _band_edge(f: np.ndarray, p: np.ndarray, share: float = 0.995) -> float:
+    """The frequency (Hz) below which ``share`` of the spectrum ``p``'s power lies."""
     c = np.cumsum(p)
     if c[-1] <= 0:
         return 0.0
-    return float(np.fft.rfftfreq(n, 1.0 / rate_hz)[np.searchsorted(c, share * c[-1])])
+    return float(f[np.searchsorted(c, share * c[-1])])
 
 
 def derivative(x: np.ndarray, dt: float) -> np.ndarray:
@@ -286,8 +288,9 @@ def prepare(vectors: np.ndarray, angles: np.ndarray, rate_hz: float,
     # the angles' spectrum meets their noise floor (α weighs the spectrum by f⁴, so a weak
     # harmonic still counts, but the quantisation, differentiated twice, must not), the
     # vectors low-passed alike so that α × r is the same on both sides.
-    band = min(cutoff, max(1.0, 1.25 * _band_edge(a, rate_hz)))
-    edge = min(cutoff, max(band, _signal_edge(a, rate_hz)))
+    f, power = _spectrum(a, rate_hz)
+    band = min(cutoff, max(1.0, 1.25 * _band_edge(f, power)))
+    edge = min(cutoff, max(band, _signal_edge(f, power)))
     vg = lowpass(vw, rate, band)[sl][:-trim]
     vw = lowpass(vw, rate, edge)[sl][:-trim]
     raw = {}
@@ -487,9 +490,7 @@ def identify_convention(vectors: object, angles: object, rate_hz: float,
     k = v.shape[1]
     mm = None
     if mount is not None:
-        from quatd.rotation.mounting import quaternion_matrices
-
-        mm = quaternion_matrices(normalize_mount(mount, k))
+        mm = mount_matrices(normalize_mount(mount, k), k)
     pos = None
     if positions is not None and np.size(positions):
         pos = np.asarray(positions, dtype=np.float64)

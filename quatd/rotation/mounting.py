@@ -30,16 +30,6 @@ OFF_DEG = 1.0
 _AXES = "xyz"
 
 
-def quaternion_matrices(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (K, 3, 3) of unit scalar-first quaternions (K, 4)."""
-    w, x, y, z = (q[:, i] for i in range(4))
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
-
-
 def matrix_quaternion(m: np.ndarray) -> np.ndarray:
     """The unit scalar-first quaternion (w ≥ 0) of a rotation matrix (Shepperd's method:
     the largest of the four squared components taken first, for precision)."""

@@ -21,6 +21,7 @@ import numpy as np
 
 from quatd.rotation import identify as ident
 from quatd.rotation import mounting
+from quatd.rotation.rigid import mount_matrices
 
 #: the per-sensor mountings are found on every this many checks
 SENSORS_EVERY = 4
@@ -36,8 +37,7 @@ class Checker:
         self.positions = np.asarray(head["positions"], dtype=np.float64) if head[
             "positions"] else None
         self.mount = None if head["mount"] is None else np.asarray(head["mount"])
-        self.mount_m = (np.tile(np.eye(3), (self.k, 1, 1)) if self.mount is None
-                        else mounting.quaternion_matrices(self.mount))
+        self.mount_m = mount_matrices(self.mount, self.k)
         self.window = round(head["window_s"] * self.rate)
         self.interval = max(1, round(head["interval_s"] * self.rate))
         self.min_motion = math.radians(head["min_motion_deg"])
