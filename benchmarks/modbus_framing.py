@@ -6,7 +6,9 @@ process, pinned to the other CPU, so each figure is the client's cost plus the l
 round trip.  Reported per request size: the round trip (µs, median of rounds), the client
 process' CPU per request, registers decoded per second (into a uint16 array for quatd;
 pymodbus' list of ints), and the ratios pymodbus ÷ quatd; then a ring poll's batch of
-four reads, one at a time and pipelined (``pipeline = 4``), against pymodbus'.
+four reads, one at a time and pipelined (``pipeline = 4``), against pymodbus'; and the
+decoding of a poll's slots into physical values (quatd's compiled field codec against
+pymodbus' ``convert_from_registers`` value by value, the same registers, no network).
 
     python benchmarks/modbus_framing.py [--quick] [--json PATH]
 """
@@ -23,7 +25,9 @@ from pathlib import Path
 import _results
 import numpy as np
 from pymodbus.client import ModbusTcpClient
-from quatd.drivers.modbus.link import TcpLink
+from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
+from quatd.drivers.modbus.fields import FieldSpec
+from quatd.drivers.modbus.link import Batch, TcpLink
 
 SERVE = """
 import os, sys, time
@@ -48,6 +52,45 @@ def _round(read, requests: int) -> tuple[float, float]:
             (time.process_time() - c0) / requests * 1e6)
 
 
+def _decoding(requests: int, rounds: int) -> list[dict]:
+    """Slots decoded per second: 8 slots of 15 float32 (ABCD) and of 15 scaled int16."""
+    dt = ModbusTcpClient.DATATYPE
+    out = []
+    for typ, scale in (("float32", 1.0), ("int16", 0.0005)):
+        words = 2 if typ == "float32" else 1
+        fields = [FieldSpec(quantity=f"q{j}", address=words * j, type=typ, scale=scale)
+                  for j in range(15)]
+        image = RegisterImage([("holding", -1)])
+        slots, stride = 8, 15 * words
+        codec = FieldCodec(fields, slots, stride, image, slots)
+        rng = np.random.default_rng(1)
+        vals = (rng.normal(0, 1, (slots, 15)) if typ == "float32"
+                else rng.integers(-3000, 3000, (slots, 15)) * scale)
+        codec.encode(vals, 0, slots, image)
+        got = np.zeros((slots, 15))
+        regs = image.flat[:slots * stride].tolist()
+        kind = dt.FLOAT32 if typ == "float32" else dt.INT16
+
+        def ours() -> None:
+            codec.decode(image, 0, slots, got)
+
+        def theirs() -> list[float]:
+            return [ModbusTcpClient.convert_from_registers(
+                regs[s * stride + words * j:s * stride + words * (j + 1)], kind) * scale
+                    for s in range(slots) for j in range(15)]
+
+        ours()
+        np.testing.assert_allclose(got.reshape(-1), theirs(), rtol=0, atol=1e-12)
+        q = [_round(ours, requests)[1] for _ in range(rounds)]
+        p = [_round(theirs, requests // 10)[1] for _ in range(rounds)]
+        qc, pc = float(np.median(q)), float(np.median(p))
+        out.append({"type": typ, "slots": slots, "fields": 15, "quatd_cpu_us": qc,
+                    "pymodbus_cpu_us": pc, "ratio_cpu": pc / qc,
+                    "quatd_values_per_s": slots * 15 / qc * 1e6,
+                    "pymodbus_values_per_s": slots * 15 / pc * 1e6})
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -68,7 +111,9 @@ def main(argv: list[str] | None = None) -> dict:
         out = np.zeros(125, dtype=np.uint16)
         runs = []
         for count in (2, 30, 125):
-            ours = lambda n=count: link.read("holding", 1, 0, n, out)  # noqa: E731
+            # a batch made once, as the source and sink make theirs
+            batch_n = Batch([("read", "holding", 1, 0, count, out)])
+            ours = lambda b=batch_n: link.run(b)  # noqa: E731
             theirs = lambda n=count: py.read_holding_registers(  # noqa: E731
                 0, count=n, device_id=1).registers
             ours()
@@ -87,8 +132,9 @@ def main(argv: list[str] | None = None) -> dict:
         # a ring poll's batch: 4 reads of 30 registers, one at a time and pipelined
         deep = TcpLink("127.0.0.1", port, 2.0, 4)
         assert deep.connect()
-        outs = [np.zeros(30, dtype=np.uint16) for _ in range(4)]
-        ops = [("read", "holding", 1, 30 * i, 30, o) for i, o in enumerate(outs)]
+        image = np.zeros(120, dtype=np.uint16)
+        ops = Batch([("read", "holding", 1, 30 * i, 30, image[30 * i:30 * (i + 1)])
+                     for i in range(4)])
         b1, b4, bp = [], [], []
         for _ in range(rounds):
             b1.append(_round(lambda: link.run(ops), requests // 4))
@@ -105,6 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         server.stdin.close()
         server.wait(10)
+    decoding = _decoding(requests, rounds)
     print(f"Modbus TCP read, {requests} requests × {rounds} rounds, median (µs a request)")
     for r in runs:
         print(f"  {r['registers']:3d} registers: quatd {r['quatd_us']:6.1f} (CPU "
@@ -115,9 +162,15 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"  a batch of 4 reads of 30 registers: quatd one at a time "
           f"{batch['quatd_one_at_a_time_us']:.0f} µs, pipelined (depth 4) "
           f"{batch['quatd_pipelined_us']:.0f} µs, pymodbus {batch['pymodbus_us']:.0f} µs")
+    for d in decoding:
+        print(f"  decoding {d['slots']} slots of {d['fields']} {d['type']}: quatd "
+              f"{d['quatd_cpu_us']:.1f} µs, pymodbus' convert_from_registers "
+              f"{d['pymodbus_cpu_us']:.0f} µs (×{d['ratio_cpu']:.0f}); "
+              f"{d['quatd_values_per_s'] / 1e6:.1f} vs "
+              f"{d['pymodbus_values_per_s'] / 1e6:.2f} M values/s")
     return _results.write(args.json, {"benchmark": "modbus_framing", "quick": args.quick,
                                       "requests": requests, "rounds": rounds, "runs": runs,
-                                      "batch": batch})
+                                      "batch": batch, "decoding": decoding})
 
 
 if __name__ == "__main__":

@@ -501,6 +501,48 @@ def test_a_source_never_reads_slots_a_block_writer_is_filling():
         ctl.close()
 
 
+def test_a_pipelined_source_that_fell_behind_catches_up_in_one_poll():
+    """A pipelined poll reads the counter and the few slots it expects in one batch.  When
+    the counter shows more, the rest come in the same poll: a source reading only what it
+    expected each poll never caught up with a writer that got ahead of it (the bench at
+    4096 Hz sat a whole ring behind, 20 ms late, losing half its samples)."""
+    from quatd.drivers.modbus.controller import RegisterMap
+    from quatd.drivers.modbus.source import ModbusSource
+
+    ring = RegisterMap(counter_address=0, data_address=2, slots=64)
+    ctl = ModbusController(1, 100.0, inputs=ring, server="quatd")
+    ctl.open()
+    got: list[int] = []
+
+    class Into:
+        def samples(self, seq, t, accel, angles, recv_ns=0):
+            got.extend(int(s) for s in seq)
+
+    def push(first: int, n: int) -> None:
+        ctl.push(np.arange(first, first + n), np.zeros((n, 1, 3)), np.zeros((n, 3)))
+
+    try:
+        cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0},
+                              "source": [{"driver": "modbus", "port": ctl.port,
+                                          "pipeline": 4, "poll_hz": 1e6,
+                                          "registers": regmap(ring, write_ahead=1)}],
+                              "sink": [{"driver": "memory"}]})
+        src = ModbusSource(opts[("source", 0)], cfg.table)
+        src.open()
+        push(0, 2)
+        assert src.read(Into(), 0.0) == 0  # the first poll learns where the writer is
+        push(2, 2)
+        assert src.read(Into(), 0.0) == 2 and list(src.recent) == [2]
+        push(4, 40)  # the writer got 40 ahead; the next poll expects 2
+        src.next_poll = 0.0
+        assert src.read(Into(), 0.0) == 40
+        assert got == list(range(2, 44))
+        assert "missed_slots" not in src.counters and not src.backlog
+        src.close()
+    finally:
+        ctl.close()
+
+
 def test_write_ahead_must_leave_a_safe_slot():
     with pytest.raises(ConfigError, match="write_ahead"):
         validate({"table": {"sensors": 1, "block_size": 4},

@@ -162,6 +162,115 @@ def test_the_tcp_framing_reads_and_writes_what_pymodbus_serves():
         ctl.close()
 
 
+def test_the_compiled_framing_speaks_every_function_pyModbusTCP_serves():
+    """Functions 1, 2, 3, 4, 15, 16 and 23 in one pipelined batch (pyModbusTCP answers
+    every request of a segment), straight from and into one register image, against the
+    server's own data bank; the same operations on separate arrays (a private copy)."""
+    from pyModbusTCP.server import ModbusServer
+    from quatd.drivers.modbus.codec import RegisterImage
+    from quatd.drivers.modbus.link import Batch
+
+    port = _free_port()
+    srv = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    srv.start()
+    bank = srv.data_bank
+    rng = np.random.default_rng(5)
+    hold = [int(v) for v in rng.integers(0, 65536, 40)]
+    inp = [int(v) for v in rng.integers(0, 65536, 9)]
+    di = [bool(b) for b in rng.integers(0, 2, 13)]
+    co = [bool(b) for b in rng.integers(0, 2, 11)]
+    bank.set_holding_registers(100, hold)
+    bank.set_input_registers(50, inp)
+    bank.set_discrete_inputs(20, di)
+    bank.set_coils(30, co)
+    link = TcpLink("127.0.0.1", port, 1.0, depth=4)
+    try:
+        assert link.connect()
+        img = RegisterImage([("holding", -1), ("input", -1), ("discrete", -1),
+                             ("coil", -1)])
+        w = (np.arange(7, dtype=np.uint16) * 4099) ^ 0xA5A5
+        img.span("holding", -1, 500, 7)[:] = w
+        bits = np.array([1, 0, 0, 1, 1, 0, 1, 1, 0, 1], dtype=np.uint16)
+        img.span("coil", -1, 60, 10)[:] = bits
+        ops = [("read", "holding", -1, 100, 40, img.span("holding", -1, 100, 40)),
+               ("read", "input", -1, 50, 9, img.span("input", -1, 50, 9)),
+               ("read", "discrete", -1, 20, 13, img.span("discrete", -1, 20, 13)),
+               ("read", "coil", -1, 30, 11, img.span("coil", -1, 30, 11)),
+               ("write", -1, 500, img.span("holding", -1, 500, 7)),
+               ("coils", -1, 60, img.span("coil", -1, 60, 10)),
+               ("read_write", -1, 100, 3, img.span("holding", -1, 200, 3), 100,
+                img.span("holding", -1, 500, 3))]
+        b = Batch(ops)
+        assert not b.copy  # every array a view of the image: no copy in or out
+        link.run(b)
+        assert img.span("holding", -1, 100, 40).tolist() == hold
+        assert img.span("input", -1, 50, 9).tolist() == inp
+        assert img.span("discrete", -1, 20, 13).tolist() == [int(x) for x in di]
+        assert img.span("coil", -1, 30, 11).tolist() == [int(x) for x in co]
+        assert bank.get_holding_registers(500, 7) == w.tolist()
+        assert bank.get_coils(60, 10) == [bool(x) for x in bits]
+        # function 23 writes first, then reads: the registers just written come back
+        assert bank.get_holding_registers(100, 3) == w[:3].tolist()
+        assert img.span("holding", -1, 200, 3).tolist() == w[:3].tolist()
+        # the same on separate arrays goes through a private copy, with the same result
+        out = np.zeros(40, dtype=np.uint16)
+        regs = np.array([9, 8, 7], dtype=np.uint16)
+        rw = np.zeros(2, dtype=np.uint16)
+        link.run([("read", "holding", 1, 100, 40, out), ("write", 1, 110, regs),
+                  ("read_write", 1, 110, 2, rw, 120, regs[:1])])
+        assert out.tolist() == w[:3].tolist() + hold[3:]
+        assert bank.get_holding_registers(110, 3) == [9, 8, 7] and rw.tolist() == [9, 8]
+        assert bank.get_holding_registers(120, 1) == [9]
+        with pytest.raises(Fault) as ei:  # an exception reply in a batch: the rest still in
+            link.run([("read", "holding", 1, 65530, 20, out), ("read", "input", 1, 50, 2,
+                                                               out)])
+        assert ei.value.kind == "exceptions" and not ei.value.drop
+        assert out[:2].tolist() == inp[:2]
+    finally:
+        link.close()
+        srv.stop()
+
+
+def test_replies_arriving_in_pieces_are_put_together():
+    """A reply split across segments (a gateway, a slow stack) is waited for and parsed
+    whole; bytes past the last reply asked for are a fault that drops the connection."""
+    import threading
+
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+    link = TcpLink("127.0.0.1", port, 2.0, depth=2)
+    assert link.connect()
+    conn, _ = srv.accept()
+
+    def answer(chunks: list[bytes]) -> None:
+        conn.recv(256)
+        for c in chunks:
+            conn.sendall(c)
+            time.sleep(0.02)
+
+    try:
+        out = np.zeros(4, dtype=np.uint16)
+        r1 = bytes([0, 1, 0, 0, 0, 7, 1, 3, 4, 0x12, 0x34, 0xAB, 0xCD])
+        r2 = bytes([0, 2, 0, 0, 0, 5, 1, 4, 2, 0xBE, 0xEF])
+        whole = r1 + r2
+        t = threading.Thread(target=answer, args=([whole[:3], whole[3:10], whole[10:]],))
+        t.start()
+        link.run([("read", "holding", 1, 0, 2, out), ("read", "input", 1, 7, 1, out[2:])])
+        t.join()
+        assert out[:3].tolist() == [0x1234, 0xABCD, 0xBEEF]
+        extra = bytes([0, 3, 0, 0, 0, 5, 1, 3, 2, 0, 1]) + b"\x00\x09"
+        t = threading.Thread(target=answer, args=([extra],))
+        t.start()
+        with pytest.raises(Fault) as ei:
+            link.run([("read", "holding", 1, 0, 1, out)])
+        t.join()
+        assert ei.value.drop and "after the last reply" in str(ei.value)
+    finally:
+        link.close()
+        conn.close()
+        srv.close()
+
+
 def test_a_reply_to_another_transaction_drops_the_connection():
     srv = socket.create_server(("127.0.0.1", 0))
     port = srv.getsockname()[1]

@@ -2,11 +2,10 @@
 pyModbusTCP are the oracles in the tests).
 
 Registers live in a ``RegisterImage``: one 65536-register row per (table, unit) a map
-uses, as the requests read them or as the writes will send them.  A ``FieldCodec`` groups
-its fields by type and order and keeps, per group, every slot's register indices into the
-image with the word order folded in (most significant word first), so decoding a run of
-slots is one gather, one byte swap and one scaling per group, with no Python per register
-and no allocation.
+uses, as the requests read them or as the writes will send them (and, for a source that
+reads its counter twice in one batch, a shadow row of each).  A ``FieldCodec`` codes a run
+of slots in one compiled call (``kernel.py``) over a descriptor per field, with no Python
+per register and no allocation.
 """
 
 from __future__ import annotations
@@ -14,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.fields import FieldSpec
 
 _BE = {"int16": ">i2", "uint16": ">u2", "int32": ">i4", "uint32": ">u4", "int64": ">i8",
@@ -24,16 +24,22 @@ ROW = 65536
 class RegisterImage:
     """Register rows by (table, unit); unit -1 is the section's ``device_id``."""
 
-    def __init__(self, keys: Sequence[tuple[str, int]]) -> None:
+    def __init__(self, keys: Sequence[tuple[str, int]], shadow: bool = False) -> None:
         self.keys = {k: i for i, k in enumerate(dict.fromkeys(keys))}
-        self.flat = np.zeros(len(self.keys) * ROW, dtype=np.uint16)
+        rows = len(self.keys) * (2 if shadow else 1)
+        #: every row in one array, so one batch's requests all land in it (``Batch``)
+        self.flat = np.zeros(rows * ROW, dtype=np.uint16)
+        self.shadow = shadow
 
-    def base(self, table: str, unit: int) -> int:
-        return self.keys[(table, unit)] * ROW
+    def base(self, table: str, unit: int, shadow: bool = False) -> int:
+        if shadow and not self.shadow:
+            raise KeyError("this image has no shadow rows")
+        return (self.keys[(table, unit)] + (len(self.keys) if shadow else 0)) * ROW
 
-    def span(self, table: str, unit: int, address: int, count: int) -> np.ndarray:
+    def span(self, table: str, unit: int, address: int, count: int,
+             shadow: bool = False) -> np.ndarray:
         """The image's registers ``address .. address + count - 1`` (a view)."""
-        b = self.base(table, unit) + address
+        b = self.base(table, unit, shadow) + address
         return self.flat[b:b + count]
 
 
@@ -60,95 +66,49 @@ class FieldCodec:
     integers rounded half to even and saturated, returning how many values saturated or
     were not finite (encoded 0; floats keep NaN).  At most ``max_run`` slots per call.  A
     coil field is a bit: 1 for a value other than 0, one image entry per coil address.
+    Each call is one compiled pass over a descriptor per field (``kernel.py``).
     """
 
     def __init__(self, fields: Sequence[FieldSpec], slots: int, stride: int,
                  image: RegisterImage, max_run: int) -> None:
         self.n = len(fields)
-        self.groups = []
-        by: dict[tuple[str, str], list[int]] = {}
+        self.slots, self.stride, self.max_run = slots, stride, max_run
+        self.desc = np.zeros(len(fields), dtype=kernel.FIELD_DTYPE)
         for j, f in enumerate(fields):
-            by.setdefault(("bit", "AB") if f.table == "coil" else (f.type, f.order),
-                          []).append(j)
-        for (kind, order), cols in by.items():
-            typ = "uint16" if kind == "bit" else kind
-            w = fields[cols[0]].words
-            words = np.arange(w)
-            if order in ("CDAB", "DCBA"):
-                words = words[::-1]  # least significant word first on the wire
-            idx = np.empty((slots, len(cols), w), dtype=np.intp)
-            for c, j in enumerate(cols):
-                f = fields[j]
-                start = image.base(f.table, _unit(f)) + f.address
-                idx[:, c, :] = start + np.arange(slots)[:, None] * stride + words
-            dt = np.dtype(_BE[typ])
-            self.groups.append({
-                "idx": idx, "cols": np.array(cols), "dtype": dt, "bit": kind == "bit",
-                # a byte swap in each word (BA, BADC, DCBA) undoes the host's little-endian
-                # reading of the registers: those are already in memory order
-                "swap": order not in ("BA", "BADC", "DCBA"),
-                "scale": np.array([fields[j].scale for j in cols]),
-                "offset": np.array([fields[j].offset for j in cols]),
-                "limits": _limits(dt),
-                "raw": np.empty((max_run, len(cols), w), dtype=np.uint16),
-                "typed": np.empty((max_run, len(cols)), dtype=dt),
-                "x": np.empty((max_run, len(cols))),
-                "ok": np.empty((max_run, len(cols)), dtype=bool),
-                "nok": np.empty((max_run, len(cols)), dtype=bool),
-            })
+            bit = f.table == "coil"
+            kind = kernel.BIT if bit else kernel.KINDS[f.type]
+            lo, hi = (0.0, 1.0) if bit else _limits(np.dtype(_BE[f.type])) or (0.0, 0.0)
+            self.desc[j] = (kind, f.words, not bit and f.order in ("BA", "BADC", "DCBA"),
+                            not bit and f.order in ("CDAB", "DCBA"),
+                            image.base(f.table, _unit(f)) + f.address, j, f.scale,
+                            f.offset, lo, hi)
+        self.bits = np.zeros(1, dtype=np.uint64)
+        kernel.warm()
+
+    def _check(self, first: int, n: int, rows: np.ndarray) -> None:
+        # the kernel indexes without bounds checks: a run past the ring or the rows given
+        # would read or write registers of other fields
+        if not (first >= 0 and n >= 0 and first + n <= self.slots and n <= self.max_run
+                and rows.shape[0] >= n and rows.shape[1] >= self.n):
+            raise ValueError(f"slots {first}..{first + n - 1} of {self.slots} into "
+                             f"{rows.shape} rows (at most {self.max_run} a call)")
 
     def decode(self, image: RegisterImage, first: int, n: int, out: np.ndarray) -> None:
-        for g in self.groups:
-            raw = g["raw"][:n]
-            np.take(image.flat, g["idx"][first:first + n], out=raw)
-            if g["swap"]:
-                raw.byteswap(inplace=True)
-            vals = raw.reshape(n, -1).view(g["dtype"])
-            x = g["x"][:n]
-            np.multiply(vals, g["scale"], out=x)
-            np.add(x, g["offset"], out=x)
-            out[:n, g["cols"]] = x
+        self._check(first, n, out)
+        kernel.decode(image.flat, self.desc, self.stride, first, n, self.bits, out)
 
     def encode(self, values: np.ndarray, first: int, n: int, image: RegisterImage) -> int:
-        bad = 0
-        for g in self.groups:
-            x = g["x"][:n]
-            np.take(values[:n], g["cols"], axis=1, out=x)
-            if g["bit"]:  # a coil: set for any value but 0 (NaN too: a flagged sample)
-                np.not_equal(x, 0.0, out=g["ok"][:n])
-                np.copyto(x, g["ok"][:n])
-            np.subtract(x, g["offset"], out=x)
-            np.divide(x, g["scale"], out=x)
-            if g["limits"] is not None:
-                lo, hi = g["limits"]
-                ok = g["ok"][:n]
-                np.isfinite(x, out=ok)
-                bad += n * x.shape[1] - int(np.count_nonzero(ok))
-                nok = g["nok"][:n]
-                np.logical_not(ok, out=nok)
-                np.copyto(x, 0.0, where=nok)
-                np.rint(x, out=x)
-                np.less(x, lo, out=ok)
-                bad += int(np.count_nonzero(ok))
-                np.greater(x, hi, out=ok)
-                bad += int(np.count_nonzero(ok))
-                np.clip(x, lo, hi, out=x)
-            typed = g["typed"][:n]
-            typed[...] = x
-            raw = g["raw"][:n]
-            raw.reshape(n, -1)[...] = typed.view(np.uint16)
-            if g["swap"]:
-                raw.byteswap(inplace=True)
-            image.flat[g["idx"][first:first + n]] = raw
-        return bad
+        self._check(first, n, values)
+        return int(kernel.encode(values, first, n, self.desc, self.stride, self.bits,
+                                 image.flat))
 
 
 class CounterCodec:
     """A map's unsigned counter field as a Python int, read from or written into the image
     without NumPy calls (it is read at every poll)."""
 
-    def __init__(self, field: FieldSpec, image: RegisterImage) -> None:
-        start = image.base(field.table, _unit(field)) + field.address
+    def __init__(self, field: FieldSpec, image: RegisterImage, shadow: bool = False) -> None:
+        start = image.base(field.table, _unit(field), shadow) + field.address
         words = list(range(field.words))
         if field.order in ("CDAB", "DCBA"):
             words.reverse()  # least significant word first on the wire

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 from quatd.drivers.modbus.config import ModbusConfig
-from quatd.drivers.modbus.link import Fault, PymodbusLink, TcpLink
+from quatd.drivers.modbus.link import Batch, Fault, PymodbusLink, TcpLink, batch_of
 
 from quatd.stream.support import Backoff, throttled
 
@@ -93,19 +93,20 @@ class ClientIO:
         self._lost(f"{what} of {n} registers at {address} failed: {exc}")
         return False
 
-    def run(self, ops: list[tuple]) -> bool:
+    def run(self, ops: list[tuple] | Batch) -> bool:
         """Reads and writes in order (``TcpLink.run``; pipelined up to ``pipeline``)."""
-        if not ops:
+        if not len(ops):
             return True
         if not self.ensure():
             return False
         try:
             self.link.run(ops)
         except (Fault, OSError) as exc:  # what was asked, worked out only now
-            first = ops[0]
-            address = first[3] if first[0] == "read" else first[2]
-            n = sum(o[4] if o[0] == "read" else len(o[3]) for o in ops)
-            what = (f"{first[0]} batch ({len(ops)} requests)" if len(ops) > 1
+            b = batch_of(ops)
+            first = b.ops[0]
+            address = int(b.desc[0]["address"])
+            n = int(b.desc["count"].sum() + b.desc["wcount"].sum())
+            what = (f"{first[0]} batch ({len(b)} requests)" if len(b) > 1
                     else first[0])
             return self._failed(exc, what, address, n)
         return True
@@ -193,10 +194,10 @@ class ServerIO:
                                                [int(x) for x in regs]))
         return True
 
-    def run(self, ops: list[tuple]) -> bool:
+    def run(self, ops: list[tuple] | Batch) -> bool:
         """``ClientIO.run``'s operations on the served map (every unit id is this one;
         coils are refused by check-config in server mode)."""
-        for o in ops:
+        for o in batch_of(ops).ops:
             if o[0] == "read":
                 _, table, _, address, count, out = o
                 out[:count] = self.read(table, address, count)
@@ -253,7 +254,7 @@ class ClientUse:
     def wait_s(self) -> float:
         return self.io.wait_s()
 
-    def run(self, ops: list[tuple]) -> bool:
+    def run(self, ops: list[tuple] | Batch) -> bool:
         self._mine()
         return self.io.run(ops)
 

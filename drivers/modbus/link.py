@@ -19,16 +19,19 @@ framing can still be trusted.
 from __future__ import annotations
 
 import socket
-import struct
 from typing import Any
 
 import numpy as np
+from quatd.drivers.modbus import kernel
 
-FC_READ = {"holding": 3, "input": 4}
-FC_WRITE, FC_COILS = 16, 15
+FC_READ = {"holding": 3, "input": 4, "discrete": 2, "coil": 1}
+FC_WRITE, FC_COILS, FC_READ_WRITE = kernel.FC_WRITE, kernel.FC_COILS, kernel.FC_READ_WRITE
 EXCEPTIONS = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
               4: "server device failure", 5: "acknowledge", 6: "server device busy",
               10: "gateway path unavailable", 11: "gateway target failed to respond"}
+#: the largest request and reply of one operation (function 23: 11 + 2·121; a read reply
+#: 9 + 2·125)
+MAX_REQUEST, MAX_REPLY = 6 + 11 + 2 * 121, 9 + 2 * 125
 
 
 class Fault(Exception):
@@ -41,14 +44,139 @@ class Fault(Exception):
         self.drop = drop
 
 
-class TcpLink:
-    """Modbus TCP (MBAP + function 3, 4, 16, 15) on a plain blocking socket with a timeout.
+def _flat_of(arrays: list[np.ndarray]) -> np.ndarray | None:
+    """The one uint16 array every one of ``arrays`` is a contiguous view of, if any."""
+    base = None
+    for a in arrays:
+        b = a.base if a.base is not None else a
+        if (a.dtype != np.uint16 or not a.flags.c_contiguous or a.ndim != 1
+                or b.dtype != np.uint16 or b.ndim != 1 or not b.flags.c_contiguous
+                or (base is not None and b is not base)):
+            return None
+        base = b
+    return base
 
-    ``run(ops)`` performs several requests in order with up to ``depth`` in flight (sent
-    together, the replies matched by transaction id in order): a Modbus TCP server answers
-    a connection's requests one after the other, so reads pipelined after each other see
-    the registers as they were served in that order.  Depth 1 (the default) is one request
-    at a time: many devices mishandle more.
+
+def _offset(a: np.ndarray, flat: np.ndarray) -> int:
+    return (a.__array_interface__["data"][0] - flat.__array_interface__["data"][0]) // 2
+
+
+class Batch:
+    """Operations made once into the compiled framing's descriptors (``kernel.OP_DTYPE``).
+
+    ``ops``: ``("read", table, unit, address, count, out)`` (table ``holding``, ``input``,
+    ``discrete`` or ``coil``: a bit a register), ``("write", unit, address, regs)``,
+    ``("coils", unit, address, bits)`` and ``("read_write", unit, address, count, out,
+    write_address, regs)`` (function 23: the write done first, then the read of holding
+    registers).  When every array is a view of one register array (a ``RegisterImage``'s),
+    requests and replies go straight from and into it; otherwise through a private copy.
+    """
+
+    def __init__(self, ops: list[tuple]) -> None:
+        self.ops = list(ops)
+        arrays = [a for op in self.ops for a in _arrays(op)]
+        flat = _flat_of(arrays)
+        self.copy = flat is None
+        if self.copy:  # separate arrays: a private register array, copied in and out
+            flat = np.zeros(max(1, sum(len(a) for a in arrays)), dtype=np.uint16)
+        self.flat = flat
+        self.desc = np.zeros(len(self.ops), dtype=kernel.OP_DTYPE)
+        self.parts: list[tuple[np.ndarray, int, bool]] = []  # (array, at, is a read)
+        at = 0
+
+        def place(a: np.ndarray, read: bool) -> int:
+            nonlocal at
+            if not self.copy:
+                return _offset(a, flat)
+            self.parts.append((a, at, read))
+            at += len(a)
+            return at - len(a)
+
+        for d, op in zip(self.desc, self.ops, strict=True):
+            kind = op[0]
+            d["unit"] = op[2] if kind == "read" else op[1]  # -1: the link's
+            if kind == "read":
+                _, table, _, address, count, out = op
+                bits = table in ("discrete", "coil")
+                d["kind"] = kernel.READ_BITS if bits else kernel.READ
+                d["fc"], d["address"], d["count"] = FC_READ[table], address, count
+                d["at"] = place(out[:count], True)
+            elif kind in ("write", "coils"):
+                _, _, address, regs = op
+                d["kind"] = kernel.WRITE if kind == "write" else kernel.COILS
+                d["fc"] = FC_WRITE if kind == "write" else FC_COILS
+                d["address"], d["count"] = address, len(regs)
+                d["at"] = place(regs, False)
+            elif kind == "read_write":
+                _, _, address, count, out, waddress, regs = op
+                d["kind"], d["fc"], d["address"], d["count"] = (kernel.READ_WRITE,
+                                                                FC_READ_WRITE, address, count)
+                d["waddress"], d["wcount"] = waddress, len(regs)
+                d["wat"] = place(regs, False)
+                d["at"] = place(out[:count], True)
+            else:
+                raise ValueError(f"unknown Modbus operation {kind!r}")
+
+    def __len__(self) -> int:
+        return len(self.ops)
+
+    def put(self) -> None:
+        """A private copy: the writes' registers in."""
+        for a, at, read in self.parts:
+            if not read:
+                self.flat[at:at + len(a)] = a
+
+    def get(self) -> None:
+        """A private copy: the reads' registers out."""
+        for a, at, read in self.parts:
+            if read:
+                a[:] = self.flat[at:at + len(a)]
+
+
+def _arrays(op: tuple) -> list[np.ndarray]:
+    if op[0] == "read":
+        return [op[5][:op[4]]]
+    if op[0] == "read_write":
+        return [op[6], op[4][:op[3]]]
+    return [op[3]]
+
+
+def batch_of(ops: list[tuple] | Batch) -> Batch:
+    return ops if isinstance(ops, Batch) else Batch(ops)
+
+
+def _state_fault(st: np.ndarray, at: int, batch: Batch) -> Fault:
+    """The fault ``kernel.parse`` left in ``st[at:at + 4]``, as the counter and message."""
+    kind, i, a, b = (int(x) for x in st[at:at + 4])
+    op = batch.desc[i]
+    if kind == kernel.F_MBAP:
+        return Fault("short_responses", f"malformed MBAP header (protocol {a}, length {b})",
+                     drop=True)
+    if kind == kernel.F_TID:
+        return Fault("tid_mismatches", f"reply to transaction {a}, expected {b}", drop=True)
+    if kind == kernel.F_FC:
+        return Fault("short_responses", f"reply of function {a} to function {b}", drop=True)
+    if kind == kernel.F_TRAILING:
+        return Fault("short_responses", f"{a} bytes after the last reply", drop=True)
+    if kind == kernel.F_EXCEPTION:
+        return Fault("exceptions", f"exception response {a} "
+                     f"({EXCEPTIONS.get(a, 'unknown')})")
+    if kind == kernel.F_SHORT:
+        return Fault("short_responses", f"{a} registers, asked for {b}")
+    return Fault("short_responses", f"write acknowledged {b} registers at {a}, sent "
+                 f"{op['count']} at {op['address']}")
+
+
+class TcpLink:
+    """Modbus TCP (MBAP + functions 1–4, 15, 16, 23) on a plain blocking socket.
+
+    ``run(ops)`` performs a ``Batch`` (or a list of operations, made into one) in order with
+    up to ``depth`` in flight (sent together, the replies matched by transaction id in
+    order): a Modbus TCP server answers a connection's requests one after the other, so
+    reads pipelined after each other see the registers as they were served in that order.
+    Depth 1 (the default) is one request at a time: many devices mishandle more.  Requests
+    are framed and replies parsed by compiled code (``kernel.frame`` / ``kernel.parse``)
+    straight from and into the batch's register array.
     """
 
     def __init__(self, host: str, port: int, timeout: float, depth: int = 1,
@@ -59,12 +187,12 @@ class TcpLink:
         self.unit = unit
         self.sock: socket.socket | None = None
         self.tid = 0
-        self.req = bytearray(depth * (7 + 6 + 2 * 123))
+        self.req = np.zeros(depth * MAX_REQUEST, dtype=np.uint8)
         #: replies as received: a ``recv`` may bring several, or part of one
-        self.rsp = bytearray(depth * (7 + 2 + 2 * 125) + 512)
-        self.view = memoryview(self.rsp)
-        self.pos = self.end = 0
-        self.sent: list[tuple[int, int, tuple]] = []
+        self.rsp = np.zeros(depth * MAX_REPLY + 512, dtype=np.uint8)
+        self.req_view, self.view = memoryview(self.req), memoryview(self.rsp)
+        self.state = np.zeros(kernel.STATE, dtype=np.int64)
+        kernel.warm()
 
     def connect(self) -> bool:
         self.close()
@@ -81,107 +209,39 @@ class TcpLink:
             self.sock.close()
             self.sock = None
 
-    def _have(self, n: int) -> None:
-        """Receive until ``rsp[pos:pos + n]`` is in (usually one ``recv``: a whole reply,
-        or several replies of a batch)."""
-        assert self.sock is not None
-        while self.end - self.pos < n:
-            if self.end == len(self.rsp):
-                raise Fault("short_responses", "more reply bytes than the batch asked for",
-                            drop=True)
-            k = self.sock.recv_into(self.view[self.end:])
-            if k == 0:
-                raise ConnectionResetError("the server closed the connection")
-            self.end += k
-
-    def _frame(self, at: int, op: tuple) -> int:
-        """Write ``op``'s request into ``req`` at ``at``; returns its length."""
-        self.tid = (self.tid + 1) & 0xFFFF
-        if op[0] == "read":
-            _, table, unit, address, count, _ = op
-            struct.pack_into(">HHHBBHH", self.req, at, self.tid, 0, 6,
-                             self.unit if unit < 0 else unit, FC_READ[table], address, count)
-            n = 12
-        elif op[0] == "coils":  # function 15: the bits packed, the first in bit 0
-            _, unit, address, bits = op
-            k = len(bits)
-            packed = np.packbits(bits != 0, bitorder="little").tobytes()
-            struct.pack_into(">HHHBBHHB", self.req, at, self.tid, 0, 7 + len(packed),
-                             self.unit if unit < 0 else unit, FC_COILS, address, k,
-                             len(packed))
-            self.req[at + 13:at + 13 + len(packed)] = packed
-            n = 13 + len(packed)
-        else:
-            _, unit, address, regs = op
-            k = len(regs)
-            struct.pack_into(">HHHBBHHB", self.req, at, self.tid, 0, 7 + 2 * k,
-                             self.unit if unit < 0 else unit, FC_WRITE, address, k, 2 * k)
-            np.frombuffer(self.req, dtype=">u2", count=k, offset=at + 13)[:] = regs
-            n = 13 + 2 * k
-        fc = FC_READ[op[1]] if op[0] == "read" else FC_COILS if op[0] == "coils" else FC_WRITE
-        self.sent.append((self.tid, fc, op))
-        return n
-
-    def _reply(self, tid: int, fc: int, op: tuple) -> None:
-        """Take in the reply to ``op`` (transaction ``tid``), the next one in ``rsp``."""
-        self._have(7)
-        p = self.pos
-        rtid, proto, length, _ = struct.unpack_from(">HHHB", self.rsp, p)
-        if proto != 0 or not 2 < length <= 254:
-            raise Fault("short_responses", f"malformed MBAP header (protocol {proto}, "
-                        f"length {length})", drop=True)
-        self._have(6 + length)
-        self.pos = p + 6 + length
-        if rtid != tid:
-            raise Fault("tid_mismatches", f"reply to transaction {rtid}, expected {tid}",
-                        drop=True)
-        rfc, n = self.rsp[p + 7], length - 1
-        if rfc == fc | 0x80:
-            code = self.rsp[p + 8]
-            raise Fault("exceptions", f"exception response {code} "
-                        f"({EXCEPTIONS.get(code, 'unknown')})")
-        if rfc != fc:
-            raise Fault("short_responses", f"reply of function {rfc} to function {fc}",
-                        drop=True)
-        if op[0] == "read":
-            count, out = op[4], op[5]
-            if n < 2 or self.rsp[p + 8] != 2 * count or n != 2 + 2 * count:
-                raise Fault("short_responses", f"{(n - 2) // 2 if n >= 2 else 0} "
-                            f"registers, asked for {count}")
-            out[:count] = np.frombuffer(self.rsp, dtype=">u2", count=count, offset=p + 9)
-        else:
-            a, q = struct.unpack_from(">HH", self.rsp, p + 8) if n >= 5 else (-1, -1)
-            if (a, q) != (op[2], len(op[3])):
-                raise Fault("short_responses", f"write acknowledged {q} registers at {a}, "
-                            f"sent {len(op[3])} at {op[2]}")
-
-    def run(self, ops: list[tuple]) -> None:
-        """``("read", table, unit, address, count, out)``, ``("write", unit, address,
-        regs)`` and ``("coils", unit, address, bits)`` in order, ``depth`` at a time.  The
-        first failure is raised once every reply in flight is in (a connection whose
-        replies are out of step is left to be dropped)."""
+    def run(self, ops: list[tuple] | Batch) -> None:
+        """Perform the operations (see ``Batch``) in order, ``depth`` at a time.  The first
+        failure is raised once every reply in flight is in (a connection whose replies are
+        out of step is left to be dropped)."""
         if self.sock is None:
             raise ConnectionError("not connected")
-        for g in range(0, len(ops), self.depth):
-            at = 0
-            self.sent.clear()
-            for op in ops[g:g + self.depth]:
-                at += self._frame(at, op)
-            self.sock.sendall(memoryview(self.req)[:at])
-            self.pos = self.end = 0
-            first: Fault | None = None
-            for tid, fc, op in self.sent:
-                try:
-                    self._reply(tid, fc, op)
-                except Fault as exc:
-                    if exc.drop:
-                        raise
-                    first = first or exc
-            if self.end != self.pos:  # bytes no request asked for: the stream is out of step
-                raise Fault("short_responses", f"{self.end - self.pos} bytes after the last "
-                            "reply", drop=True)
-            if first is not None:
-                raise first
+        b = batch_of(ops)
+        if b.copy:
+            b.put()
+        for g0 in range(0, len(b), self.depth):
+            g1 = min(len(b), g0 + self.depth)
+            tid = self.tid
+            n = kernel.frame(self.req, b.desc, g0, g1, b.flat, tid, self.unit)
+            self.sock.sendall(self.req_view[:n])
+            self.tid = (tid + g1 - g0) & 0xFFFF
+            st = self.state
+            st[:] = 0
+            end = 0
+            while (code := kernel.parse(self.rsp, end, b.desc, g0, g1, b.flat, tid,
+                                        st)) == kernel.NEED:
+                if end == len(self.rsp):
+                    raise Fault("short_responses", "more reply bytes than the batch asked "
+                                "for", drop=True)
+                k = self.sock.recv_into(self.view[end:])
+                if k == 0:
+                    raise ConnectionResetError("the server closed the connection")
+                end += k
+            if code == kernel.DROP:
+                raise _state_fault(st, 2, b)
+            if st[6]:
+                raise _state_fault(st, 6, b)
+        if b.copy:
+            b.get()
 
     def read(self, table: str, unit: int, address: int, count: int,
              out: np.ndarray) -> None:
@@ -220,15 +280,18 @@ class PymodbusLink:
 
     def read(self, table: str, unit: int, address: int, count: int,
              out: np.ndarray) -> None:
-        fn = (self.client.read_holding_registers if table == "holding"
-              else self.client.read_input_registers)
+        fn = {"holding": self.client.read_holding_registers,
+              "input": self.client.read_input_registers,
+              "discrete": self.client.read_discrete_inputs,
+              "coil": self.client.read_coils}[table]
         u = self.unit if unit < 0 else unit
         rr = self._call(lambda: fn(address, count=count, device_id=u))
-        regs = getattr(rr, "registers", None)
-        if regs is None or len(regs) != count:
+        regs = getattr(rr, "bits" if table in ("discrete", "coil") else "registers", None)
+        if regs is None or len(regs) < count or (len(regs) != count and table in (
+                "holding", "input")):  # bits come in whole bytes
             raise Fault("short_responses", f"{'no' if regs is None else len(regs)} "
                         f"registers, asked for {count}")
-        out[:count] = regs
+        out[:count] = regs[:count]
 
     def write(self, unit: int, address: int, regs: np.ndarray) -> None:
         values = [int(x) for x in regs]
@@ -240,12 +303,22 @@ class PymodbusLink:
         u = self.unit if unit < 0 else unit
         self._call(lambda: self.client.write_coils(address, values, device_id=u))
 
-    def run(self, ops: list[tuple]) -> None:
+    def read_write(self, unit: int, address: int, count: int, out: np.ndarray,
+                   write_address: int, regs: np.ndarray) -> None:
+        values = [int(x) for x in regs]
+        u = self.unit if unit < 0 else unit
+        rr = self._call(lambda: self.client.readwrite_registers(
+            read_address=address, read_count=count, write_address=write_address,
+            values=values, device_id=u))
+        got = getattr(rr, "registers", None)
+        if got is None or len(got) != count:
+            raise Fault("short_responses", f"{'no' if got is None else len(got)} "
+                        f"registers, asked for {count}")
+        out[:count] = got
+
+    def run(self, ops: list[tuple] | Batch) -> None:
         """One request at a time (a serial line has one in flight by nature)."""
-        for op in ops:
-            if op[0] == "read":
-                self.read(*op[1:])
-            elif op[0] == "coils":
-                self.write_coils(*op[1:])
-            else:
-                self.write(*op[1:])
+        calls = {"read": self.read, "coils": self.write_coils, "write": self.write,
+                 "read_write": self.read_write}
+        for op in batch_of(ops).ops:
+            calls[op[0]](*op[1:])

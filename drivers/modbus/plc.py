@@ -34,8 +34,9 @@ class ServerImage(RegisterImage):
     def __init__(self, server: RegisterServer) -> None:
         self.keys = {}
         self.flat = server.flat
+        self.shadow = False
 
-    def base(self, table: str, unit: int) -> int:
+    def base(self, table: str, unit: int, shadow: bool = False) -> int:
         return ROW if table == "input" else 0
 
 

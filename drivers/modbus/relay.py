@@ -14,7 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from quatd.drivers.modbus.link import TcpLink
+from quatd.drivers.modbus.link import Batch, TcpLink
 from quatd.drivers.modbus.source import DEFAULT_POLL_HZ
 from quatd.drivers.peer import relay_args
 
@@ -36,12 +36,18 @@ def main(argv: list[str] | None = None) -> int:
     if not c.connect():
         raise SystemExit("relay: cannot connect")
     print("ready", flush=True)
-    cnt = np.zeros(2, dtype=np.uint16)
-    regs = np.zeros(args.slots * vin, dtype=np.uint16)
-    out = np.zeros(args.out_slots * vout, dtype=np.uint16)
+    # one register array (counter, input slots, output slots, output counter), so each
+    # batch is framed straight from and into it, made once per shape as quatd's are
+    mem = np.zeros(2 + args.slots * vin + args.out_slots * vout + 2, dtype=np.uint16)
+    cnt, regs = mem[:2], mem[2:2 + args.slots * vin]
+    out = mem[2 + args.slots * vin:-2]
+    ocnt = mem[-2:]
     c.read("holding", 1, 0, 2, cnt)
     nxt = (int(cnt[0]) << 16) | int(cnt[1])
     interval = 1.0 / DEFAULT_POLL_HZ  # polled as quatd's source polls
+    batches: dict[tuple, Batch] = {}
+    out_batches: dict[tuple, tuple[Batch, list]] = {}
+    steps = np.arange(max(args.slots, args.out_slots), dtype=np.int64)
 
     def slot_reads(first: int, n: int, at: int = 0) -> list[tuple]:
         """Reads of samples first .. first + n - 1 into regs from row ``at``, whole slots."""
@@ -54,11 +60,18 @@ def main(argv: list[str] | None = None) -> int:
             first, n, at = first + take, n - take, at + take
         return out_ops
 
+    def reads(first: int, n: int, at: int, counter: bool) -> Batch:
+        key = ("r", first % args.slots, n, at, counter)
+        if key not in batches:
+            batches[key] = Batch([("read", "holding", 1, 0, 2, cnt)] * counter
+                                 + slot_reads(first, n, at))
+        return batches[key]
+
     burst = 0  # as quatd pipelined: the counter and the slots expected, in one batch
     while True:
         time.sleep(interval)
         ahead = burst if args.pipeline > 1 else 0
-        c.run([("read", "holding", 1, 0, 2, cnt), *slot_reads(nxt, ahead)])
+        c.run(reads(nxt, ahead, 0, True))
         top = (int(cnt[0]) << 16) | int(cnt[1])
         if top < nxt:  # the controller's counter went back (a new round): follow it
             nxt = top
@@ -69,22 +82,30 @@ def main(argv: list[str] | None = None) -> int:
             continue
         at = min(ahead, top - nxt)
         if top - nxt > at:  # more than expected: the rest
-            c.run(slot_reads(nxt + at, top - nxt - at, at))
+            c.run(reads(nxt + at, top - nxt - at, at, False))
         at = top - nxt
         burst = at
-        writes, i = [], 0
-        while i < at:  # runs of whole slots that do not wrap in the output ring
-            oslot = (nxt + i) % args.out_slots
-            run = min(at - i, args.out_slots - oslot, 123 // vout)
-            o = out[i * vout:(i + run) * vout].reshape(run, vout)
-            o[:, 0] = (nxt + i + np.arange(run)) & 0xFFFF
-            o[:, 1] = 0
-            o[:, 2:] = regs[i * vin:(i + run) * vin].reshape(run, vin)[:, :vals]
-            writes.append(("write", 1, args.out_address + 2 + oslot * vout, o.reshape(-1)))
-            i += run
+        key = ("w", nxt % args.out_slots, at)
+        if key not in out_batches:
+            runs, i = [], 0
+            while i < at:  # runs of whole slots that do not wrap in the output ring
+                oslot = (nxt + i) % args.out_slots
+                run = min(at - i, args.out_slots - oslot, 123 // vout)
+                runs.append((i, run, out[oslot * vout:(oslot + run) * vout]))
+                i += run
+            out_batches[key] = (Batch([*(("write", 1, args.out_address + 2 + (
+                (nxt + i) % args.out_slots) * vout, o) for i, _, o in runs),
+                ("write", 1, args.out_address, ocnt)]), runs)
+        writes, runs = out_batches[key]
+        for i, run, o in runs:
+            rows = o.reshape(run, vout)  # tag, zero status, the input slots' world values
+            rows[:, 0] = (nxt + i + steps[:run]) & 0xFFFF
+            rows[:, 1] = 0
+            rows[:, 2:] = regs[i * vin:(i + run) * vin].reshape(run, vin)[:, :vals]
         nxt = top
-        ocnt = np.array([top >> 16, top & 0xFFFF], dtype=np.uint16)
-        c.run([*writes, ("write", 1, args.out_address, ocnt)])  # tagged slots: one batch
+        ocnt[0], ocnt[1] = top >> 16, top & 0xFFFF
+        c.run(writes)  # tagged slots and the counter: one batch
+
 
 if __name__ == "__main__":
     raise SystemExit(main())

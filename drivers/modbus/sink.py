@@ -6,10 +6,12 @@ counter never sees a half-written sample."""
 from __future__ import annotations
 
 import numpy as np
+from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusSinkConfig, map_endpoint
 from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
+from quatd.drivers.modbus.link import Batch
 from quatd.drivers.modbus.maps import section_map
 from quatd.drivers.modbus.plan import Planner, Request
 
@@ -58,8 +60,10 @@ class ModbusSink(Sink):
         self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
         self.counter_codec = (CounterCodec(fm.counter, self.image)
                               if fm.counter is not None else None)
-        #: the slot's columns: tag, status, and per channel its elements' flat indices
-        self.tag_col = self.status_col = None
+        #: the slot's columns: tag, status (-1: none), and per channel its elements' flat
+        #: indices
+        self.tag_col = self.status_col = -1
+        self.tag_span = self.no_sample = 1
         #: coils: (column, status bit mask, or 0 for ``status``: any bit)
         self.bits: list[tuple[int, int]] = []
         picks: dict[str, tuple[list[int], list[int]]] = {}
@@ -76,10 +80,12 @@ class ModbusSink(Sink):
                 src, dst = picks.setdefault(spec.name, ([], []))
                 src.append(idx)
                 dst.append(j)
-        self.picks = [(name, np.array(src), np.array(dst)) for name, (src, dst) in
-                      picks.items()]
+        self.picks = [(name, np.array(src, dtype=np.intp), np.array(dst, dtype=np.intp))
+                      for name, (src, dst) in picks.items()]
+        self.bit_cols = np.array([c for c, _ in self.bits], dtype=np.intp)
+        self.bit_masks = np.array([m for _, m in self.bits], dtype=np.int64)
         #: a ring whose slots carry their sample's tag (readers check it)
-        self.tagged = self.ring and self.tag_col is not None
+        self.tagged = self.ring and self.tag_col >= 0
         self.values = np.zeros((max(run, table.block_size), len(fm.fields)))
         self.steps = np.arange(max(run, table.block_size), dtype=np.float64)
         self.slot_index = np.zeros(table.block_size, dtype=np.intp)
@@ -91,7 +97,7 @@ class ModbusSink(Sink):
         self.latest_reqs = tuple(sorted(reqs, key=lambda r: c is not None and (
             r.address <= c.address < r.address + r.count)))
         self.io = make_io(options, fm.end(), self.counters, "modbus sink")
-        self.ops: dict[tuple[Request, ...], list[tuple]] = {}
+        self.batches: dict[tuple[Request, ...], Batch] = {}
 
     def open(self) -> None:
         if isinstance(self.io, ServerIO):
@@ -102,34 +108,24 @@ class ModbusSink(Sink):
     def _fill(self, rows: np.ndarray, block: Block, sel: slice | np.ndarray,
               index: np.ndarray, first: int, span: int) -> None:
         """``rows[:span]`` for samples ``first ..``: the block's rows ``sel`` at ``index``,
-        every other row a missing sample."""
-        st = block.status[sel]
-        if self.status_col is not None:
-            rows[:span, self.status_col] = self.no_sample
-            rows[index, self.status_col] = st
+        every other row a missing sample (compiled: ``kernel.fill_slots`` / ``place``)."""
+        kernel.fill_slots(rows, span, index, block.status[sel], self.status_col,
+                          self.no_sample, self.bit_cols, self.bit_masks, self.tag_col, first,
+                          self.tag_span)
         for name, src, dst in self.picks:
-            rows[:span, dst] = np.nan
             ch = block.channels[name].reshape(block.size, -1)[sel]
-            rows[np.ix_(index, dst)] = ch[:, src]
-        for col, mask in self.bits:  # a missing sample's bits are set: it is flagged
-            rows[:span, col] = 1.0
-            rows[index, col] = ((st & mask) if mask else st) != 0
-        if self.tag_col is not None:
-            np.add(self.steps[:span], first, out=rows[:span, self.tag_col])
-            np.remainder(rows[:span, self.tag_col], self.tag_span,
-                         out=rows[:span, self.tag_col])
+            kernel.place(rows, span, index, ch, src, dst)
 
     def _write(self, reqs: tuple[Request, ...]) -> bool:
         """Write ``reqs`` from the image, in order (pipelined up to ``pipeline``)."""
-        ops = self.ops.get(reqs)
-        if ops is None:  # each batch's operations made once (its image views included)
-            if len(self.ops) > 4096:
-                self.ops.clear()
-            ops = self.ops[reqs] = [("coils" if r.table == "coil" else "write", r.unit,
-                                     r.address,
-                                     self.image.span(r.table, r.unit, r.address, r.count))
-                                    for r in reqs]
-        return not ops or self.io.run(ops)
+        b = self.batches.get(reqs)
+        if b is None:  # each batch made once (its image views included)
+            if len(self.batches) > 4096:
+                self.batches.clear()
+            b = self.batches[reqs] = Batch([
+                ("coils" if r.table == "coil" else "write", r.unit, r.address,
+                 self.image.span(r.table, r.unit, r.address, r.count)) for r in reqs])
+        return not len(b) or self.io.run(b)
 
     def _encode_counter(self, value: int) -> None:
         if self.counter_codec is not None:

@@ -9,10 +9,12 @@ import time
 from collections import deque
 
 import numpy as np
+from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusConfig, map_endpoint
 from quatd.drivers.modbus.explain import explain_section, section_problems
 from quatd.drivers.modbus.io import ServerIO, make_io
+from quatd.drivers.modbus.link import Batch
 from quatd.drivers.modbus.maps import section_map
 from quatd.drivers.modbus.plan import Planner, Request
 
@@ -47,7 +49,7 @@ class ModbusSource(Source):
     def __init__(self, options: ModbusConfig, table: TableConfig, channels=None) -> None:
         super().__init__(options, table, channels)
         self.k = table.sensors
-        self.rate = table.sample_rate_hz
+        self.rate = float(table.sample_rate_hz)
         fm = self.fm = section_map(options.registers, self.k, "in")
         assert fm.counter is not None  # section_problems refuses a map without one
         self.ring = fm.slots > 1
@@ -57,20 +59,24 @@ class ModbusSource(Source):
         self.hold_max = max(1, (fm.slots - fm.write_ahead) // 4) if self.ring else 1
         self.recent: deque[int] = deque(maxlen=8)
         self.planner = Planner(fm, "in", options.max_registers, options.max_fill)
-        self.image = RegisterImage(fm.tables())
+        #: pipelined: a poll reads the counter and the slots it expects in one batch (the
+        #: counter into a shadow row of the image, as the batch reads it again after the
+        #: slots)
+        self.speculate = self.ring and options.transport == "tcp" and options.pipeline > 1
+        self.image = RegisterImage(fm.tables(), shadow=self.speculate)
         run = fm.slots - fm.write_ahead if self.ring else 1
         self.codec = FieldCodec(fm.fields, fm.slots, fm.stride, self.image, run)
         self.counter_codec = CounterCodec(fm.counter, self.image)
         q = {f.quantity: j for j, f in enumerate(fm.fields)}
         self.accel_cols = np.array([q[f"accel.{k}.{a}"] for k in range(self.k)
-                                    for a in "xyz"])
-        self.angle_cols = np.array([q[f"attitude.{a}"] for a in ("roll", "pitch", "yaw")])
-        self.time_col = q.get("timestamp")
+                                    for a in "xyz"], dtype=np.intp)
+        self.angle_cols = np.array([q[f"attitude.{a}"] for a in ("roll", "pitch", "yaw")],
+                                   dtype=np.intp)
+        self.time_col = q.get("timestamp", -1)
         self.values = np.zeros((run, len(fm.fields)))
         self.accel = np.zeros((run, 3 * self.k))
         self.angles = np.zeros((run, 3))
         self.seq = np.zeros(run, dtype=np.int64)
-        self.steps = np.arange(run, dtype=np.int64)
         self.t = np.zeros(run)
         #: a one-slot map whose counter and values come in one reply is one snapshot;
         #: otherwise the counter is read again after the values (a torn read is dropped)
@@ -81,15 +87,12 @@ class ModbusSource(Source):
         self.io = make_io(options, fm.end(), self.counters, f"modbus source {where}")
         self.unwrap = SeqUnwrapper(fm.counter_bits)
         self.next: int | None = None
-        self.ops: dict[tuple[tuple[Request, ...], bool], list[tuple]] = {}
-        #: pipelined: a poll reads the counter and the slots it expects in one batch (the
-        #: counter into a shadow image, as the batch reads it again after the slots)
-        self.speculate = self.ring and options.transport == "tcp" and options.pipeline > 1
-        self.shadow = RegisterImage(fm.tables())
-        self.shadow_codec = CounterCodec(fm.counter, self.shadow)
-        self.shadow_ops = [("read", r.table, r.unit, r.address, r.count,
-                            self.shadow.span(r.table, r.unit, r.address, r.count))
-                           for r in self.planner.counter()]
+        self.batches: dict[tuple[tuple[Request, ...], bool], Batch] = {}
+        if self.speculate:
+            self.shadow_codec = CounterCodec(fm.counter, self.image, shadow=True)
+            self.shadow_ops = [("read", r.table, r.unit, r.address, r.count,
+                                self.image.span(r.table, r.unit, r.address, r.count, True))
+                               for r in self.planner.counter()]
         self.backlog = False
 
     def open(self) -> None:
@@ -121,14 +124,14 @@ class ModbusSource(Source):
     def _fetch(self, reqs: tuple[Request, ...], shadow: bool = False) -> bool:
         """Read ``reqs`` into the image, in order (pipelined up to ``pipeline``), after the
         counter into the shadow image when ``shadow``."""
-        ops = self.ops.get((reqs, shadow))
-        if ops is None:  # each batch's operations made once (its image views included)
-            if len(self.ops) > 4096:
-                self.ops.clear()
-            ops = self.ops[(reqs, shadow)] = (self.shadow_ops if shadow else []) + [
+        b = self.batches.get((reqs, shadow))
+        if b is None:  # each batch made once (its image views included)
+            if len(self.batches) > 4096:
+                self.batches.clear()
+            b = self.batches[(reqs, shadow)] = Batch((self.shadow_ops if shadow else []) + [
                 ("read", r.table, r.unit, r.address, r.count,
-                 self.image.span(r.table, r.unit, r.address, r.count)) for r in reqs]
-        return self.io.run(ops)
+                 self.image.span(r.table, r.unit, r.address, r.count)) for r in reqs])
+        return self.io.run(b)
 
     def _counter(self, codec: CounterCodec | None = None) -> int:
         """The counter in the image (or in ``codec``'s), unwrapped; a counter that went back
@@ -150,13 +153,18 @@ class ModbusSource(Source):
     def _poll_ring(self, into: Readings) -> int:
         if self.speculate and self.recent and self.next is not None:
             return self._poll_ahead(into, min(self.recent))
-        fm = self.fm
         c = self._read_counter()
         if c is None:
             return 0
         if self.next is None:
             self.next = c  # start with what is written from now on
             return 0
+        return self._read_new(into, c)
+
+    def _read_new(self, into: Readings, c: int) -> int:
+        """The samples up to counter ``c`` not taken yet: their slots, then the counter
+        again, in that order (one batch when pipelined)."""
+        fm = self.fm
         new = c - self.next
         if new <= 0:
             return 0
@@ -168,7 +176,6 @@ class ModbusSource(Source):
             self.count("missed_slots", new - (fm.slots - w))
             self.next = c - (fm.slots - w)
             new = fm.slots - w
-        # the new slots, then the counter again, in that order (one batch when pipelined)
         runs = self._runs(self.next, new)
         if not self._fetch(self._slot_reqs(runs) + self.planner.counter()):
             return 0
@@ -178,23 +185,24 @@ class ModbusSource(Source):
         """One batch: the counter (into the shadow image), the ``ahead`` slots after the last
         sample taken, the counter again.  The server answers them in order, so the samples
         the first counter covers were whole before their slots were read; the second says
-        whether any was overwritten meanwhile.  Saves a round trip a block when pipelined."""
+        whether any was overwritten meanwhile.  Saves a round trip a block when pipelined.
+        When the first counter shows more than ``ahead`` new samples, the rest are read at
+        once (a second batch): a reader taking only ``ahead`` a poll would never catch up
+        with a writer that got ahead of it."""
         runs = self._runs(self.next, ahead)
         if not self._fetch(self._slot_reqs(runs) + self.planner.counter(), shadow=True):
             return 0
         c1 = self._counter(self.shadow_codec)
         behind = c1 - self.next
-        room = self.fm.slots - self.fm.write_ahead
-        if behind > room:  # the writer went round meanwhile: take up from what is safe
-            self.count("missed_slots", behind - room)
-            self.next = c1 - room
-            self.backlog = True
-            return 0
+        if behind > self.fm.slots - self.fm.write_ahead:  # the writer went round meanwhile
+            return self._read_new(into, c1)  # counted there, from what is safe
         new = min(behind, ahead)
         if new <= 0:
             return 0
-        self.backlog = behind > ahead
-        return self._take(into, runs, new, self._counter())
+        got = self._take(into, runs, new, self._counter())
+        if behind > ahead:
+            got += self._read_new(into, c1)
+        return got
 
     def _slot_reqs(self, runs: list[tuple[int, int, int]]) -> tuple[Request, ...]:
         return tuple(r for slot, take, _ in runs for r in self.planner.run(slot, take))
@@ -205,6 +213,7 @@ class ModbusSource(Source):
         the writer may have overwritten meanwhile (the counter ``c2`` read after them: it
         may have filled up to c2 + W − 1; lost, never published wrong)."""
         fm = self.fm
+        self.backlog = c2 > self.next + new  # more were written meanwhile: poll again now
         for slot, take, done in runs:
             if done < new:
                 self.codec.decode(self.image, slot, min(take, new - done),
@@ -235,16 +244,9 @@ class ModbusSource(Source):
     def _publish(self, into: Readings, skip: int, n: int, first: int) -> int:
         """Rows ``skip .. n - 1`` of ``values`` as samples ``first + skip ..``."""
         m = n - skip
-        seq, t = self.seq[:m], self.t[:m]
-        np.add(self.steps[:m], first + skip, out=seq)
-        rows = self.values[skip:n]
-        accel, angles = self.accel[:m], self.angles[:m]
-        np.take(rows, self.accel_cols, axis=1, out=accel)
-        np.take(rows, self.angle_cols, axis=1, out=angles)
-        if self.time_col is None:
-            np.divide(seq, self.rate, out=t)
-        else:
-            t[:] = rows[:, self.time_col]
+        seq, t, accel, angles = self.seq[:m], self.t[:m], self.accel[:m], self.angles[:m]
+        kernel.split(self.values, skip, n, self.accel_cols, self.angle_cols, self.time_col,
+                     first, self.rate, seq, t, accel, angles)
         into.samples(seq, t, accel.reshape(m, self.k, 3), angles)
         self.next = first + n
         self.count("samples", m)
