@@ -52,43 +52,39 @@ def _round(read, requests: int) -> tuple[float, float]:
             (time.process_time() - c0) / requests * 1e6)
 
 
-def _decoding(requests: int, rounds: int) -> list[dict]:
-    """Slots decoded per second: 8 slots of 15 float32 (ABCD) and of 15 scaled int16."""
+def _decoding(typ: str, scale: float, requests: int, rounds: int) -> dict:
+    """Slots decoded per second: 8 slots of 15 fields of ``typ`` (ABCD / AB)."""
     dt = ModbusTcpClient.DATATYPE
-    out = []
-    for typ, scale in (("float32", 1.0), ("int16", 0.0005)):
-        words = 2 if typ == "float32" else 1
-        fields = [FieldSpec(quantity=f"q{j}", address=words * j, type=typ, scale=scale)
-                  for j in range(15)]
-        image = RegisterImage([("holding", -1)])
-        slots, stride = 8, 15 * words
-        codec = FieldCodec(fields, slots, stride, image, slots)
-        rng = np.random.default_rng(1)
-        vals = (rng.normal(0, 1, (slots, 15)) if typ == "float32"
-                else rng.integers(-3000, 3000, (slots, 15)) * scale)
-        codec.encode(vals, 0, slots, image)
-        got = np.zeros((slots, 15))
-        regs = image.flat[:slots * stride].tolist()
-        kind = dt.FLOAT32 if typ == "float32" else dt.INT16
+    words = 2 if typ == "float32" else 1
+    fields = [FieldSpec(quantity=f"q{j}", address=words * j, type=typ, scale=scale)
+              for j in range(15)]
+    image = RegisterImage([("holding", -1)])
+    slots, stride = 8, 15 * words
+    codec = FieldCodec(fields, slots, stride, image, slots)
+    rng = np.random.default_rng(1)
+    vals = (rng.normal(0, 1, (slots, 15)) if typ == "float32"
+            else rng.integers(-3000, 3000, (slots, 15)) * scale)
+    codec.encode(vals, 0, slots, image)
+    got = np.zeros((slots, 15))
+    regs = image.flat[:slots * stride].tolist()
+    kind = dt.FLOAT32 if typ == "float32" else dt.INT16
 
-        def ours() -> None:
-            codec.decode(image, 0, slots, got)
+    def ours() -> None:
+        codec.decode(image, 0, slots, got)
 
-        def theirs() -> list[float]:
-            return [ModbusTcpClient.convert_from_registers(
-                regs[s * stride + words * j:s * stride + words * (j + 1)], kind) * scale
-                    for s in range(slots) for j in range(15)]
+    def theirs() -> list[float]:
+        return [ModbusTcpClient.convert_from_registers(
+            regs[s * stride + words * j:s * stride + words * (j + 1)], kind) * scale
+            for s in range(slots) for j in range(15)]
 
-        ours()
-        np.testing.assert_allclose(got.reshape(-1), theirs(), rtol=0, atol=1e-12)
-        q = [_round(ours, requests)[1] for _ in range(rounds)]
-        p = [_round(theirs, requests // 10)[1] for _ in range(rounds)]
-        qc, pc = float(np.median(q)), float(np.median(p))
-        out.append({"type": typ, "slots": slots, "fields": 15, "quatd_cpu_us": qc,
-                    "pymodbus_cpu_us": pc, "ratio_cpu": pc / qc,
-                    "quatd_values_per_s": slots * 15 / qc * 1e6,
-                    "pymodbus_values_per_s": slots * 15 / pc * 1e6})
-    return out
+    ours()
+    np.testing.assert_allclose(got.reshape(-1), theirs(), rtol=0, atol=1e-12)
+    qc = float(np.median([_round(ours, requests)[1] for _ in range(rounds)]))
+    pc = float(np.median([_round(theirs, requests // 10)[1] for _ in range(rounds)]))
+    return {"type": typ, "slots": slots, "fields": 15, "quatd_cpu_us": qc,
+            "pymodbus_cpu_us": pc, "ratio_cpu": pc / qc,
+            "quatd_values_per_s": slots * 15 / qc * 1e6,
+            "pymodbus_values_per_s": slots * 15 / pc * 1e6}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -151,7 +147,8 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         server.stdin.close()
         server.wait(10)
-    decoding = _decoding(requests, rounds)
+    decoding = [_decoding(t, sc, requests, rounds) for t, sc in (("float32", 1.0),
+                                                                  ("int16", 0.0005))]
     print(f"Modbus TCP read, {requests} requests × {rounds} rounds, median (µs a request)")
     for r in runs:
         print(f"  {r['registers']:3d} registers: quatd {r['quatd_us']:6.1f} (CPU "

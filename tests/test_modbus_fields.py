@@ -14,7 +14,7 @@ import pytest
 from pymodbus.client import ModbusTcpClient
 from quatd.drivers.modbus.codec import FieldCodec, RegisterImage
 from quatd.drivers.modbus.fields import FieldSpec
-from quatd.drivers.modbus.link import Fault, TcpLink
+from quatd.drivers.modbus.link import Fault, PymodbusLink, TcpLink
 from quatd.drivers.modbus.plan import Planner, Request, SerialLine, merge
 from quatd.drivers.modbus.server import RegisterServer
 
@@ -90,6 +90,8 @@ def test_requests_merge_within_the_limits_and_the_fill():
     assert merge(spans, 3, 6)[0] == Request("holding", -1, 10, 2)  # a field is never split
     big = [("holding", -1, a, 2) for a in range(0, 400, 2)]
     assert [r.count for r in merge(big, 125, 0)] == [124, 124, 124, 28]
+    bits = [("discrete", -1, a, 1) for a in range(2500)]  # 2000 bits a read (FC 2)
+    assert [r.count for r in merge(bits, 125, 0)] == [2000, 500]
 
 
 # --- the RTU line: hand-worked cases of the Modbus serial line specification ------------
@@ -111,6 +113,11 @@ def test_the_serial_line_timing_by_hand():
         263 * 11 / 115200 + 3.5e-3)
     assert SerialLine(115200, "E", 1, turnaround_s=0.002).read_s(1) == pytest.approx(
         15 * 11 / 115200 + 3.5e-3 + 0.002)
+    # bits (§6.1, 6.2): reading 13 discrete inputs at 9600 8E1 is an 8-byte request and a
+    # 5 + 2-byte reply (13 bits in 2 bytes) = 15 characters, plus two t3.5
+    assert line.bits_s(13) == pytest.approx(15 * 11 / 9600 + 7 * 11 / 9600)
+    assert line.requests_s((Request("discrete", -1, 0, 13), Request("holding", -1, 0, 10)),
+                           False) == pytest.approx(line.bits_s(13) + line.read_s(10))
 
 
 def _rtu(rate: float, **extra) -> dict:
@@ -226,6 +233,18 @@ def test_the_compiled_framing_speaks_every_function_pyModbusTCP_serves():
                                                                out)])
         assert ei.value.kind == "exceptions" and not ei.value.drop
         assert out[:2].tolist() == inp[:2]
+        # the RTU link's path (pymodbus' client, here over TCP) reads the same
+        py = PymodbusLink(ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0))
+        assert py.connect()
+        img2 = RegisterImage(list(img.keys))
+        link.run(Batch(ops[:4]))  # the registers as they are now, through quatd's framing
+        py.run(Batch([(*op[:5], img2.span(op[1], -1, op[3], op[4])) for op in ops[:4]]))
+        for op in ops[:4]:
+            assert img2.span(op[1], -1, op[3], op[4]).tolist() == op[5].tolist()
+        rw2 = np.zeros(2, dtype=np.uint16)
+        py.run([("read_write", 1, 111, 2, rw2, 111, np.array([5], dtype=np.uint16))])
+        assert rw2.tolist() == [5, 7] and bank.get_holding_registers(111, 1) == [5]
+        py.close()
     finally:
         link.close()
         srv.stop()
@@ -396,6 +415,78 @@ def test_a_plc_map_quatds_old_shape_cannot_express():
     finally:
         p.close()
         plc.stop()
+
+
+def test_the_controllers_fault_bits_flag_the_samples_they_mark():
+    """The PLC's own word that a reading is bad, as discrete inputs (function 2) and a
+    coil (function 1): sensor 1's fault bit makes its outputs NaN and the sample
+    INVALID_INPUT; the whole-sample fault does it to every sensor; the other samples are
+    exact against scipy.  Counted as ``controller_faults``."""
+    from pyModbusTCP.server import ModbusServer
+
+    from quatd import Status
+
+    port = _free_port()
+    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    plc.start()
+    bank = plc.data_bank
+    data = _plc_config(port)
+    data["source"][0]["registers"]["fields"] = [
+        *PLC_SOURCE, {"quantity": "fault.1", "table": "discrete", "address": 40},
+        {"quantity": "fault", "table": "coil", "address": 7}]
+    data["sink"] = [{"driver": "memory"}]
+    cfg, opts = validate(data)
+    p = Pipeline.from_config(cfg, opts)
+    rng = np.random.default_rng(4)
+    n = 6
+    raw_acc = rng.integers(-4000, 4000, size=(n, K, 3))
+    raw_ang = rng.integers(-1500, 1500, size=(n, 3))
+    marks = [(False, False), (True, False), (False, False), (False, True), (True, True),
+             (False, False)]
+    try:
+        bank.set_holding_registers(10, [0])
+        p.open()
+        deadline = time.monotonic() + 5
+        while p.counters.samples_out < 1 and time.monotonic() < deadline:
+            p.step(0.01)
+        for i in range(n):
+            bank.set_input_registers(200, [int(v) & 0xFFFF for v in raw_acc[i].reshape(-1)])
+            bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
+            bank.set_discrete_inputs(40, [marks[i][0]])
+            bank.set_coils(7, [marks[i][1]])
+            bank.set_holding_registers(10, [i + 1])
+            end = time.monotonic() + 5
+            while p.counters.samples_out < i + 2 and time.monotonic() < end:
+                p.step(0.005)
+        mem = p.sinks[0].arrays()
+        world = scipy_apply("body", np.deg2rad(raw_ang * 0.01), raw_acc * 0.0005)
+        np.testing.assert_array_equal(mem["seq"][1:], 1 + np.arange(n))
+        for i, (one, whole) in enumerate(marks):
+            got, st = mem["world"][1 + i], int(mem["status"][1 + i])
+            bad = set(range(K)) if whole else {1} if one else set()
+            assert bool(st & Status.INVALID_INPUT) == bool(bad), (i, st)
+            for k in range(K):
+                if k in bad:
+                    assert np.all(np.isnan(got[k])), (i, k)
+                else:
+                    np.testing.assert_allclose(got[k], world[i, k], atol=1e-12)
+        assert p.sources[0].counters["controller_faults"] == 3
+    finally:
+        p.close()
+        plc.stop()
+
+
+@pytest.mark.parametrize(("field", "text"), [
+    ({"quantity": "accel.0.x", "table": "discrete", "address": 40},
+     "a source reads a bit (discrete) only as 'fault'"),
+    ({"quantity": "fault.7", "table": "discrete", "address": 40}, "sensor 7 of a 4-sensor"),
+])
+def test_bits_a_source_may_read(field, text):
+    data = _plc_config(502)
+    data["source"][0]["registers"]["fields"] = [*PLC_SOURCE, field]
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    assert text in "\n".join(ei.value.problems)
 
 
 def test_the_ring_preset_puts_the_old_registers_on_the_wire():
@@ -649,11 +740,13 @@ def test_status_bits_as_coils_of_the_plc():
 def test_coils_are_for_sinks_and_status_bits():
     data = _plc_config(502)
     data["sink"][0]["registers"]["fields"] = [
-        *PLC_SINK, {"quantity": "world.0.x", "table": "coil", "address": 5}]
+        *PLC_SINK, {"quantity": "world.0.x", "table": "coil", "address": 5},
+        {"quantity": "status.3", "table": "discrete", "address": 6}]
     with pytest.raises(ConfigError) as ei:
         validate(data)
-    assert "registers.fields.15: table: a coil carries a sink's status bit" in "\n".join(
-        ei.value.problems)
+    text = "\n".join(ei.value.problems)
+    assert "registers.fields.15: table: a coil carries a sink's status bit" in text
+    assert "registers.fields.16: table: discrete inputs are read-only" in text
 
 
 def test_a_block_reaching_back_before_what_was_written_writes_only_the_new_samples():

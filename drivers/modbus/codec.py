@@ -65,7 +65,8 @@ class FieldCodec:
     (n, fields) float64 (physical values); ``encode(values, first, n, image)`` the reverse,
     integers rounded half to even and saturated, returning how many values saturated or
     were not finite (encoded 0; floats keep NaN).  At most ``max_run`` slots per call.  A
-    coil field is a bit: 1 for a value other than 0, one image entry per coil address.
+    bit field (a coil, a discrete input) is 1 for a value other than 0, one image entry per
+    bit address.
     Each call is one compiled pass over a descriptor per field (``kernel.py``).
     """
 
@@ -75,7 +76,7 @@ class FieldCodec:
         self.slots, self.stride, self.max_run = slots, stride, max_run
         self.desc = np.zeros(len(fields), dtype=kernel.FIELD_DTYPE)
         for j, f in enumerate(fields):
-            bit = f.table == "coil"
+            bit = f.bit
             kind = kernel.BIT if bit else kernel.KINDS[f.type]
             lo, hi = (0.0, 1.0) if bit else _limits(np.dtype(_BE[f.type])) or (0.0, 0.0)
             self.desc[j] = (kind, f.words, not bit and f.order in ("BA", "BADC", "DCBA"),

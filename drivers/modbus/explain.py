@@ -7,7 +7,14 @@ from __future__ import annotations
 from quatd.drivers.modbus.config import ModbusConfig, ModbusSinkConfig
 from quatd.drivers.modbus.fields import map_problems
 from quatd.drivers.modbus.maps import section_map
-from quatd.drivers.modbus.plan import Planner, SerialLine, cycle, rtu_capacity
+from quatd.drivers.modbus.plan import (
+    Planner,
+    SerialLine,
+    cycle,
+    reply_bytes,
+    request_bytes,
+    rtu_capacity,
+)
 from quatd.drivers.modbus.slots import map_problems as preset_problems
 
 from quatd.stream.channels import resolve
@@ -49,9 +56,9 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
         if fm.slots > 1 and direction == "in" and fm.write_ahead >= fm.slots:
             problems.append(f"registers.write_ahead: must be below slots ({fm.slots}), got "
                             f"{fm.write_ahead}")
-    if options.mode == "server" and any(f.table == "coil" for f in fm.fields):
-        problems.append("registers: coils are for a client writing a controller's status "
-                        "bits; quatd's server serves registers only")
+    if options.mode == "server" and any(f.bit for f in fm.fields):
+        problems.append("registers: coils and discrete inputs are for a client talking to a "
+                        "controller's bits; quatd's server serves registers only")
     if options.mode == "server" and regs.layout == "fields":
         clash = _shared_addresses(fm)
         if clash is not None:
@@ -106,10 +113,7 @@ def explain_section(options: ModbusConfig, table: TableConfig, direction: str) -
     write = isinstance(options, ModbusSinkConfig)
     regs = sum(r.count for r in reqs)
     # bytes on the wire: MBAP (7) + PDU for TCP; address + PDU + CRC for RTU
-    if write:
-        pdu = sum((6 + 2 * r.count) + 5 for r in reqs)
-    else:
-        pdu = sum(5 + (2 + 2 * r.count) for r in reqs)
+    pdu = sum(request_bytes(r, write) + reply_bytes(r, write) for r in reqs)
     extra = 7 * 2 * len(reqs) if options.transport == "tcp" else 3 * 2 * len(reqs)
     what = "writes" if write else "reads"
     lines = [f"{len(fm.fields)} fields a slot, {fm.slots} slot{'s' * (fm.slots > 1)}"

@@ -11,7 +11,10 @@ Quantities
     source: ``counter`` (required: how a reader knows a sample is new), ``timestamp``
     (seconds, per slot; default the counter over the sample rate), ``accel.K.x|y|z``
     (every one of the table's sensors), ``attitude.roll|pitch|yaw`` (the table's angle
-    units);
+    units), and optionally ``fault`` / ``fault.K``: the controller's own word that the
+    sample (or sensor K's reading) is bad, any value but 0, often a discrete input or a
+    coil; such a reading is published as NaN, so the corrected sample is flagged
+    ``INVALID_INPUT``, never passed on as good;
     sink: ``counter`` (samples written so far, advanced after the slots), ``tag`` (the
     sample number modulo the type's range), ``status`` (the ``quatd.Status`` bits), and any
     channel element the pipeline offers (``world.0.x``, ``dof.rx``).
@@ -40,6 +43,7 @@ WORDS = {"int16": 1, "uint16": 1, "int32": 2, "uint32": 2, "int64": 4, "uint64":
 ORDERS16, ORDERS = ("AB", "BA"), ("ABCD", "CDAB", "BADC", "DCBA")
 AXES, ANGLES = ("x", "y", "z"), ("roll", "pitch", "yaw")
 REGISTER_TABLES = ("holding", "input")
+BIT_TABLES = ("coil", "discrete")
 
 
 class FieldSpec(Strict):
@@ -47,8 +51,10 @@ class FieldSpec(Strict):
 
     quantity: str
     #: ``coil``: a sink's status bit (``status.N``, or ``status``: any bit), written with
-    #: function 15; ``type`` and ``order`` do not apply
-    table: Literal["holding", "input", "coil"] = "holding"
+    #: function 15, or a source's ``fault`` bit, read with function 1; ``discrete``: a
+    #: source's ``fault`` bit read from discrete inputs (function 2).  ``type`` and
+    #: ``order`` do not apply to bits
+    table: Literal["holding", "input", "coil", "discrete"] = "holding"
     address: int = Field(ge=0, le=65535)
     type: Literal["int16", "uint16", "int32", "uint32", "int64", "uint64", "float32",
                   "float64"] = "float32"
@@ -79,7 +85,7 @@ class FieldSpec(Strict):
             raise ValueError(f"scale: a finite, non-zero factor, got {self.scale}")
         if not math.isfinite(self.offset):
             raise ValueError(f"offset: must be finite, got {self.offset}")
-        if self.table == "coil":
+        if self.bit:
             w = 1
         if self.address + w > 65536:
             raise ValueError(f"address: a {self.type} at {self.address} ends past register "
@@ -87,9 +93,14 @@ class FieldSpec(Strict):
         return self
 
     @property
+    def bit(self) -> bool:
+        """A coil or a discrete input: one bit, not a register."""
+        return self.table in BIT_TABLES
+
+    @property
     def words(self) -> int:
-        """Registers (a coil: one bit address)."""
-        return 1 if self.table == "coil" else WORDS[self.type]
+        """Registers (a bit: one bit address)."""
+        return 1 if self.bit else WORDS[self.type]
 
 
 @dataclass(frozen=True)
@@ -145,14 +156,24 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
     seen: dict[str, int] = {}
     for i, f in enumerate(fm.fields):
         q, key = f.quantity, fm.keys[i]
-        twice = f"coil {q}" if f.table == "coil" else q  # a status word and its coils
+        twice = f"bit {q}" if f.bit else q  # a status word and its coils
         if twice in seen:
             out.append((key, f"quantity: {q!r} is already {fm.keys[seen[twice]]}"))
         seen[twice] = i
+        fault = re.fullmatch(r"fault(\.(\d+))?", q)
         if q == "counter":
             out.append((key, f"quantity: one counter per map, and {fm.counter_key} is it"))
-        elif f.table == "coil" and (direction == "in" or not re.fullmatch(
-                r"status(\.([0-9]|1[0-5]))?", q)):
+        elif direction == "in" and fault:
+            if fault.group(2) is not None and int(fault.group(2)) >= sensors:
+                out.append((key, f"quantity: sensor {fault.group(2)} of a {sensors}-sensor "
+                            "table"))
+        elif f.bit and direction == "in":
+            out.append((key, f"table: a source reads a bit ({f.table}) only as 'fault' or "
+                        "'fault.K' (the controller's word that a reading is bad)"))
+        elif f.table == "discrete":
+            out.append((key, "table: discrete inputs are read-only in Modbus (a sink writes "
+                        "its status bits as coils)"))
+        elif f.table == "coil" and not re.fullmatch(r"status(\.([0-9]|1[0-5]))?", q):
             out.append((key, "table: a coil carries a sink's status bit (quantity "
                         "'status.N', N 0..15, or 'status': any bit set)"))
         elif direction == "in":
@@ -163,7 +184,8 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
             elif not m and q != "timestamp" and not (
                     q.startswith("attitude.") and q[9:] in ANGLES):
                 out.append((key, f"quantity: a source field carries counter, timestamp, "
-                            f"accel.K.x|y|z or attitude.roll|pitch|yaw, not {q!r}"))
+                            f"accel.K.x|y|z, attitude.roll|pitch|yaw or fault[.K], not "
+                            f"{q!r}"))
         elif f.table == "coil":
             pass  # a status bit, checked above
         else:
@@ -186,7 +208,10 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
                         f"{' …' if len(missing) > 6 else ''}"))
     c = fm.counter
     if c is not None:
-        if c.type not in ("uint16", "uint32", "uint64") or c.scale != 1 or c.offset != 0:
+        if c.bit:
+            out.append((fm.counter_key, "table: a counter is a register (holding or "
+                        "input), not a bit"))
+        elif c.type not in ("uint16", "uint32", "uint64") or c.scale != 1 or c.offset != 0:
             out.append((fm.counter_key, "counter: an unsigned integer (uint16, uint32, "
                         "uint64) without scale or offset"))
         if direction == "out" and c.table != "holding":

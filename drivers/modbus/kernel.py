@@ -308,11 +308,14 @@ def place(rows, span, index, channel, src, dst):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True, nogil=True)
-def split(values, skip, n, accel_cols, angle_cols, time_col, first, rate, seq, t, accel,
-          angles):  # pragma: no cover - compiled
+def split(values, skip, n, accel_cols, angle_cols, time_col, fault_cols, fault_sensor,
+          first, rate, seq, t, accel, angles):  # pragma: no cover - compiled
     """A source's decoded rows ``skip .. n - 1`` as samples ``first + skip ..``: counter,
     time (the ``time_col`` field, or the counter over ``rate``), accelerations (n, 3K)
-    and angles (n, 3)."""
+    and angles (n, 3).  Where a ``fault_cols`` field is set (not 0) the controller says
+    the reading is bad: sensor ``fault_sensor``'s accelerations become NaN (-1: the whole
+    sample, angles too).  Returns how many samples a fault touched."""
+    faulty = 0
     for r in range(skip, n):
         m = r - skip
         s = first + r
@@ -322,7 +325,18 @@ def split(values, skip, n, accel_cols, angle_cols, time_col, first, rate, seq, t
             accel[m, c] = values[r, accel_cols[c]]
         for c in range(3):
             angles[m, c] = values[r, angle_cols[c]]
-
+        hit = False
+        for j in range(fault_cols.shape[0]):
+            if values[r, fault_cols[j]] != 0.0:
+                hit = True
+                k = fault_sensor[j]
+                if k < 0:
+                    accel[m, :] = np.nan
+                    angles[m, :] = np.nan
+                else:
+                    accel[m, 3 * k:3 * k + 3] = np.nan
+        faulty += hit
+    return faulty
 
 _warm = False
 
@@ -352,6 +366,6 @@ def warm() -> None:
                np.zeros(1, dtype=np.int64), -1, 0, 1)
     for dt in (np.float64, np.float32):  # a block's channels in either precision
         place(rows, 1, index, np.zeros((1, 1), dtype=dt), cols, cols)
-    split(rows, 0, 1, cols, np.zeros(3, dtype=np.intp), -1, 0, 1.0,
+    split(rows, 0, 1, cols, np.zeros(3, dtype=np.intp), -1, cols, cols, 0, 1.0,
           np.zeros(1, dtype=np.int64), np.zeros(1), np.zeros((1, 1)), np.zeros((1, 3)))
     _warm = True

@@ -7,11 +7,16 @@ unused registers between two fields are at most ``max_fill`` (read anyway: one r
 cheaper than two).  Writes never fill: they would overwrite registers the map does not own.
 A field is never split between requests.
 
+Bits (coils, discrete inputs) merge the same way within 2000 a read (FC 1/2) and 1968 a
+write (FC 15), the limits of the application protocol (V1.1b3, §6.1, 6.2, 6.11).
+
 RTU timing follows the Modbus serial line specification (V1.02, §2.5.1.1): a character is
 1 start + 8 data + 1 parity (if any) + the stop bits; frames are separated by 3.5
 character times, fixed at 1.75 ms above 19200 baud.  A read (FC 3/4) of n registers is an
-8-byte request and a 5 + 2n-byte reply; a write (FC 16) a 9 + 2n-byte request and an
-8-byte reply; each transaction adds two silences and the device's turnaround.
+8-byte request and a 5 + 2n-byte reply; a read of n bits (FC 1/2) an 8-byte request and
+a 5 + ⌈n/8⌉-byte reply; a write (FC 16) a 9 + 2n-byte request and an 8-byte reply, of n
+coils (FC 15) 9 + ⌈n/8⌉ and 8; each transaction adds two silences and the device's
+turnaround.
 """
 
 from __future__ import annotations
@@ -19,9 +24,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-from quatd.drivers.modbus.fields import FieldMap
+from quatd.drivers.modbus.fields import BIT_TABLES, FieldMap
 
 MAX_READ, MAX_WRITE = 125, 123
+MAX_READ_BITS, MAX_WRITE_BITS = 2000, 1968
 
 
 @dataclass(frozen=True)
@@ -35,15 +41,16 @@ class Request:
     count: int
 
 
-def merge(spans: list[tuple[str, int, int, int]], limit: int,
-          fill: int) -> tuple[Request, ...]:
-    """Requests covering ``spans`` (table, unit, address, registers)."""
+def merge(spans: list[tuple[str, int, int, int]], limit: int, fill: int,
+          bit_limit: int = MAX_READ_BITS) -> tuple[Request, ...]:
+    """Requests covering ``spans`` (table, unit, address, registers or bits)."""
     out: list[Request] = []
     cur: list | None = None
     for table, unit, address, n in sorted(spans):
+        lim = bit_limit if table in BIT_TABLES else limit
         if (cur is not None and cur[0] == table and cur[1] == unit
                 and address - (cur[2] + cur[3]) <= fill
-                and address + n - cur[2] <= limit):
+                and address + n - cur[2] <= lim):
             cur[3] = max(cur[3], address + n - cur[2])
             continue
         if cur is not None:
@@ -62,6 +69,7 @@ class Planner:
         self.fm = fm
         write = direction == "out"
         self.limit = min(max_registers or 125, MAX_WRITE if write else MAX_READ)
+        self.bit_limit = MAX_WRITE_BITS if write else MAX_READ_BITS
         self.fill = 0 if write else max_fill
         self.run = lru_cache(maxsize=4096)(self._run)
 
@@ -77,7 +85,7 @@ class Planner:
         spans = [s for slot in range(first, first + n) for s in self.fm.spans(slot)]
         if with_counter:
             spans += [(r.table, r.unit, r.address, r.count) for r in self.counter()]
-        return merge(spans, self.limit, self.fill)
+        return merge(spans, self.limit, self.fill, self.bit_limit)
 
 
 @dataclass(frozen=True)
@@ -112,9 +120,29 @@ class SerialLine:
         return ((9 + (coils + 7) // 8 + 8) * self.char_s + 2 * self.silence_s
                 + self.turnaround_s)
 
+    def bits_s(self, bits: int) -> float:
+        """FC 1 / 2: an 8-byte request, a 5 + ⌈n/8⌉-byte reply."""
+        return ((8 + 5 + (bits + 7) // 8) * self.char_s + 2 * self.silence_s
+                + self.turnaround_s)
+
     def requests_s(self, reqs: tuple[Request, ...], write: bool) -> float:
-        return sum(self.coils_s(r.count) if r.table == "coil" else
+        return sum((self.coils_s if write else self.bits_s)(r.count)
+                   if r.table in BIT_TABLES else
                    (self.write_s if write else self.read_s)(r.count) for r in reqs)
+
+
+def request_bytes(r: Request, write: bool) -> int:
+    """A request's PDU bytes (function code onwards)."""
+    if not write:
+        return 5
+    return 6 + ((r.count + 7) // 8 if r.table in BIT_TABLES else 2 * r.count)
+
+
+def reply_bytes(r: Request, write: bool) -> int:
+    """Its reply's PDU bytes."""
+    if write:
+        return 5
+    return 2 + ((r.count + 7) // 8 if r.table in BIT_TABLES else 2 * r.count)
 
 
 def samples_per_poll(fm: FieldMap, direction: str, block: int) -> int:

@@ -73,6 +73,11 @@ class ModbusSource(Source):
         self.angle_cols = np.array([q[f"attitude.{a}"] for a in ("roll", "pitch", "yaw")],
                                    dtype=np.intp)
         self.time_col = q.get("timestamp", -1)
+        #: the controller's fault bits: their columns, and the sensor each is for (-1: all)
+        faults = [(j, -1 if f.quantity == "fault" else int(f.quantity[6:]))
+                  for j, f in enumerate(fm.fields) if f.quantity.startswith("fault")]
+        self.fault_cols = np.array([j for j, _ in faults], dtype=np.intp)
+        self.fault_sensor = np.array([k for _, k in faults], dtype=np.intp)
         self.values = np.zeros((run, len(fm.fields)))
         self.accel = np.zeros((run, 3 * self.k))
         self.angles = np.zeros((run, 3))
@@ -245,8 +250,11 @@ class ModbusSource(Source):
         """Rows ``skip .. n - 1`` of ``values`` as samples ``first + skip ..``."""
         m = n - skip
         seq, t, accel, angles = self.seq[:m], self.t[:m], self.accel[:m], self.angles[:m]
-        kernel.split(self.values, skip, n, self.accel_cols, self.angle_cols, self.time_col,
-                     first, self.rate, seq, t, accel, angles)
+        faulty = kernel.split(self.values, skip, n, self.accel_cols, self.angle_cols,
+                              self.time_col, self.fault_cols, self.fault_sensor, first,
+                              self.rate, seq, t, accel, angles)
+        if faulty:  # published as NaN: the corrected samples are flagged INVALID_INPUT
+            self.count("controller_faults", faulty)
         into.samples(seq, t, accel.reshape(m, self.k, 3), angles)
         self.next = first + n
         self.count("samples", m)
