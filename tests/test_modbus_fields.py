@@ -142,6 +142,32 @@ def test_check_config_refuses_what_the_serial_line_cannot_carry():
     validate(_rtu(4096.0, allow_overload=True))
 
 
+def test_sections_sharing_one_serial_line_are_checked_together():
+    """A source and a sink on one RTU port share one line (one master, one request at a
+    time): each alone fits at 100 Hz, together they do not."""
+    sink = {"driver": "modbus", "transport": "rtu", "serial_port": "/dev/ttyUSB9",
+            "parity": "E"}
+    data = {**_rtu(100.0), "sink": [sink]}
+    with pytest.raises(ConfigError) as ei:
+        validate(data)
+    (msg,) = ei.value.problems
+    # the source's poll as above (56 samples); the sink's block of 8 samples of 26
+    # registers (tag, status, 12 float32) is a write of 122 (a field is never split), one
+    # of 86 and the counter's of 2: 9 + 2n + 8 characters and two silences each
+    ch = 11 / 115200
+    src = 13 * ((13 + 248) * ch + 3.5e-3) + (13 + 136) * ch + 3.5e-3 + (13 + 4) * ch + 3.5e-3
+    out = sum((17 + 2 * n) * ch + 3.5e-3 for n in (122, 86, 2))
+    cap = 1 / (src / 56 + out / 8)
+    assert msg.startswith("source.0, sink.0: share the RTU line /dev/ttyUSB9 (115200 baud "
+                          f"8E1), which carries at most {cap:.0f} samples/s")
+    assert 56 / src > 100 and 8 / out > 100  # each alone would pass
+    validate({**_rtu(60.0), "sink": [sink]})
+    validate({**_rtu(100.0), "sink": [{**sink, "allow_overload": True}]})
+    validate({**_rtu(100.0), "sink": [{**sink, "serial_port": "/dev/ttyUSB8"}]})  # a line each
+    with pytest.raises(ConfigError, match="different line settings"):
+        validate({**_rtu(60.0), "sink": [{**sink, "baudrate": 230400}]})
+
+
 # --- the framing against pymodbus' server, and its faults ------------------------------
 
 def test_the_tcp_framing_reads_and_writes_what_pymodbus_serves():

@@ -83,6 +83,52 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
     return problems
 
 
+def _line_s_per_sample(options: ModbusConfig, table: TableConfig, direction: str) -> float:
+    """Serial line time one sample of this section's map takes at best."""
+    fm = section_map(options.registers, table.sensors, direction, _values(options))
+    n, reqs = cycle(Planner(fm, direction, options.max_registers, options.max_fill),
+                    direction, table.block_size)
+    return _line(options).requests_s(reqs, direction == "out") / n
+
+
+def shared_line_problems(sections: list[tuple[str, ModbusConfig]],
+                         table: TableConfig) -> list[str]:
+    """RTU client sections on one serial port share one line (one master, one request at
+    a time): the same line settings, and together no more than it carries."""
+    lines: dict[str, list[tuple[str, ModbusConfig]]] = {}
+    for key, o in sections:
+        if o.transport == "rtu" and o.mode == "client":
+            lines.setdefault(str(o.serial_port), []).append((key, o))
+    problems = []
+    for port, users in lines.items():
+        if len(users) < 2:
+            continue
+        keys = ", ".join(k for k, _ in users)
+        settings = {(o.baudrate, o.parity, o.stopbits) for _, o in users}
+        if len(settings) > 1:
+            named = ", ".join(f"{b} {_frame_of(p, s)}" for b, p, s in sorted(settings))
+            problems.append(f"{keys}: share the serial port {port} with different line "
+                            f"settings ({named}): one line has one")
+            continue
+        if any(o.allow_overload for _, o in users):
+            continue
+        per_sample = sum(_line_s_per_sample(o, table, "out" if k.startswith("sink") else "in")
+                         for k, o in users)
+        cap = 1.0 / per_sample
+        if cap < table.sample_rate_hz:
+            o = users[0][1]
+            problems.append(
+                f"{keys}: share the RTU line {port} ({o.baudrate} baud {_frame(o)}), which "
+                f"carries at most {cap:.0f} samples/s of their maps together; "
+                f"{table.sample_rate_hz:g} configured (a faster line, a line each, fewer "
+                "or narrower fields, a lower rate, or allow_overload = true)")
+    return problems
+
+
+def _frame_of(parity: str, stopbits: int) -> str:
+    return f"8{parity}{stopbits}"
+
+
 def _shared_addresses(fm) -> int | None:
     """The first register a map uses in both the holding and the input table, if any."""
     used: dict[str, set[int]] = {"holding": set(), "input": set()}
@@ -102,7 +148,7 @@ def _line(options: ModbusConfig) -> SerialLine:
 
 
 def _frame(options: ModbusConfig) -> str:
-    return f"8{options.parity}{options.stopbits}"
+    return _frame_of(options.parity, options.stopbits)
 
 
 def explain_section(options: ModbusConfig, table: TableConfig, direction: str) -> list[str]:

@@ -9,7 +9,11 @@ import numpy as np
 from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusSinkConfig, map_endpoint
-from quatd.drivers.modbus.explain import explain_section, section_problems
+from quatd.drivers.modbus.explain import (
+    explain_section,
+    section_problems,
+    shared_line_problems,
+)
 from quatd.drivers.modbus.io import ServerIO, make_io
 from quatd.drivers.modbus.link import Batch
 from quatd.drivers.modbus.maps import section_map
@@ -45,6 +49,10 @@ class ModbusSink(Sink):
             problems.append("registers.table: a client cannot write input registers: use "
                             "'holding'")
         return problems + section_problems(options, table, "out", channels)
+
+    @classmethod
+    def check_together(cls, sections, table: TableConfig) -> list[str]:
+        return shared_line_problems(sections, table)
 
     @classmethod
     def explain(cls, options: ModbusSinkConfig, table: TableConfig, channels) -> list[str]:

@@ -12,7 +12,11 @@ import numpy as np
 from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.codec import CounterCodec, FieldCodec, RegisterImage
 from quatd.drivers.modbus.config import ModbusConfig, map_endpoint
-from quatd.drivers.modbus.explain import explain_section, section_problems
+from quatd.drivers.modbus.explain import (
+    explain_section,
+    section_problems,
+    shared_line_problems,
+)
 from quatd.drivers.modbus.io import ServerIO, make_io
 from quatd.drivers.modbus.link import Batch
 from quatd.drivers.modbus.maps import section_map
@@ -41,6 +45,10 @@ class ModbusSource(Source):
     @classmethod
     def check(cls, options: ModbusConfig, table: TableConfig, channels) -> list[str]:
         return section_problems(options, table, "in")
+
+    @classmethod
+    def check_together(cls, sections, table: TableConfig) -> list[str]:
+        return shared_line_problems(sections, table)
 
     @classmethod
     def explain(cls, options: ModbusConfig, table: TableConfig, channels) -> list[str]:

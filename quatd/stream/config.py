@@ -459,6 +459,15 @@ def validate(data: dict[str, Any], source: str = "configuration",
         for (kind, idx), cls in classes.items():
             problems.extend(_prefixed(f"{kind}.{idx}", p)
                             for p in cls.check(options[(kind, idx)], cfg.table, channels))
+        if not problems:  # each section sound: now what they share (one serial line)
+            together: dict[str, list[tuple[type, str, BaseModel]]] = {}
+            for (kind, idx), cls in classes.items():
+                if kind != "stage":
+                    together.setdefault(sec_driver(data, kind, idx), []).append(
+                        (cls, f"{kind}.{idx}", options[(kind, idx)]))
+            for group in together.values():
+                problems.extend(group[0][0].check_together(
+                    [(key, opts) for _, key, opts in group], cfg.table))
     if problems or cfg is None:
         raise ConfigError(problems, source)
     return cfg, options

@@ -114,6 +114,14 @@ class Driver(abc.ABC):
         return []
 
     @classmethod
+    def check_together(cls, sections: list[tuple[str, BaseModel]],
+                       table: TableConfig) -> list[str]:
+        """Problems of this driver's sections taken together, whole messages naming their
+        keys: ``sections`` is every source and sink section of the driver, as (key,
+        options), key ``source.0``; a serial line that two of them share, say."""
+        return []
+
+    @classmethod
     def explain(cls, options: BaseModel, table: TableConfig,
                 channels: Mapping[str, ChannelSpec]) -> list[str]:
         """How this section will work, in lines (``check-config --explain``): a request
