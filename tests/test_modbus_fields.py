@@ -351,6 +351,17 @@ def test_the_bench_server_answers_as_pymodbus_does():
         assert srv.regs[10:13].tolist() == [1, 2, 65535]
         rr = c.read_holding_registers(990, count=20, device_id=1)
         assert rr.isError() and rr.exception_code == 2
+        rr = c.readwrite_registers(read_address=10, read_count=4, write_address=11,
+                                   values=[7, 8], device_id=1)  # the write goes first
+        assert rr.registers == [1, 7, 8, 0] and srv.regs[11:13].tolist() == [7, 8]
+        bits = [True, False, True, True, False, False, False, True, True, False, True]
+        assert not c.write_coils(3, bits, device_id=1).isError()
+        assert c.read_coils(3, count=11, device_id=1).bits[:11] == bits
+        assert not c.write_coil(20, True, device_id=1).isError() and srv.coils[20] == 1
+        srv.discrete[5:9] = [1, 0, 0, 1]
+        assert c.read_discrete_inputs(5, count=4, device_id=1).bits[:4] == [
+            True, False, False, True]
+        assert c.read_discrete_inputs(998, count=4, device_id=1).exception_code == 2
     finally:
         c.close()
         srv.close()
@@ -582,9 +593,10 @@ def test_explain_prints_the_plan(capsys):
     root = __import__("pathlib").Path(__file__).resolve().parent.parent
     assert main(["check-config", "--explain", str(root / "config/modbus_plc.toml")]) == 0
     out = capsys.readouterr().out
-    assert "source.0 (modbus): 15 fields a slot, 1 slot; a poll of 1 sample: 3 reads" in (
-        out), out
+    assert ("source.0 (modbus): 19 fields a slot, 1 slot; a poll of 1 sample: 4 reads, 16 "
+            "registers and 4 bits") in out, out
     assert "read input 200..211 (12)" in out and "write holding 1100..1102 (3)" in out
+    assert "read discrete 0..3 (4)" in out
 
 
 def test_planner_runs_are_planned_once():

@@ -5,7 +5,7 @@ rate."""
 from __future__ import annotations
 
 from quatd.drivers.modbus.config import ModbusConfig, ModbusSinkConfig
-from quatd.drivers.modbus.fields import map_problems
+from quatd.drivers.modbus.fields import BIT_TABLES, map_problems
 from quatd.drivers.modbus.maps import section_map
 from quatd.drivers.modbus.plan import (
     Planner,
@@ -157,7 +157,8 @@ def explain_section(options: ModbusConfig, table: TableConfig, direction: str) -
     planner = Planner(fm, direction, options.max_registers, options.max_fill)
     n, reqs = cycle(planner, direction, table.block_size)
     write = isinstance(options, ModbusSinkConfig)
-    regs = sum(r.count for r in reqs)
+    regs = sum(r.count for r in reqs if r.table not in BIT_TABLES)
+    bits = sum(r.count for r in reqs if r.table in BIT_TABLES)
     # bytes on the wire: MBAP (7) + PDU for TCP; address + PDU + CRC for RTU
     pdu = sum(request_bytes(r, write) + reply_bytes(r, write) for r in reqs)
     extra = 7 * 2 * len(reqs) if options.transport == "tcp" else 3 * 2 * len(reqs)
@@ -165,7 +166,9 @@ def explain_section(options: ModbusConfig, table: TableConfig, direction: str) -
     lines = [f"{len(fm.fields)} fields a slot, {fm.slots} slot{'s' * (fm.slots > 1)}"
              + (f" every {fm.stride} registers" if fm.slots > 1 else "")
              + f"; {'a block' if write else 'a poll'} of {n} sample{'s' * (n > 1)}: "
-             f"{len(reqs)} {what}, {regs} registers, {pdu + extra} bytes"]
+             f"{len(reqs)} {what}, {regs} registers"
+             + (f" and {bits} bit{'s' * (bits > 1)}" if bits else "")
+             + f", {pdu + extra} bytes"]
     lines += [f"  {'write' if write else 'read'} {r.table} {r.address}..{r.address + r.count - 1}"
               f" ({r.count}){'' if r.unit < 0 else f' unit {r.unit}'}" for r in reqs[:12]]
     if len(reqs) > 12:

@@ -37,7 +37,7 @@ class ServerImage(RegisterImage):
         self.shadow = False
 
     def base(self, table: str, unit: int, shadow: bool = False) -> int:
-        return ROW if table == "input" else 0
+        return ROW * ("holding", "input", "coil", "discrete").index(table)
 
 
 class MapController:
@@ -87,6 +87,8 @@ class MapController:
                 self.rows[:len(seq), j] = body[:, int(parts[1]), _AXES[parts[2]]]
             elif parts[0] == "attitude":
                 self.rows[:len(seq), j] = angles[:, _ANGLES[parts[1]]] * self.angle_scale
+            elif parts[0] == "fault":  # the simulated sensors are healthy
+                self.rows[:len(seq), j] = 0.0
             else:  # timestamp
                 self.rows[:len(seq), j] = seq / self.rate
 

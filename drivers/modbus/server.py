@@ -5,7 +5,8 @@ second; through pymodbus' asyncio server each of those is a coroutine handed acr
 (~360 µs) and each request it serves ~150–280 µs of Python, so the controller, not quatd,
 set the bench's latency and losses.  Here the controller touches the NumPy image directly
 under a lock, and one thread serves FC 3 / 4 (read holding / input: one image answers
-both), 6 and 16 (write) from it with ``selectors``; anything else gets exception 1, an
+both), 6 and 16 (write), 23 (write then read), 1 / 2 (read coils / discrete inputs), 5
+and 15 (write coils) from it with ``selectors``; anything else gets exception 1, an
 address outside the image exception 2.  quatd's client is tested against pymodbus' and
 pyModbusTCP's servers as well; this one is only the bench's and the tests' controller.
 """
@@ -24,15 +25,19 @@ class RegisterServer:
     """Serve ``size`` registers on ``host:port`` (0: any free port) from ``regs``.
 
     One image answers holding and input reads alike, unless ``split``: then input registers
-    (FC 4) are ``inputs``, a second image (``flat`` holds both, holding first), as a PLC
-    keeps them.
+    (FC 4) are ``inputs``, a second image, as a PLC keeps them.  Coils and discrete inputs
+    are their own, one entry (0 or 1) a bit.  ``flat`` holds them all: holding, (input,)
+    coils, discrete inputs, ``size`` each.
     """
 
     def __init__(self, size: int, host: str = "127.0.0.1", port: int = 0,
                  split: bool = False) -> None:
-        self.flat = np.zeros(2 * size if split else size, dtype=np.uint16)
+        rows = 4 if split else 3
+        self.flat = np.zeros(rows * size, dtype=np.uint16)
         self.regs = self.flat[:size]
-        self.inputs = self.flat[size:] if split else self.regs
+        self.inputs = self.flat[size:2 * size] if split else self.regs
+        self.coils = self.flat[(rows - 2) * size:(rows - 1) * size]
+        self.discrete = self.flat[(rows - 1) * size:]
         #: held while a request is served and while the owner reads or writes ``regs``
         self.lock = threading.Lock()
         self.listener = socket.create_server((host, port))
@@ -116,6 +121,33 @@ class RegisterServer:
                     return bytes((fc | 0x80, 2))
                 src = self.inputs if fc == 4 else self.regs
                 return bytes((fc, 2 * q)) + src[a:a + q].astype(">u2").tobytes()
+            if fc in (1, 2) and len(pdu) == 5:
+                a, q = struct.unpack_from(">HH", pdu, 1)
+                if not 1 <= q <= 2000:
+                    return bytes((fc | 0x80, 3))
+                if a + q > n:
+                    return bytes((fc | 0x80, 2))
+                bits = (self.coils if fc == 1 else self.discrete)[a:a + q] != 0
+                packed = np.packbits(bits, bitorder="little").tobytes()
+                return bytes((fc, len(packed))) + packed
+            if fc == 5 and len(pdu) == 5:
+                a, v = struct.unpack_from(">HH", pdu, 1)
+                if v not in (0, 0xFF00):
+                    return bytes((fc | 0x80, 3))
+                if a >= n:
+                    return bytes((fc | 0x80, 2))
+                self.coils[a] = v != 0
+                return pdu
+            if fc == 15 and len(pdu) >= 6:
+                a, q, nb = struct.unpack_from(">HHB", pdu, 1)
+                if not 1 <= q <= 1968 or nb != (q + 7) // 8 or len(pdu) != 6 + nb:
+                    return bytes((fc | 0x80, 3))
+                if a + q > n:
+                    return bytes((fc | 0x80, 2))
+                bits = np.unpackbits(np.frombuffer(pdu, dtype=np.uint8, offset=6),
+                                     bitorder="little")[:q]
+                self.coils[a:a + q] = bits
+                return pdu[:5]
             if fc == 6 and len(pdu) == 5:
                 a, v = struct.unpack_from(">HH", pdu, 1)
                 if a >= n:
@@ -130,6 +162,15 @@ class RegisterServer:
                     return bytes((fc | 0x80, 2))
                 self.regs[a:a + q] = np.frombuffer(pdu, dtype=">u2", count=q, offset=6)
                 return pdu[:5]
+            if fc == 23 and len(pdu) >= 10:  # the write first, then the read
+                ra, rq, wa, wq, nb = struct.unpack_from(">HHHHB", pdu, 1)
+                if (not 1 <= rq <= 125 or not 1 <= wq <= 121 or nb != 2 * wq
+                        or len(pdu) != 10 + nb):
+                    return bytes((fc | 0x80, 3))
+                if ra + rq > n or wa + wq > n:
+                    return bytes((fc | 0x80, 2))
+                self.regs[wa:wa + wq] = np.frombuffer(pdu, dtype=">u2", count=wq, offset=10)
+                return bytes((fc, 2 * rq)) + self.regs[ra:ra + rq].astype(">u2").tobytes()
         return bytes((fc | 0x80, 1))
 
     def close(self) -> None:
