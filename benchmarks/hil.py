@@ -117,11 +117,12 @@ def write_markdown(out: dict, quick: bool) -> None:
         "uncorrected readings are off by (seismic-like motion, ±12° rotations). The CAN "
         "relay reads and writes the udp_multicast socket at the same level as quatd's CAN "
         "driver (``quatd.drivers.can.mcast``), so python-can's per-frame cost is in neither. "
-        "Modbus is polled: its latency is set by the polling cadence (a quarter of the "
-        "64-slot ring) and the number of requests per poll; every output slot carries a "
-        "tag (the sample number mod 65536) and readers reject slots whose tag is not the "
-        "sample expected there, so an overloaded server loses samples (counted) but never "
-        "publishes stale values.",
+        "Modbus is polled continuously (at most 2000 polls a second, the next poll held "
+        "for 3/4 of a burst after one finds it), four requests in flight, through the "
+        "same compiled Modbus TCP framing for quatd and the relay, against the bench's "
+        "register server; every output slot carries a tag (the sample number mod 65536) "
+        "and readers reject slots whose tag is not the sample expected there, so an "
+        "overloaded server loses samples (counted) but never publishes stale values.",
         "", "## Headline: 4096 Hz, 4 sensors, block 8", "", HEADER,
         *(_row(r) for r in out["headline"].values()), "",
         "\"A wake per frame\": `daemon.coalesce_wakeups = false` and the CAN source's "
