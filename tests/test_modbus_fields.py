@@ -195,18 +195,14 @@ def test_the_tcp_framing_reads_and_writes_what_pymodbus_serves():
         ctl.close()
 
 
-def test_the_compiled_framing_speaks_every_function_pyModbusTCP_serves():
+def test_the_compiled_framing_speaks_every_function_pyModbusTCP_serves(plc):
     """Functions 1, 2, 3, 4, 15, 16 and 23 in one pipelined batch (pyModbusTCP answers
     every request of a segment), straight from and into one register image, against the
     server's own data bank; the same operations on separate arrays (a private copy)."""
-    from pyModbusTCP.server import ModbusServer
     from quatd.drivers.modbus.codec import RegisterImage
     from quatd.drivers.modbus.link import Batch
 
-    port = _free_port()
-    srv = ModbusServer(host="127.0.0.1", port=port, no_block=True)
-    srv.start()
-    bank = srv.data_bank
+    port, bank = plc
     rng = np.random.default_rng(5)
     hold = [int(v) for v in rng.integers(0, 65536, 40)]
     inp = [int(v) for v in rng.integers(0, 65536, 9)]
@@ -273,7 +269,24 @@ def test_the_compiled_framing_speaks_every_function_pyModbusTCP_serves():
         py.close()
     finally:
         link.close()
-        srv.stop()
+
+
+@pytest.mark.parametrize(("op", "text"), [
+    (("read", "holding", 1, 0, 126, np.zeros(126, dtype=np.uint16)), "1..125"),
+    (("read", "discrete", 1, 0, 2001, np.zeros(2001, dtype=np.uint16)), "1..2000"),
+    (("read", "holding", 1, 0, 10, np.zeros(4, dtype=np.uint16)), "into an array of 4"),
+    (("write", 1, 0, np.zeros(124, dtype=np.uint16)), "1..123"),
+    (("coils", 1, 0, np.zeros(1969, dtype=np.uint16)), "1..1968"),
+    (("read_write", 1, 0, 2, np.zeros(2, dtype=np.uint16), 0,
+      np.zeros(122, dtype=np.uint16)), "1..121"),
+    (("erase", 1, 0), "unknown Modbus operation"),
+])
+def test_a_batch_refuses_what_the_protocol_or_its_arrays_cannot_hold(op, text):
+    """The compiled framing does not check bounds: a batch refuses it beforehand."""
+    from quatd.drivers.modbus.link import Batch
+
+    with pytest.raises(ValueError, match=text):
+        Batch([op])
 
 
 def test_replies_arriving_in_pieces_are_put_together():
@@ -375,6 +388,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture
+def plc():
+    """pyModbusTCP's server (an independent implementation) on a free loopback port:
+    (port, its data bank)."""
+    from pyModbusTCP.server import ModbusServer
+
+    port = _free_port()
+    srv = ModbusServer(host="127.0.0.1", port=port, no_block=True)
+    srv.start()
+    yield port, srv.data_bank
+    srv.stop()
+
+
 K = 4
 #: the PLC: accelerations int16 of 0.5 mg in *input* registers 200..211, angles int16 of
 #: 0.01° at 300..302, a 16-bit counter at 10; results as int32 (CDAB) of 1 µg at 1000..,
@@ -403,13 +429,8 @@ def _plc_config(port: int) -> dict:
                      {"driver": "memory"}]}
 
 
-def test_a_plc_map_quatds_old_shape_cannot_express():
-    from pyModbusTCP.server import ModbusServer
-
-    port = _free_port()
-    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
-    plc.start()
-    bank = plc.data_bank
+def test_a_plc_map_quatds_old_shape_cannot_express(plc):
+    port, bank = plc
     cfg, opts = validate(_plc_config(port))
     p = Pipeline.from_config(cfg, opts)
     rng = np.random.default_rng(3)
@@ -451,22 +472,16 @@ def test_a_plc_map_quatds_old_shape_cannot_express():
         assert p.sources[0].counters.get("restarts", 0) == 0
     finally:
         p.close()
-        plc.stop()
 
 
-def test_the_controllers_fault_bits_flag_the_samples_they_mark():
+def test_the_controllers_fault_bits_flag_the_samples_they_mark(plc):
     """The PLC's own word that a reading is bad, as discrete inputs (function 2) and a
     coil (function 1): sensor 1's fault bit makes its outputs NaN and the sample
     INVALID_INPUT; the whole-sample fault does it to every sensor; the other samples are
     exact against scipy.  Counted as ``controller_faults``."""
-    from pyModbusTCP.server import ModbusServer
-
     from quatd import Status
 
-    port = _free_port()
-    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
-    plc.start()
-    bank = plc.data_bank
+    port, bank = plc
     data = _plc_config(port)
     data["source"][0]["registers"]["fields"] = [
         *PLC_SOURCE, {"quantity": "fault.1", "table": "discrete", "address": 40},
@@ -510,7 +525,6 @@ def test_the_controllers_fault_bits_flag_the_samples_they_mark():
         assert p.sources[0].counters["controller_faults"] == 3
     finally:
         p.close()
-        plc.stop()
 
 
 @pytest.mark.parametrize(("field", "text"), [
@@ -628,14 +642,10 @@ def test_the_counter_codec_equals_the_field_codec(typ, order):
         assert image.flat[3:3 + f.words].tolist() == _pymodbus_regs(v, typ, order)
 
 
-def test_pipelined_requests_equal_one_at_a_time_and_a_failure_keeps_the_stream_in_step():
+def test_pipelined_requests_equal_one_at_a_time_and_a_failure_keeps_the_stream_in_step(plc):
     """Against pyModbusTCP's server, which answers every request of a segment (pymodbus
     3.16's answers only the first: why ``pipeline`` defaults to 1)."""
-    from pyModbusTCP.server import ModbusServer
-
-    port = _free_port()
-    srv = ModbusServer(host="127.0.0.1", port=port, no_block=True)
-    srv.start()
+    port, _ = plc
     one, four = TcpLink("127.0.0.1", port, 1.0), TcpLink("127.0.0.1", port, 1.0, 4)
     try:
         assert one.connect() and four.connect()
@@ -647,18 +657,17 @@ def test_pipelined_requests_equal_one_at_a_time_and_a_failure_keeps_the_stream_i
             back = np.zeros(60, dtype=np.uint16)
             one.read("holding", 1, 200 + 60 * i, 60, back)
             assert o.tolist() == back.tolist() == regs[i].tolist()
-        bad = np.zeros(10, dtype=np.uint16)
+        bad = np.zeros(20, dtype=np.uint16)
         with pytest.raises(Fault) as ei:  # the second of three fails: all three answered
             four.run([("read", "holding", -1, 200, 10, bad),
                       ("read", "holding", -1, 65530, 20, bad),
                       ("read", "holding", -1, 260, 10, bad)])
         assert ei.value.kind == "exceptions" and not ei.value.drop
         four.read("holding", -1, 320, 10, bad)  # the next reply is this request's
-        assert bad.tolist() == regs[2][:10].tolist()
+        assert bad[:10].tolist() == regs[2][:10].tolist()
     finally:
         one.close()
         four.close()
-        srv.stop()
 
 
 def test_the_simulated_plc_speaks_the_shipped_plc_map():
@@ -733,16 +742,11 @@ def test_a_server_mode_map_cannot_use_one_register_in_both_tables():
     validate(data)
 
 
-def test_status_bits_as_coils_of_the_plc():
+def test_status_bits_as_coils_of_the_plc(plc):
     """``status.3`` (GAP_BEFORE) and ``status`` (any bit) written as coils 5 and 6 with
     function 15, read back through pyModbusTCP's data bank: set only for the sample after
     the counter skipped one."""
-    from pyModbusTCP.server import ModbusServer
-
-    port = _free_port()
-    plc = ModbusServer(host="127.0.0.1", port=port, no_block=True)
-    plc.start()
-    bank = plc.data_bank
+    port, bank = plc
     data = _plc_config(port)
     data["sink"][0]["registers"]["fields"] = [
         *PLC_SINK, {"quantity": "status.3", "table": "coil", "address": 5},
@@ -768,7 +772,6 @@ def test_status_bits_as_coils_of_the_plc():
                          tuple(bank.get_coils(5, 2))))
     finally:
         p.close()
-        plc.stop()
     gap = 1 << 3
     assert [(c, st & gap, coils) for c, st, coils in seen] == [
         (101, 0, (False, False)), (102, 0, (False, False)), (104, gap, (True, True)),

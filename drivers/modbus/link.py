@@ -49,12 +49,42 @@ def _flat_of(arrays: list[np.ndarray]) -> np.ndarray | None:
     base = None
     for a in arrays:
         b = a.base if a.base is not None else a
-        if (a.dtype != np.uint16 or not a.flags.c_contiguous or a.ndim != 1
-                or b.dtype != np.uint16 or b.ndim != 1 or not b.flags.c_contiguous
+        if (not isinstance(b, np.ndarray) or a.dtype != np.uint16
+                or not a.flags.c_contiguous or a.ndim != 1 or b.dtype != np.uint16
+                or b.ndim != 1 or not b.flags.c_contiguous
                 or (base is not None and b is not base)):
             return None
         base = b
     return base
+
+
+#: the most one request may carry (application protocol V1.1b3, §6): registers read,
+#: bits read, registers written, coils written, function 23's read and write
+LIMITS = {"read": 125, "bits": 2000, "write": 123, "coils": 1968, "read_write": (125, 121)}
+
+
+def _check_op(op: tuple) -> None:
+    """Refuse what the compiled framing must not be given (it does not check bounds)."""
+    kind = op[0]
+    if kind not in LIMITS or kind == "bits":
+        raise ValueError(f"unknown Modbus operation {kind!r}")
+    if kind == "read":
+        count, out = op[4], op[5]
+        most = LIMITS["bits" if op[1] in ("discrete", "coil") else "read"]
+        arrays = [(count, out)]
+    elif kind == "read_write":
+        count, out, regs = op[3], op[4], op[6]
+        most = LIMITS["read_write"][0]
+        if not 1 <= len(regs) <= LIMITS["read_write"][1]:
+            raise ValueError(f"function 23 writes 1..121 registers, not {len(regs)}")
+        arrays = [(count, out)]
+    else:
+        count, most, arrays = len(op[3]), LIMITS[kind], []
+    if not 1 <= count <= most:
+        raise ValueError(f"a {kind} of {count}: 1..{most} a request")
+    for n, a in arrays:
+        if len(a) < n:
+            raise ValueError(f"a {kind} of {n} into an array of {len(a)}")
 
 
 def _offset(a: np.ndarray, flat: np.ndarray) -> int:
@@ -74,6 +104,8 @@ class Batch:
 
     def __init__(self, ops: list[tuple]) -> None:
         self.ops = list(ops)
+        for op in self.ops:
+            _check_op(op)
         arrays = [a for op in self.ops for a in _arrays(op)]
         flat = _flat_of(arrays)
         self.copy = flat is None
@@ -107,15 +139,13 @@ class Batch:
                 d["fc"] = FC_WRITE if kind == "write" else FC_COILS
                 d["address"], d["count"] = address, len(regs)
                 d["at"] = place(regs, False)
-            elif kind == "read_write":
+            else:  # read_write
                 _, _, address, count, out, waddress, regs = op
                 d["kind"], d["fc"], d["address"], d["count"] = (kernel.READ_WRITE,
                                                                 FC_READ_WRITE, address, count)
                 d["waddress"], d["wcount"] = waddress, len(regs)
                 d["wat"] = place(regs, False)
                 d["at"] = place(out[:count], True)
-            else:
-                raise ValueError(f"unknown Modbus operation {kind!r}")
 
     def __len__(self) -> int:
         return len(self.ops)
