@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import logging
 import random
+import shutil
 import tomllib
 from pathlib import Path
 
@@ -33,15 +34,22 @@ FILES = 320
 
 
 def _bases(tmp: Path) -> list[tuple[str, dict, Path]]:
-    """(name, data, folder for relative paths) of every example, its ports freed."""
+    """(name, data, folder for relative paths) of every example, its ports freed.  The
+    folders are copies in ``tmp``: a file's relative paths (a recording, a mutated output
+    path) land there, never in the checkout."""
     out = []
-    for f in sorted((ROOT / "config").glob("*.toml")):
+    config = tmp / "config"
+    shutil.copytree(ROOT / "config", config)
+    for f in sorted(config.glob("*.toml")):
         text = f.read_text()
         for fixed in ("9100", "9200", "5020"):
             text = text.replace(fixed, str(free_port()))
         text = text.replace("/tmp/quatd-udp-table.out", str(tmp / "udp.out"))
         out.append((f.name, tomllib.loads(text), f.parent))
-    for f in sorted((ROOT / "drivers").glob("*/sample.toml")):
+    drivers = tmp / "drivers"
+    shutil.copytree(ROOT / "drivers", drivers, ignore=shutil.ignore_patterns(
+        "__pycache__", "*.zarr"))
+    for f in sorted(drivers.glob("*/sample.toml")):
         data = tomllib.loads(f.read_text())
         data.setdefault("source", [{"driver": "sim", "realtime": False}])
         data.setdefault("sink", [{"driver": "memory"}])
@@ -131,7 +139,11 @@ def test_check_config_and_run_agree_on_generated_files(bases, tmp_path, caplog):
         mutated.setdefault("daemon", {})
         if isinstance(mutated["daemon"], dict):
             mutated["daemon"]["control_socket"] = str(tmp_path / f"c{i}.sock")
-        path = folder / f".fuzz-{i}.toml"
+        # a fresh copy of the file's folder each time: what one run leaves (a recording)
+        # is no state for the next
+        run_dir = tmp_path / f"case-{i}"
+        shutil.copytree(folder, run_dir)
+        path = run_dir / ".fuzz.toml"
         try:
             text = tomli_w.dumps(mutated)
         except Exception:  # not TOML at all (None inside, say): nothing to check
@@ -154,7 +166,7 @@ def test_check_config_and_run_agree_on_generated_files(bases, tmp_path, caplog):
             elif not _outside_the_file(d.startup_error or ""):
                 disagree.append(f"{name}: {change}: {d.startup_error}")
         finally:
-            path.unlink()
+            shutil.rmtree(run_dir, ignore_errors=True)
     assert not disagree, "\n".join(disagree)
     assert accepted >= 60 and refused >= 60, (accepted, refused)
     assert accepted + refused >= 200

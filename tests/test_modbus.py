@@ -8,6 +8,7 @@ import signal
 import socket
 import struct
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -550,3 +551,55 @@ def test_write_ahead_must_leave_a_safe_slot():
                                                                 "write_ahead": 8}}],
                   "sink": [{"driver": "memory"}]})
 
+
+
+_MODBUS_NO_JIT_AFTER_OPEN = """
+import sys, time
+import numpy as np
+from numba.core.dispatcher import Dispatcher
+from quatd.drivers.modbus import kernel as mk
+from quatd.drivers.modbus.controller import ModbusController
+from quatd.rotation import kernel
+from quatd.stream.config import validate
+from quatd.stream.pipeline import Pipeline
+from tests.test_modbus import INPUT, OUTPUT, regmap
+
+def signatures():
+    return {f"{m.__name__}.{name}": len(fn.signatures) for m in (kernel, mk)
+            for name, fn in vars(m).items() if isinstance(fn, Dispatcher)}
+
+k, rate = 2, 1000.0
+ctl = ModbusController(k, rate, server="quatd")
+ctl.open()
+common = {"driver": "modbus", "port": ctl.port, "timeout_s": 0.5, "pipeline": 4}
+cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate, "block_size": 8,
+                                "dtype": sys.argv[1]},
+                      "source": [{**common, "registers": regmap(INPUT)}],
+                      "sink": [{**common, "registers": regmap(OUTPUT)},
+                               {"driver": "memory"}]})
+p = Pipeline.from_config(cfg, opts)
+p.open()
+before = signatures()
+for s0 in range(0, 96, 8):
+    seq = np.arange(s0, s0 + 8)
+    ctl.push(seq, np.full((8, k, 3), 0.1), np.zeros((8, 3)))
+    end = time.monotonic() + 5
+    while p.counters.samples_out < s0 + 8 and time.monotonic() < end:
+        p.step(0.005)
+    ctl.pull()
+assert p.counters.samples_out >= 80, p.counters
+p.close()
+ctl.close()
+print({k: v - before[k] for k, v in signatures().items() if v != before[k]})
+"""
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_no_poll_or_block_waits_for_numba_after_open(dtype):
+    """Building the Modbus source and sink loads every compiled call they make (codec,
+    framing, slot rows, split) for the table's types: streaming through the pipelined
+    ring afterwards loads or compiles nothing.  In a fresh interpreter."""
+    out = subprocess.run([sys.executable, "-c", _MODBUS_NO_JIT_AFTER_OPEN, dtype], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "{}", out.stdout

@@ -95,8 +95,11 @@ class ModbusSink(Sink):
         #: a ring whose slots carry their sample's tag (readers check it)
         self.tagged = self.ring and self.tag_col >= 0
         self.values = np.zeros((max(run, table.block_size), len(fm.fields)))
-        self.steps = np.arange(max(run, table.block_size), dtype=np.float64)
         self.slot_index = np.zeros(table.block_size, dtype=np.intp)
+        for name, src, dst in self.picks:  # compiled now for each channel's type, not at
+            # the first block
+            kernel.place(self.values, 0, self.slot_index[:0],
+                         np.zeros((1, 1), dtype=self.channels[name].dtype), src[:0], dst[:0])
         self.written = 0
         # one slot: its writes, the counter's request last (merged where it neighbours
         # the values: one request is one atomic update of the server's registers)
