@@ -1,11 +1,12 @@
 """The two ways quatd talks Modbus as a client, behind one small interface.
 
-``TcpLink`` frames Modbus TCP itself on a plain socket (TCP_NODELAY): a request is one
-``send`` of a buffer made once, a reply is parsed straight into the caller's register
-array.  pymodbus' client costs ~100–200 µs of Python per request (its framer, transaction
-manager and per-register lists), more than the loopback round trip, which is what limits
-a continuously polled map; ``benchmarks/modbus_framing.py`` measures both in one run, and
-the tests check this framing against pymodbus' and pyModbusTCP's servers.
+``TcpLink`` frames Modbus TCP itself on a plain socket (TCP_NODELAY): a ``Batch`` of
+requests, made once, is framed by compiled code into one ``send``, and its replies are
+parsed straight into the batch's register image (``kernel.frame`` / ``kernel.parse``).
+pymodbus' client spends 50–90 µs of CPU a request (its framer, transaction manager and
+per-register lists) against ~31 µs here, system calls included
+(``benchmarks/modbus_framing.py`` measures both in one run; BENCHMARKS.md); the tests
+check this framing against pymodbus' and pyModbusTCP's servers.
 
 ``PymodbusLink`` is pymodbus for RTU (serial framing, CRC, inter-frame silences are
 pymodbus' business, well off the hot path at serial speeds).
