@@ -16,8 +16,6 @@ import numpy as np
 from quatd.drivers.modbus import kernel
 from quatd.drivers.modbus.fields import FieldSpec
 
-_BE = {"int16": ">i2", "uint16": ">u2", "int32": ">i4", "uint32": ">u4", "int64": ">i8",
-       "uint64": ">u8", "float32": ">f4", "float64": ">f8"}
 ROW = 65536
 
 
@@ -78,7 +76,7 @@ class FieldCodec:
         for j, f in enumerate(fields):
             bit = f.bit
             kind = kernel.BIT if bit else kernel.KINDS[f.type]
-            lo, hi = (0.0, 1.0) if bit else _limits(np.dtype(_BE[f.type])) or (0.0, 0.0)
+            lo, hi = (0.0, 1.0) if bit else _limits(np.dtype(f.type)) or (0.0, 0.0)
             self.desc[j] = (kind, f.words, not bit and f.order in ("BA", "BADC", "DCBA"),
                             not bit and f.order in ("CDAB", "DCBA"),
                             image.base(f.table, _unit(f)) + f.address, j, f.scale,

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 from quatd.drivers.modbus import kernel
+from quatd.drivers.modbus.fields import BIT_TABLES
 
 FC_READ = {"holding": 3, "input": 4, "discrete": 2, "coil": 1}
 FC_WRITE, FC_COILS, FC_READ_WRITE = kernel.FC_WRITE, kernel.FC_COILS, kernel.FC_READ_WRITE
@@ -71,7 +72,7 @@ def _check_op(op: tuple) -> None:
         raise ValueError(f"unknown Modbus operation {kind!r}")
     if kind == "read":
         count, out = op[4], op[5]
-        most = LIMITS["bits" if op[1] in ("discrete", "coil") else "read"]
+        most = LIMITS["bits" if op[1] in BIT_TABLES else "read"]
         arrays = [(count, out)]
     elif kind == "read_write":
         count, out, regs = op[3], op[4], op[6]
@@ -130,8 +131,7 @@ class Batch:
             d["unit"] = op[2] if kind == "read" else op[1]  # -1: the link's
             if kind == "read":
                 _, table, _, address, count, out = op
-                bits = table in ("discrete", "coil")
-                d["kind"] = kernel.READ_BITS if bits else kernel.READ
+                d["kind"] = kernel.READ_BITS if table in BIT_TABLES else kernel.READ
                 d["fc"], d["address"], d["count"] = FC_READ[table], address, count
                 d["at"] = place(out[:count], True)
             elif kind in ("write", "coils"):
@@ -257,9 +257,8 @@ class TcpLink:
             self.tid = (tid + g1 - g0) & 0xFFFF
             st = self.state
             st[:] = 0
-            end = 0
-            while (code := kernel.parse(self.rsp, end, b.desc, g0, g1, b.flat, tid,
-                                        st)) == kernel.NEED:
+            end, code = 0, kernel.NEED
+            while code == kernel.NEED:  # receive, then parse what is in (resuming)
                 if end == len(self.rsp):
                     raise Fault("short_responses", "more reply bytes than the batch asked "
                                 "for", drop=True)
@@ -267,6 +266,7 @@ class TcpLink:
                 if k == 0:
                     raise ConnectionResetError("the server closed the connection")
                 end += k
+                code = kernel.parse(self.rsp, end, b.desc, g0, g1, b.flat, tid, st)
             if code == kernel.DROP:
                 raise _state_fault(st, 2, b)
             if st[6]:

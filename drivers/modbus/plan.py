@@ -23,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 from quatd.drivers.modbus.fields import BIT_TABLES, FieldMap
 
@@ -30,10 +31,10 @@ MAX_READ, MAX_WRITE = 125, 123
 MAX_READ_BITS, MAX_WRITE_BITS = 2000, 1968
 
 
-@dataclass(frozen=True)
-class Request:
-    """One read or write: ``count`` registers of ``table`` from ``address`` (unit -1: the
-    section's ``device_id``)."""
+class Request(NamedTuple):
+    """One read or write: ``count`` registers (or bits) of ``table`` from ``address``
+    (unit -1: the section's ``device_id``).  A tuple: batches are looked up by their
+    requests every poll and block, and a tuple hashes without Python."""
 
     table: str
     unit: int
@@ -72,12 +73,13 @@ class Planner:
         self.bit_limit = MAX_WRITE_BITS if write else MAX_READ_BITS
         self.fill = 0 if write else max_fill
         self.run = lru_cache(maxsize=4096)(self._run)
+        c = fm.counter
+        self._counter = () if c is None else (
+            Request(c.table, -1 if c.unit is None else c.unit, c.address, c.words),)
 
     def counter(self) -> tuple[Request, ...]:
-        c = self.fm.counter
-        if c is None:
-            return ()
-        return (Request(c.table, -1 if c.unit is None else c.unit, c.address, c.words),)
+        """The counter's request (none for a map without one), made once."""
+        return self._counter
 
     def _run(self, first: int, n: int, with_counter: bool = False) -> tuple[Request, ...]:
         """Requests for slots ``first .. first + n - 1`` (consecutive, no wrap), with the
