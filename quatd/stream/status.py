@@ -41,6 +41,11 @@ class Status(enum.IntFlag):
     #: convention does not explain the data (``quatd status``: its ``reason``); set on every
     #: sample published while it holds.
     CONVENTION_SUSPECT = 1 << 9
+    #: A value written for this sample is not the value quatd computed: the integer type
+    #: a sink writes it in cannot hold it, so it was clipped to the type's range (or, not
+    #: a number, written as 0).  Set by the sink that wrote it (Modbus, CAN) in the status
+    #: it writes for that sample; never set on the published block itself.
+    SATURATED = 1 << 10
 
 
 def describe(word: int) -> str:
