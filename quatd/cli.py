@@ -1,6 +1,7 @@
 """Command line.
 
     quatd run --config FILE        run the service for one table
+    quatd compile --config FILE    compile and cache its kernels ahead of the first start
     quatd record --config FILE --out DIR [--seconds S] [--capture LOG.blf]
                                    run it with a record sink added (a Zarr recording)
     quatd replay FILE --config FILE [--speed X] [--record DIR]
@@ -30,10 +31,26 @@ from quatd.service import logs
 
 
 def _run(args: argparse.Namespace) -> int:
+    logs.setup(args.log_level)
+    # before the imports: some kernels are compiled when their module is imported
+    from quatd.service.compiling import CompileWatch
+    from quatd.service.notify import Notifier
+
+    notifier = Notifier()
+    watch = CompileWatch(args.config, notifier).start()
     from quatd.service.daemon import Daemon
 
+    return Daemon(args.config, notifier=notifier, compile_watch=watch).run()
+
+
+def _compile(args: argparse.Namespace) -> int:
     logs.setup(args.log_level)
-    return Daemon(args.config).run()
+    from quatd.service.compiling import CompileWatch
+
+    watch = CompileWatch(args.config).start()
+    from quatd.service.precompile import precompile
+
+    return precompile(args.config, watch)
 
 
 def _record(args: argparse.Namespace) -> int:
@@ -215,6 +232,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log-level", default="INFO",
                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     p.set_defaults(fn=_run)
+
+    p = sub.add_parser("compile", help="compile and cache every kernel a configuration's "
+                                       "run loads (an install step: the service's first "
+                                       "start is then a warm one)")
+    p.add_argument("--config", required=True, help="table configuration (TOML)")
+    p.add_argument("--log-level", default="INFO",
+                   choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.set_defaults(fn=_compile)
 
     p = sub.add_parser("record", help="run the service with a record sink added: every "
                                       "published sample, every channel, into a Zarr store")

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from quatd.service import rt
+from quatd.service.compiling import CompileWatch
 from quatd.service.control import ControlServer, default_socket_path
 from quatd.service.notify import Notifier, watchdog_interval
 from quatd.service.prometheus import MetricsServer
@@ -50,13 +51,18 @@ POLL_S = 0.05
 class Daemon:
     def __init__(self, config_path: str | Path, notifier: Notifier | None = None,
                  amend: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
-                 max_seconds: float | None = None) -> None:
+                 max_seconds: float | None = None,
+                 compile_watch: CompileWatch | None = None) -> None:
         self.config_path = Path(config_path)
         #: changes the file's contents before validation (``quatd record`` / ``replay``)
         self.amend = amend
         #: stop after this long (``quatd record --seconds``); None: until a signal
         self.max_seconds = max_seconds
         self.notifier = notifier or Notifier()
+        #: says so (and extends systemd's start timeout) while start-up compiles; ``quatd
+        #: run`` starts one before its imports, which compile too
+        self.compile_watch = compile_watch or CompileWatch(
+            str(self.config_path), self.notifier).start()
         self.stop_requested = False
         self.reload_requested = False
         self.pipeline: Pipeline | None = None
@@ -76,6 +82,14 @@ class Daemon:
         """Validate the configuration and open everything it names: None when the daemon
         is ready to run, else the exit code (2: the file; 1: start-up failed, said in one
         line naming the section)."""
+        try:
+            return self._start()
+        finally:
+            self.compile_watch.stop()
+            if self.compile_watch.compiled:
+                log.info("%s", self.compile_watch.summary())
+
+    def _start(self) -> int | None:
         try:
             self._config_text = self.config_path.read_text(encoding="utf-8")
             cfg, options = load_config(self.config_path, self.amend)

@@ -116,15 +116,18 @@ class Pipeline:
 
     # -- life cycle -----------------------------------------------------------------------
 
-    def open(self) -> None:
-        """Load every compiled call the run will make, for every block of the pool, then
-        open the stages, the sinks and the sources."""
+    def warm(self) -> None:
+        """Load (compiling where the cache lacks it) every compiled call the run will make,
+        for every block of the pool; opens nothing (``quatd compile`` stops here)."""
         warmup()
-        drivers = [*self.stages, *self.sinks, *self.sources]
-        for d in drivers:
+        for d in [*self.stages, *self.sinks, *self.sources]:
             for b in self.blocks:
                 d.warm(b)
-        for d in drivers:
+
+    def open(self) -> None:
+        """``warm``, then open the stages, the sinks and the sources."""
+        self.warm()
+        for d in [*self.stages, *self.sinks, *self.sources]:
             try:
                 d.open()
             except Exception as exc:  # say which section could not open, in one line
