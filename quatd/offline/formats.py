@@ -156,43 +156,51 @@ _ROWS = 1 << 18
 
 
 def _zarr_arrays(path: Path) -> tuple[_Arrays, xr.Dataset]:
+    """A Zarr store's arrays, read no further than its commit and its chunk files vouch
+    for (``quatd.offline.zarr_store``): a shape that lies is never believed."""
     import xarray as xr
+    import zarr
+
+    from quatd.offline.layout import FORMAT
+    from quatd.offline.zarr_store import StoreError, bounds
 
     try:
-        ds = xr.open_zarr(path, consolidated=False, decode_times=False,
-                          mask_and_scale=False)
-    except ValueError as exc:
-        if "conflicting sizes for dimension 'time'" not in str(exc):
-            raise InputError(f"{path}: not a readable Zarr store ({exc})") from None
-        ds = _cut_recording(path, exc)
+        root = zarr.open_group(path, mode="r", use_consolidated=False)
+        b = bounds(path, root, FORMAT)
+    except StoreError as exc:
+        raise InputError(str(exc)) from None
+    except Exception as exc:
+        raise InputError(f"{path}: not a readable Zarr store ({exc})") from None
+    try:
+        ds = (_bounded_dataset(path, root, b.rows) if b.cut else
+              xr.open_zarr(path, consolidated=False, decode_times=False,
+                           mask_and_scale=False))
     except Exception as exc:
         raise InputError(f"{path}: not a readable Zarr store ({exc})") from None
     return _Arrays(path, list(ds.variables), lambda n: ds[n].shape, lambda n: ds[n].dtype,
                    lambda n: ds[n].data, lambda n: dict(ds[n].attrs), "array"), ds
 
 
-def _cut_recording(path: Path, exc: Exception) -> xr.Dataset:
-    """A recording whose writer died mid-append: every channel up to the committed rows."""
+def _bounded_dataset(path: Path, root: Any, rows: int) -> xr.Dataset:
+    """A recording whose arrays are longer than its committed ``rows`` (a writer that
+    stopped mid-append, or metadata that lies): every channel up to ``rows``, through
+    ``BoundedArray`` (Dask's chunks are made for those rows only)."""
     import dask.array as da
     import xarray as xr
-    import zarr
 
-    from quatd.offline.layout import FORMAT
-    from quatd.offline.recording import committed_rows
+    from quatd.offline.zarr_store import BoundedArray, dims_of_array
 
-    root = zarr.open_group(path, mode="r")
-    if root.attrs.get("format") != FORMAT:
-        raise InputError(f"{path}: arrays of different lengths along time ({exc})") from None
-    rows = committed_rows(root)
     data, coords = {}, {}
     for name, arr in root.arrays():
-        dims = tuple(arr.metadata.dimension_names or ())
+        dims = dims_of_array(arr)
+        attrs = {k: v for k, v in arr.attrs.items() if k != "_ARRAY_DIMENSIONS"}
         if dims and dims[0] == "time":
-            data[name] = (dims, da.from_zarr(arr)[:rows], dict(arr.attrs))
+            lazy = BoundedArray(path, name, rows, arr.shape, arr.dtype)
+            data[name] = (dims, da.from_array(lazy, chunks=(arr.chunks[0], *arr.shape[1:]),
+                                              name=f"quatd-zarr-{path}-{name}-{rows}"),
+                          attrs)
         elif dims:
             coords[name] = (dims, arr[...])
-    log.warning("%s: arrays of different lengths (a writer that stopped mid-append); "
-                "read up to the %d rows all hold", path, rows)
     return xr.Dataset(data, coords=coords, attrs=dict(root.attrs))
 
 

@@ -30,7 +30,9 @@ from quatd.stream.channels import ANGLES, AXES, ChannelSpec
 NAMED_DIMS = {AXES: "axis", ANGLES: "angle", ("w", "x", "y", "z"): "component"}
 #: attributes of a recording that say what it is
 FORMAT = "quatd-recording"
-FORMAT_VERSION = 1
+#: 2: every chunk of every array is stored (version 1 left out a chunk that was all fill
+#: value, such as a status chunk of clean samples)
+FORMAT_VERSION = 2
 
 
 def dims_of(spec: ChannelSpec, sensors: int) -> tuple[str, ...]:

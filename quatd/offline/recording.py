@@ -1,8 +1,10 @@
 """A recording on disk: a Zarr (v3) store in the layout of ``quatd.offline.layout``, appended
 chunk by chunk while the daemon runs (``quatd record``, the ``record`` sink).
 
-Every channel is one array, chunked along ``time`` only (``chunk`` rows per chunk).  Rows are
-appended a whole chunk at a time, so a crash loses at most the chunk being filled.  After
+Every channel is one array, chunked along ``time`` only (``chunk`` rows per chunk), every
+chunk stored (also one that is all fill value: from format version 2, a reader knows an
+absent chunk was lost).  Rows are appended a whole chunk at a time, so a crash loses at most
+the chunk being filled.  After
 every array has its rows, the ``rows`` attribute is set (the commit); a writer that died
 between the two leaves longer arrays, read (``quatd.offline.formats``) and appended to
 (here) only up to ``rows``.  ``close`` writes consolidated
@@ -64,7 +66,8 @@ class RecordingStore:
             self.arrays[spec.name] = self.root.create_array(
                 spec.name, shape=(0, *spec.shape), chunks=(self.chunk, *spec.shape),
                 dtype=spec.dtype, dimension_names=dims_of(spec, sensors),
-                attributes=_channel_attrs(spec), fill_value=_fill(spec.dtype))
+                attributes=_channel_attrs(spec), fill_value=_fill(spec.dtype),
+                config=_EVERY_CHUNK)
         self.root.attrs.update({"format": FORMAT, "format_version": FORMAT_VERSION,
                                 "sensors": sensors, "rows": 0, **attrs})
 
@@ -84,7 +87,7 @@ class RecordingStore:
                     f"{self.path}: {spec.name} is {arr.dtype} {arr.shape[1:]} per sample, "
                     f"this pipeline's is {spec.dtype} {spec.shape}; give another path or "
                     "if_exists = 'replace'")
-            self.arrays[spec.name] = arr
+            self.arrays[spec.name] = arr.with_config(_EVERY_CHUNK)
         if int(a.get("sensors", sensors)) != sensors:
             raise RecordingError(f"{self.path}: recorded with {a.get('sensors')} sensors, "
                                  f"this table has {sensors}")
@@ -123,6 +126,11 @@ def committed_rows(root: Any) -> int:
         return rows
     return min((a.shape[0] for _, a in root.arrays() if a.ndim and a.metadata.dimension_names
                 and a.metadata.dimension_names[0] == "time"), default=0)
+
+
+#: every chunk is stored, also one that is all fill value (a status chunk of clean samples):
+#: a reader then knows an absent chunk was lost (``quatd.offline.zarr_store``)
+_EVERY_CHUNK = {"write_empty_chunks": True}
 
 
 def _channel_attrs(spec: ChannelSpec) -> dict[str, Any]:

@@ -1,0 +1,168 @@
+"""Issue 31, findings 5, 7 and 10 (offline files, the rigid-body geometry, the residual
+limit, CAN logs): each through the command the user runs (``quatd correct``, ``replay``,
+``doctor``, ``check-config`` or a real ``quatd run``), each failing on the code before the
+fix.  Commands on a hostile file run in a subprocess with a timeout and an address-space
+limit, so a regression fails fast instead of eating the machine."""
+
+from __future__ import annotations
+
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from tests.helpers import run_config
+
+ROOT = Path(__file__).resolve().parent.parent
+#: the address space a command on a hostile file may take (the unfixed reader of a store
+#: whose metadata said 10^12 rows grew past 5.9 GB; a sound run takes well under 1.5 GB)
+MEMORY = 3 << 30
+RATE = 1024.0
+
+
+def quatd(*args: str, timeout: float = 120.0, memory: int = MEMORY
+          ) -> tuple[subprocess.CompletedProcess, float]:
+    """``quatd ARGS`` in a subprocess limited to ``memory`` bytes of address space and
+    ``timeout`` seconds (killed then, which fails the test); the result and its seconds."""
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
+
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", *args], cwd=ROOT,
+                       capture_output=True, text=True, timeout=timeout, preexec_fn=limit)
+    return r, time.monotonic() - t0
+
+
+# -- finding 7: lying Zarr metadata --------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> dict:
+    """8 s of a 2-sensor table at 1024 Hz recorded by the record sink (chunks of 2048
+    rows: 4 chunks), its configuration, and what ``quatd correct`` makes of it."""
+    tmp = tmp_path_factory.mktemp("rec")
+    rec = tmp / "rec.zarr"
+    table = {"sensors": 2, "block_size": 64, "sample_rate_hz": RATE, "gravity": 1.0}
+    data = {"table": table,
+            "source": [{"driver": "sim", "realtime": False, "duration_s": 8.0,
+                        "gravity": 1.0, "profile": "random", "rotation_f_high_hz": 2.0}],
+            "sink": [{"driver": "memory"},
+                     {"driver": "record", "path": str(rec), "chunk": 2048, "queue_s": 60.0}]}
+    _, live = run_config(data)
+    assert len(live["seq"]) == 8192
+    config = tmp / "q.toml"
+    config.write_text(
+        f"[table]\nsensors = 2\nblock_size = 64\nsample_rate_hz = {RATE}\ngravity = 1.0\n"
+        f"[daemon]\ncontrol_socket = \"{tmp / 'q.ctl'}\"\n"
+        "[[source]]\ndriver = \"sim\"\n[[sink]]\ndriver = \"memory\"\n")
+    r, _ = quatd("correct", str(rec), "-o", str(tmp / "ref"), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    return {"rec": rec, "config": config, "ref": xr.open_zarr(tmp / "ref" / "rec.zarr"),
+            "rows": 8192}
+
+
+def _lie(src: Path, dst: Path, rows: int | None = None, committed: int | None = None,
+         drop: str | None = None, version: int | None = None) -> Path:
+    """A copy of recording ``src``: every time array's metadata saying ``rows``, the
+    ``rows`` attribute saying ``committed``, chunk file ``drop`` (``seq/c/1``) gone,
+    ``format_version`` set; the consolidated copy of the metadata left out (a reader
+    would otherwise be told the truth by it)."""
+    shutil.copytree(src, dst)
+    root = json.loads((dst / "zarr.json").read_text())
+    root.pop("consolidated_metadata", None)
+    if committed is not None:
+        root["attributes"]["rows"] = committed
+    if version is not None:
+        root["attributes"]["format_version"] = version
+    (dst / "zarr.json").write_text(json.dumps(root))
+    if rows is not None:
+        for meta in dst.glob("*/zarr.json"):
+            m = json.loads(meta.read_text())
+            if (m.get("dimension_names") or [None])[0] == "time":
+                m["shape"][0] = rows
+                meta.write_text(json.dumps(m))
+    if drop is not None:
+        (dst / drop).unlink()
+    return dst
+
+
+def test_metadata_saying_1e12_rows_reads_the_committed_rows_fast(recording, tmp_path):
+    """Before: 40-60 s and RSS past 5.9 GB (here: out of address space, exit 2 "not a
+    readable Zarr store ()").  Now: the committed rows, said, in seconds, bit-equal."""
+    huge = _lie(recording["rec"], tmp_path / "huge.zarr", rows=10**12)
+    r, took = quatd("correct", str(huge), "-o", str(tmp_path / "out"), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "read the 8192 rows the recording committed" in r.stderr
+    assert took < 60
+    out, ref = xr.open_zarr(tmp_path / "out" / "huge.zarr"), recording["ref"]
+    assert out.sizes["time"] == recording["rows"]
+    for name in ("world", "status", "seq", "t"):
+        assert np.array_equal(out[name].values, ref[name].values, equal_nan=True), name
+    r, took = quatd("replay", str(huge), "--config", str(recording["config"]), "--speed",
+                    "0", "--record", str(tmp_path / "again.zarr"))
+    assert r.returncode == 0, r.stderr
+    again = xr.open_zarr(tmp_path / "again.zarr")
+    assert np.array_equal(again["seq"].values, ref["seq"].values)
+    assert np.array_equal(again["world"].values, ref["world"].values, equal_nan=True)
+    r, took = quatd("doctor", str(huge), "--config", str(recording["config"]))
+    assert r.returncode == 0 and "verdict: consistent" in r.stdout, r.stdout + r.stderr
+    assert took < 60
+
+
+def test_metadata_saying_twice_the_rows_invents_none(recording, tmp_path):
+    """Before: 8192 invented rows (NaN, flagged), exit 0.  Now: the committed 8192."""
+    twice = _lie(recording["rec"], tmp_path / "twice.zarr", rows=2 * recording["rows"])
+    r, _ = quatd("correct", str(twice), "-o", str(tmp_path / "out"), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    out = xr.open_zarr(tmp_path / "out" / "twice.zarr")
+    assert out.sizes["time"] == recording["rows"]
+    assert np.array_equal(out["world"].values, recording["ref"]["world"].values)
+
+
+@pytest.mark.parametrize("command", ["correct", "replay", "doctor"])
+def test_a_missing_seq_chunk_exits_2_naming_it(recording, tmp_path, command):
+    """Before: 2048 rows of seq 0 with status 0, exit 0."""
+    miss = _lie(recording["rec"], tmp_path / "miss.zarr", drop="seq/c/1")
+    args = {"correct": ["-o", str(tmp_path / "out"), "--no-progress"],
+            "replay": ["--config", str(recording["config"]), "--speed", "0", "--record",
+                       str(tmp_path / "again.zarr")],
+            "doctor": ["--config", str(recording["config"])]}[command]
+    r, _ = quatd(command, str(miss), *args)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "miss.zarr: array 'seq' chunk 1 (rows 2048..4095) is missing: no file seq/c/1" \
+        in r.stderr, r.stderr
+    assert not (tmp_path / "again.zarr").exists()
+    assert not (tmp_path / "out" / "miss.zarr.done").exists()
+
+
+def test_rows_attribute_saying_more_than_the_chunks_hold_is_refused(recording, tmp_path):
+    """The commit cannot vouch for rows whose chunks are not there (every array's shape
+    and the rows attribute saying 10^12): exit 2 naming the first chunk missing."""
+    lie = _lie(recording["rec"], tmp_path / "rows.zarr", rows=10**12, committed=10**12)
+    r, took = quatd("correct", str(lie), "-o", str(tmp_path / "out"), "--no-progress")
+    assert r.returncode == 2 and "chunk 4 (rows 8192..10239) is missing" in r.stderr, \
+        r.stderr
+    assert took < 60
+
+
+def test_a_missing_status_chunk_is_a_loss_in_a_recording_that_stores_every_chunk(
+        recording, tmp_path):
+    """A status chunk read as 0 would publish its rows as clean.  A recording of format
+    version 2 stores every chunk (also all-zero status), so an absent one is refused; one
+    of version 1 (whose writer left all-zero chunks out) is read as 0, and said."""
+    r, _ = quatd("correct", str(_lie(recording["rec"], tmp_path / "v2.zarr",
+                                     drop="status/c/2")), "-o", str(tmp_path / "o2"),
+                 "--no-progress")
+    assert r.returncode == 2 and "array 'status' chunk 2 (rows 4096..6143) is missing" \
+        in r.stderr, r.stderr
+    old = _lie(recording["rec"], tmp_path / "v1.zarr", drop="status/c/2", version=1)
+    r, _ = quatd("correct", str(old), "-o", str(tmp_path / "o1"), "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert "array 'status': chunk(s) 2 not stored, read as 0" in r.stderr
