@@ -166,3 +166,20 @@ def test_a_missing_status_chunk_is_a_loss_in_a_recording_that_stores_every_chunk
     r, _ = quatd("correct", str(old), "-o", str(tmp_path / "o1"), "--no-progress")
     assert r.returncode == 0, r.stderr
     assert "array 'status': chunk(s) 2 not stored, read as 0" in r.stderr
+
+
+def test_recording_onto_a_store_whose_metadata_lies_appends_after_the_commit(recording,
+                                                                            tmp_path):
+    """``quatd record`` appending to the store whose shapes say 10^12 rows: before, the
+    writer's resize walked every chunk the shape names (out of memory, nothing recorded).
+    Now the append starts at the commit, the recorded rows kept."""
+    huge = _lie(recording["rec"], tmp_path / "huge.zarr", rows=10**12)
+    r, took = quatd("record", "--config", str(recording["config"]), "--out", str(huge),
+                    "--seconds", "1")
+    assert r.returncode == 0, r.stderr
+    ds = xr.open_zarr(huge, consolidated=False)
+    rows = json.loads((huge / "zarr.json").read_text())["attributes"]["rows"]
+    assert recording["rows"] < rows == ds.sizes["time"] < recording["rows"] + 4 * RATE
+    assert np.array_equal(ds["seq"].values[:recording["rows"]],
+                          recording["ref"]["seq"].values)
+    assert took < 60

@@ -72,6 +72,9 @@ class RecordingStore:
                                 "sensors": sensors, "rows": 0, **attrs})
 
     def _reopen(self, sensors: int) -> None:
+        import zarr
+        from zarr.core.sync import sync
+
         a = self.root.attrs
         if a.get("format") != FORMAT:
             raise RecordingError(f"{self.path}: not a quatd recording (format "
@@ -91,10 +94,22 @@ class RecordingStore:
         if int(a.get("sensors", sensors)) != sensors:
             raise RecordingError(f"{self.path}: recorded with {a.get('sensors')} sensors, "
                                  f"this table has {sensors}")
-        rows = committed_rows(self.root)
-        for arr in self.arrays.values():  # an interrupted append: back to the committed
+        from quatd.offline.zarr_store import StoreError, bounds
+
+        try:  # the commit and the chunk files, before any shape is believed
+            rows = bounds(self.path, zarr.open_group(self.path, mode="r",
+                                                     use_consolidated=False), FORMAT).rows
+        except StoreError as exc:
+            raise RecordingError(f"cannot append: {exc}") from None
+        for name, arr in self.arrays.items():  # an interrupted append: back to the commit
             if arr.shape[0] != rows:
-                arr.resize((rows, *arr.shape[1:]))
+                # the chunks past the commit are left where they are (deleting them walks
+                # every chunk the old shape names: 10^12 rows of lying metadata); appended
+                # rows overwrite them, and nothing past the shape is ever read
+                sync(arr.async_array.resize((rows, *arr.shape[1:]),
+                                            delete_outside_chunks=False))
+                self.arrays[name] = zarr.open_group(self.path, mode="r+")[name].with_config(
+                    _EVERY_CHUNK)
 
     def append(self, columns: Mapping[str, np.ndarray], n: int) -> None:
         """Append the first ``n`` rows of each channel's array in ``columns``."""
