@@ -183,3 +183,179 @@ def test_recording_onto_a_store_whose_metadata_lies_appends_after_the_commit(rec
     assert np.array_equal(ds["seq"].values[:recording["rows"]],
                           recording["ref"]["seq"].values)
     assert took < 60
+
+
+# -- finding 10: unclear errors (offline files, -o) -------------------------------------------
+
+N = 40
+_COLS = ["accel.0.x", "accel.0.y", "accel.0.z", "attitude.roll", "attitude.pitch",
+         "attitude.yaw"]
+
+
+def _rows(seed: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(N, 1, 3)), rng.uniform(-0.5, 0.5, size=(N, 3))
+
+
+def _csv(path: Path, header: list[str], table: np.ndarray, extra: list[str] | None = None,
+         bom: bool = False) -> Path:
+    lines = [",".join(header + (["status"] if extra else []))]
+    for i, row in enumerate(table):
+        lines.append(",".join([*(f"{v:.17g}" for v in row), *([extra[i]] if extra else [])]))
+    path.write_text(("\ufeff" if bom else "") + "\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _correct(path: Path, out: Path, capsys) -> tuple[int, str]:
+    from quatd.cli import main
+
+    rc = main(["correct", str(path), "-o", str(out), "--no-progress"])
+    return rc, capsys.readouterr().err
+
+
+def test_a_csv_with_a_byte_order_mark_reads_as_without(tmp_path, capsys):
+    """Before: "missing accel.0.x" (the mark was part of the first column's name)."""
+    acc, ang = _rows()
+    table = np.column_stack([acc.reshape(N, -1), ang])
+    rc, err = _correct(_csv(tmp_path / "bom.csv", _COLS, table, bom=True),
+                       tmp_path / "bom.zarr", capsys)
+    assert rc == 0, err
+    rc, err = _correct(_csv(tmp_path / "plain.csv", _COLS, table), tmp_path / "plain.zarr",
+                       capsys)
+    assert rc == 0, err
+    assert np.array_equal(xr.open_zarr(tmp_path / "bom.zarr")["world"].values,
+                          xr.open_zarr(tmp_path / "plain.zarr")["world"].values)
+
+
+@pytest.mark.parametrize(("value", "said"), [("-1", "holds -1"), ("70000", "holds 70000"),
+                                             ("nan", "holds nan"), ("1.5", "holds 1.5")])
+def test_a_csv_status_that_is_no_16_bit_word_is_refused(tmp_path, capsys, value, said):
+    """Before: -1, 70000 and NaN became 65535, 4464 and 0 (a clean sample), silently."""
+    acc, ang = _rows()
+    st = ["0"] * N
+    st[7] = value
+    rc, err = _correct(_csv(tmp_path / "st.csv", _COLS, np.column_stack(
+        [acc.reshape(N, -1), ang]), st), tmp_path / "st.zarr", capsys)
+    assert rc == 2
+    assert f"st.csv: status: column 'status' line 9 {said}, expected an integer 0..65535" \
+        in err, err
+    st[7] = "16"  # a word that is one: kept
+    rc, err = _correct(_csv(tmp_path / "ok.csv", _COLS, np.column_stack(
+        [acc.reshape(N, -1), ang]), st), tmp_path / "ok.zarr", capsys)
+    assert rc == 0, err
+    assert xr.open_zarr(tmp_path / "ok.zarr")["status"].values[7] == 16
+
+
+def _h5(path: Path, accel: np.ndarray, units: object = None) -> Path:
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        f["accel"] = accel
+        f["angles"] = _rows()[1]
+        if units is not None:
+            f["angles"].attrs["units"] = units
+    return path
+
+
+def _mat73(path: Path, build) -> Path:
+    """A MATLAB v7.3 file (HDF5 behind a 512-byte MATLAB header) made by ``build(f)``."""
+    import h5py
+
+    with h5py.File(path, "w", userblock_size=512) as f:
+        f["angles"] = _rows()[1].T
+        build(f)
+    with path.open("r+b") as fh:
+        fh.write(b"MATLAB 7.3 MAT-file, HDF5 schema 1.00 .".ljust(116, b" ") + b"\x00" * 8
+                 + b"\x00\x02IM")
+    return path
+
+
+def _struct73(f) -> None:
+    g = f.create_group("accel")
+    g.attrs["MATLAB_class"] = np.bytes_("struct")
+    g["x"] = np.zeros((1, N))
+
+
+def _complex73(f) -> None:
+    f["accel"] = np.zeros((3, 1, N), dtype=[("real", "<f8"), ("imag", "<f8")])
+
+
+def _mat(path: Path, accel: object) -> Path:
+    import scipy.io
+
+    scipy.io.savemat(path, {"accel": accel, "angles": _rows()[1]})
+    return path
+
+
+def _cell() -> np.ndarray:
+    c = np.empty((1, 2), dtype=object)
+    c[0, 0] = c[0, 1] = _rows()[0]
+    return c
+
+
+HOSTILE = {
+    "zero sensors (HDF5)": (lambda p: _h5(p / "z.h5", np.zeros((N, 0, 3))),
+                            "z.h5: accel: shape (40, 0, 3): no sensors"),
+    "units a list of text (HDF5)": (
+        lambda p: _h5(p / "u.h5", _rows()[0], np.array([b"rad", b"deg"])),
+        "u.h5: attitude: dataset 'angles' has a units attribute ['rad', 'deg'], expected "
+        "'rad' or 'deg'"),
+    "units a list of numbers (HDF5)": (
+        lambda p: _h5(p / "v.h5", _rows()[0], np.array([1.0, 2.0])),
+        "v.h5: attitude: dataset 'angles' has a units attribute [1.0, 2.0]"),
+    "complex accel (.mat v5)": (lambda p: _mat(p / "c.mat", _rows()[0].astype(complex)),
+                                "c.mat: accel: variable 'accel' is complex (complex128), "
+                                "expected an array of real numbers"),
+    "cell accel (.mat v5)": (lambda p: _mat(p / "cell.mat", _cell()),
+                             "cell.mat: accel: variable 'accel' is a cell array, expected "
+                             "an array of real numbers"),
+    "struct accel (.mat v5)": (lambda p: _mat(p / "s.mat", {"x": np.zeros(N)}),
+                               "s.mat: accel: variable 'accel' is a struct (fields x)"),
+    "struct accel (.mat v7.3)": (lambda p: _mat73(p / "s73.mat", _struct73),
+                                 "s73.mat: accel: dataset 'accel' is a struct"),
+    "complex accel (.mat v7.3)": (lambda p: _mat73(p / "c73.mat", _complex73),
+                                  "c73.mat: accel: dataset 'accel' is complex"),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_hostile_files_say_what_is_wrong_in_one_line(tmp_path, capsys, case):
+    """Before: tracebacks (0 sensors, a non-scalar units attribute) or "no variable
+    'accel'" for an accel that is there (complex, cell, struct)."""
+    build, said = HOSTILE[case]
+    rc, err = _correct(build(tmp_path), tmp_path / "out", capsys)
+    assert rc == 2 and said in err, err
+    assert len(err.strip().splitlines()) == 1, err
+
+
+def _without_dac_override() -> None:
+    """In the child: no CAP_DAC_OVERRIDE / CAP_DAC_READ_SEARCH across its exec, so a root
+    test run meets a read-only folder as any user does (a no-op for other users)."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    for cap in (1, 2):
+        libc.prctl(24, cap, 0, 0, 0)  # PR_CAPBSET_DROP
+
+
+def test_correct_o_at_a_file_or_a_read_only_folder_is_one_line_exit_2(tmp_path):
+    """Before: tracebacks (NotADirectoryError, PermissionError)."""
+    acc, ang = _rows()
+    src = _csv(tmp_path / "in.csv", _COLS, np.column_stack([acc.reshape(N, -1), ang]))
+    (tmp_path / "afile").write_text("x")
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    cases = {str(tmp_path / "afile"): "-o: " + str(tmp_path / "afile") + " is a file, not a "
+             "folder",
+             str(tmp_path / "afile" / "x.zarr"): "is a file, not a folder",
+             str(ro): f"-o: cannot write {ro / 'in.zarr'}: Permission denied",
+             str(ro / "sub"): f"-o: cannot write {ro / 'sub' / 'in.zarr'}: Permission denied",
+             str(ro / "x.h5"): f"-o: cannot write {ro / 'x.h5'}: Permission denied"}
+    for out, said in cases.items():
+        r = subprocess.run([sys.executable, "-m", "quatd.cli", "correct", str(src), "-o", out,
+                            "--no-progress"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=120, preexec_fn=_without_dac_override)
+        assert r.returncode == 2, (out, r.stderr)
+        assert said in r.stderr and "Traceback" not in r.stderr, (out, r.stderr)
+    assert not list(ro.iterdir())

@@ -15,6 +15,7 @@ cluster of ``workers`` processes, or an existing Dask distributed scheduler at `
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import math
@@ -221,28 +222,59 @@ def correct_one(job: Job, src: Path, dst: Path, kind: str,
     out.attrs = {k: v if isinstance(v, (str, int, float, bool)) else json.dumps(v)
                  for k, v in out.attrs.items()}
     tmp = dst.with_name(dst.name + ".partial")
-    _remove(tmp)
     marker = marker_of(dst)
-    marker.unlink(missing_ok=True)  # an output being replaced is no longer complete
-    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        _remove(tmp)
+        marker.unlink(missing_ok=True)  # an output being replaced is no longer complete
+        dst.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return Outcome(src, dst, "input-error", _unwritable(dst, exc))
     try:
         write_output(out, tmp, kind, compute)
     except Exception as exc:
-        _remove(tmp)
+        with contextlib.suppress(OSError):
+            _remove(tmp)
+        if isinstance(exc, OSError) and exc.errno in _NOT_WRITABLE:
+            return Outcome(src, dst, "input-error", _unwritable(dst, exc))
         if src.suffix.lower() == ".zarr":
             where = damaged_chunk(src)
             if where:
                 return Outcome(src, dst, "input-error", where)
         state = "input-error" if isinstance(exc, (InputError, DatasetError)) else "failed"
         return Outcome(src, dst, state, f"{src}: {type(exc).__name__}: {exc}")
-    _remove(dst)
-    tmp.rename(dst)
     samples = int(out.sizes["time"])
     seconds = time.perf_counter() - t0
-    marker.write_text(json.dumps({"input": str(src), "output": str(dst), "format": kind,
-                                  "samples": samples, "seconds": round(seconds, 3),
-                                  "quatd_version": out.attrs["quatd_version"]}) + "\n")
+    try:
+        _remove(dst)
+        tmp.rename(dst)
+        marker.write_text(json.dumps({"input": str(src), "output": str(dst), "format": kind,
+                                      "samples": samples, "seconds": round(seconds, 3),
+                                      "quatd_version": out.attrs["quatd_version"]}) + "\n")
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            _remove(tmp)
+        if exc.errno in _NOT_WRITABLE:
+            return Outcome(src, dst, "input-error", _unwritable(dst, exc))
+        return Outcome(src, dst, "failed", f"{dst}: cannot be put in place: {exc}")
     return Outcome(src, dst, "done", "", samples, seconds)
+
+
+#: why an output cannot be written that is the -o argument's (exit 2), not a failure
+_NOT_WRITABLE = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EEXIST,
+                 errno.EISDIR}
+
+
+def _unwritable(dst: Path, exc: OSError) -> str:
+    """Why ``dst`` cannot be written, naming the -o place at fault."""
+    for above in [dst.parent, *dst.parent.parents]:
+        if above.exists():
+            if not above.is_dir():
+                return (f"-o: {above} is a file, not a folder: {dst} cannot be written there "
+                        "(give a folder, or one input and an output name ending .zarr, .h5 "
+                        "or .csv)")
+            break
+    said = os.strerror(exc.errno) if exc.errno else str(exc)
+    return f"-o: cannot write {dst}: {said} ({exc.filename or dst})"
 
 
 def settings(job: Job, ds: Any) -> tuple[str, Any, float, float, float]:

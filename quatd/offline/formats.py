@@ -96,8 +96,16 @@ class _Arrays:
         self.path, self.names, self.shape, self.dtype, self.get = path, names, shape, dtype, get
         self.attrs = attrs or (lambda _name: {})
         self.what = what
+        #: names that are there but hold no numbers, and what they hold instead (a MATLAB
+        #: cell or struct, complex numbers)
+        self.refused: dict[str, str] = {}
+        #: a CSV's line number of its first row (messages name the line)
+        self.first_line = 0
 
     def need(self, name: str, key: str) -> None:
+        if name in self.refused:
+            raise InputError(f"{self.path}: {key}: {self.what} {name!r} is "
+                             f"{self.refused[name]}, expected an array of real numbers")
         if name not in self.names:
             listed = ", ".join(self.names[:20]) or "none"
             raise InputError(f"{self.path}: {key}: no {self.what} {name!r} (the file has "
@@ -135,20 +143,42 @@ def _h5_arrays(path: Path, transpose: bool = False) -> _Arrays:
     except OSError as exc:
         raise InputError(f"{path}: not a readable HDF5 file ({exc})") from None
     found: dict[str, tuple[tuple, np.dtype, dict]] = {}
+    refused: dict[str, str] = {}
     with f:
         def visit(name: str, obj: object) -> None:
-            if isinstance(obj, h5py.Dataset) and not name.startswith("#"):
-                shape = tuple(reversed(obj.shape)) if transpose else tuple(obj.shape)
-                found[name] = (shape, obj.dtype, {k: _attr(v) for k, v in obj.attrs.items()})
+            if name.startswith("#"):
+                return
+            cls = obj.attrs.get("MATLAB_class")
+            cls = cls.decode(errors="replace") if isinstance(cls, bytes) else cls
+            if isinstance(obj, h5py.Group):
+                refused[name] = ("a struct" if cls == "struct" else "a group (of "
+                                 f"{', '.join(obj.keys()) or 'nothing'}), not a dataset")
+            elif isinstance(obj, h5py.Dataset):
+                if cls == "cell" or obj.dtype.kind == "O":
+                    refused[name] = "a cell array" if cls == "cell" else "object references"
+                elif obj.dtype.names and set(obj.dtype.names) == {"real", "imag"}:
+                    refused[name] = "complex"
+                else:
+                    shape = tuple(reversed(obj.shape)) if transpose else tuple(obj.shape)
+                    found[name] = (shape, obj.dtype, {k: _attr(v)
+                                                      for k, v in obj.attrs.items()})
         f.visititems(visit)
-    return _Arrays(path, list(found), lambda n: found[n][0], lambda n: found[n][1],
-                   lambda n: da.from_array(_H5Slice(path, n, *found[n][:2], transpose),
-                                           chunks=(_ROWS, *found[n][0][1:])),
-                   lambda n: found[n][2])
+    out = _Arrays(path, list(found), lambda n: found[n][0], lambda n: found[n][1],
+                  lambda n: da.from_array(_H5Slice(path, n, *found[n][:2], transpose),
+                                          chunks=(_ROWS, *found[n][0][1:])),
+                  lambda n: found[n][2])
+    out.refused = refused
+    return out
 
 
 def _attr(v: Any) -> Any:
-    return v.decode() if isinstance(v, bytes) else v.item() if hasattr(v, "item") else v
+    """An HDF5 attribute as a Python value: text decoded, a one-element array its element,
+    a longer array a list (never raised on: a file's attributes are the user's)."""
+    if isinstance(v, bytes):
+        return v.decode(errors="replace")
+    if isinstance(v, np.ndarray):
+        return _attr(v.reshape(-1)[0]) if v.size == 1 else [_attr(x) for x in v.reshape(-1)]
+    return v.item() if hasattr(v, "item") else v
 
 
 #: rows per chunk when a reader chooses (HDF5, CSV, .mat)
@@ -213,16 +243,41 @@ def _mat_arrays(path: Path) -> _Arrays:
         return _h5_arrays(path, transpose=True)
     except Exception as exc:
         raise InputError(f"{path}: not a readable .mat file ({exc})") from None
-    arrays = {k: v for k, v in mat.items() if not k.startswith("__") and isinstance(
-        v, np.ndarray) and v.dtype.kind in "fiub"}
-    return _Arrays(path, list(arrays), lambda n: arrays[n].shape, lambda n: arrays[n].dtype,
-                   lambda n: arrays[n], what="variable")
+    arrays, refused = {}, {}
+    for k, v in mat.items():
+        if k.startswith("__"):
+            continue
+        if isinstance(v, np.ndarray) and v.dtype.kind in "fiub":
+            arrays[k] = v
+        else:
+            refused[k] = _mat_kind(v)
+    out = _Arrays(path, list(arrays), lambda n: arrays[n].shape, lambda n: arrays[n].dtype,
+                  lambda n: arrays[n], what="variable")
+    out.refused = refused
+    return out
+
+
+def _mat_kind(v: Any) -> str:
+    """What a ``.mat`` variable that is no real array is, in MATLAB's words."""
+    if not isinstance(v, np.ndarray):
+        return f"a {type(v).__name__}"
+    if v.dtype.kind == "c":
+        return f"complex ({v.dtype})"
+    if v.dtype.names:
+        return f"a struct (fields {', '.join(v.dtype.names)})"
+    if v.dtype.kind == "O":
+        return "a cell array"
+    if v.dtype.kind in "US":
+        return "text (a char array)"
+    return f"of dtype {v.dtype}"
 
 
 def _csv_arrays(path: Path) -> _Arrays:
     skip = 0  # comment lines (#) before the header
     try:
-        with path.open(encoding="utf-8") as fh:
+        # utf-8-sig: a byte-order mark (spreadsheet exports write one) is not part of the
+        # first column's name
+        with path.open(encoding="utf-8-sig") as fh:
             header = fh.readline()
             while header.startswith("#"):
                 skip += 1
@@ -244,8 +299,10 @@ def _csv_arrays(path: Path) -> _Arrays:
         raise InputError(f"{path}: the header names {len(names)} columns, the rows have "
                          f"{data.shape[1]}")
     cols = {n: data[:, i] for i, n in enumerate(names)}
-    return _Arrays(path, names, lambda n: cols[n].shape, lambda n: cols[n].dtype,
-                   lambda n: cols[n], what="column")
+    arrays = _Arrays(path, names, lambda n: cols[n].shape, lambda n: cols[n].dtype,
+                     lambda n: cols[n], what="column")
+    arrays.first_line = skip + 2
+    return arrays
 
 
 def _column(arrays: _Arrays, name: str, key: str, n: int | None) -> Any:
@@ -327,6 +384,8 @@ def open_input(path: str | Path, mapping: Mapping[str, str] | None = None,
         name = m.get(key, key)
         if name in arrays.names or key in m:
             col = _column(arrays, name, key, n)
+            if kind == "csv" and key in _CSV_INTEGERS:  # CSV holds text: no dtype said it
+                col = _csv_integers(arrays, name, key, col)
             if dtype is not None and arrays.dtype(name) != dtype:
                 if kind != "csv":
                     raise InputError(f"{p}: {key}: {arrays.what} {name!r} has dtype "
@@ -340,6 +399,25 @@ def open_input(path: str | Path, mapping: Mapping[str, str] | None = None,
                 ds[name] = zds[name]
         ds.attrs.update(zds.attrs)
     return ds
+
+
+#: CSV columns that hold integers, and their range: a status word is 16 bits (a value
+#: outside would wrap: -1 to 65535, 70000 to 4464, NaN to 0, a clean sample), a counter
+#: is -1 (none) or more
+_CSV_INTEGERS = {"status": (0, 65535), "seq": (-1, 2**63 - 1)}
+
+
+def _csv_integers(arrays: _Arrays, name: str, key: str, col: np.ndarray) -> np.ndarray:
+    """``col`` as int64 when every value is an integer within ``key``'s range, else
+    ``InputError`` naming the first line that is not."""
+    lo, hi = _CSV_INTEGERS[key]
+    with np.errstate(invalid="ignore"):
+        bad = ~(np.isfinite(col) & (col == np.round(col)) & (col >= lo) & (col <= hi))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError(f"{arrays.path}: {key}: column {name!r} line {arrays.first_line + i} "
+                         f"holds {col[i]:g}, expected an integer {lo}..{hi}")
+    return col.astype(np.int64)
 
 
 def _accel(arrays: _Arrays, m: dict[str, str], kind: str, sensors: int | None) -> Any:
@@ -381,6 +459,8 @@ def _accel(arrays: _Arrays, m: dict[str, str], kind: str, sensors: int | None) -
         _numeric(arrays, name, "accel")
         if arrays.dtype(name) not in (np.float32, np.float64):
             a = a.astype(np.float64)
+    if a.shape[1] == 0:
+        raise InputError(f"{arrays.path}: accel: shape {tuple(a.shape)}: no sensors")
     if sensors is not None and a.shape[1] != sensors:
         raise InputError(f"{arrays.path}: accel: {a.shape[1]} sensors, the configuration's "
                          f"table has {sensors}")
@@ -411,6 +491,9 @@ def _angles(arrays: _Arrays, m: dict[str, str], kind: str, n: int) -> tuple[Any,
                          f"expected ({n}, 3) (roll, pitch, yaw per sample)")
     _numeric(arrays, name, "attitude")
     units = arrays.attrs(name).get("units")
+    if units is not None and not isinstance(units, str):
+        raise InputError(f"{arrays.path}: attitude: {arrays.what} {name!r} has a units "
+                         f"attribute {units!r}, expected 'rad' or 'deg'")
     return arrays.get(name), units
 
 
