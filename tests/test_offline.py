@@ -245,6 +245,7 @@ def test_resume_skips_what_is_done_and_overwrite_replaces(tmp_path: Path, capsys
     assert (out / "run_csv.zarr.done").stat().st_mtime_ns != mtime
 
 
+@pytest.mark.process
 def test_a_distributed_cluster_gives_the_same_output(tmp_path: Path) -> None:
     from distributed import LocalCluster
 

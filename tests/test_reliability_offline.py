@@ -93,6 +93,7 @@ def _lie(src: Path, dst: Path, rows: int | None = None, committed: int | None = 
     return dst
 
 
+@pytest.mark.process
 def test_metadata_saying_1e12_rows_reads_the_committed_rows_fast(recording, tmp_path):
     """Before: 40-60 s and RSS past 5.9 GB (here: out of address space, exit 2 "not a
     readable Zarr store ()").  Now: the committed rows, said, in seconds, bit-equal."""
@@ -116,6 +117,7 @@ def test_metadata_saying_1e12_rows_reads_the_committed_rows_fast(recording, tmp_
     assert took < 60
 
 
+@pytest.mark.process
 def test_metadata_saying_twice_the_rows_invents_none(recording, tmp_path):
     """Before: 8192 invented rows (NaN, flagged), exit 0.  Now: the committed 8192."""
     twice = _lie(recording["rec"], tmp_path / "twice.zarr", rows=2 * recording["rows"])
@@ -126,6 +128,7 @@ def test_metadata_saying_twice_the_rows_invents_none(recording, tmp_path):
     assert np.array_equal(out["world"].values, recording["ref"]["world"].values)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("command", ["correct", "replay", "doctor"])
 def test_a_missing_seq_chunk_exits_2_naming_it(recording, tmp_path, command):
     """Before: 2048 rows of seq 0 with status 0, exit 0."""
@@ -142,6 +145,7 @@ def test_a_missing_seq_chunk_exits_2_naming_it(recording, tmp_path, command):
     assert not (tmp_path / "out" / "miss.zarr.done").exists()
 
 
+@pytest.mark.process
 def test_rows_attribute_saying_more_than_the_chunks_hold_is_refused(recording, tmp_path):
     """The commit cannot vouch for rows whose chunks are not there (every array's shape
     and the rows attribute saying 10^12): exit 2 naming the first chunk missing."""
@@ -152,6 +156,7 @@ def test_rows_attribute_saying_more_than_the_chunks_hold_is_refused(recording, t
     assert took < 60
 
 
+@pytest.mark.process
 def test_a_missing_status_chunk_is_a_loss_in_a_recording_that_stores_every_chunk(
         recording, tmp_path):
     """A status chunk read as 0 would publish its rows as clean.  A recording of format
@@ -168,6 +173,7 @@ def test_a_missing_status_chunk_is_a_loss_in_a_recording_that_stores_every_chunk
     assert "array 'status': chunk(s) 2 not stored, read as 0" in r.stderr
 
 
+@pytest.mark.process
 def test_recording_onto_a_store_whose_metadata_lies_appends_after_the_commit(recording,
                                                                             tmp_path):
     """``quatd record`` appending to the store whose shapes say 10^12 rows: before, the
@@ -338,6 +344,7 @@ def _without_dac_override() -> None:
         libc.prctl(24, cap, 0, 0, 0)  # PR_CAPBSET_DROP
 
 
+@pytest.mark.process
 def test_correct_o_at_a_file_or_a_read_only_folder_is_one_line_exit_2(tmp_path):
     """Before: tracebacks (NotADirectoryError, PermissionError)."""
     acc, ang = _rows()

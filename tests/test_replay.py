@@ -31,6 +31,7 @@ def _config(tmp: Path, data: dict) -> Path:
     return path
 
 
+@pytest.mark.process
 def test_a_recording_replays_to_what_was_published_bit_for_bit(tmp_path: Path) -> None:
     data = {"table": {"sensors": 4, "block_size": 64, "sample_rate_hz": 4096.0,
                       "angle_units": "rad", "mount": [{"euler_deg": [0, 0, 90 * m]}
@@ -104,6 +105,7 @@ def _write_log(path: Path, data: dict, seconds: float, foreign: bool) -> dict:
     return truth
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("suffix", [".blf", ".log"])
 def test_a_can_log_replays_to_the_simulators_truth(tmp_path: Path, multicast_on_loopback,
                                                     suffix: str, capsys) -> None:
@@ -141,6 +143,7 @@ def test_a_can_log_of_only_foreign_frames_is_refused_naming_them(tmp_path: Path,
     assert "0x7A0" in err
 
 
+@pytest.mark.process
 def test_record_with_a_capture_then_replay_the_capture_bit_for_bit(
         tmp_path: Path, multicast_on_loopback) -> None:
     """The round trip: a live CAN run recorded (Zarr) and captured (BLF, python-can's
@@ -216,6 +219,7 @@ def test_record_with_a_capture_then_replay_the_capture_bit_for_bit(
     assert np.array_equal(rep["accel"].values, rec["accel"].values, equal_nan=True)
 
 
+@pytest.mark.process
 def test_the_bench_driven_by_a_recording_compares_with_its_world(tmp_path: Path) -> None:
     """``quatd bench hil --replay``: the bench's controller sends a recording's samples
     (here a world-order, mounted, gravity-removed table) and the daemon, run with the
