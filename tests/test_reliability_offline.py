@@ -366,3 +366,38 @@ def test_correct_o_at_a_file_or_a_read_only_folder_is_one_line_exit_2(tmp_path):
         assert r.returncode == 2, (out, r.stderr)
         assert said in r.stderr and "Traceback" not in r.stderr, (out, r.stderr)
     assert not list(ro.iterdir())
+
+
+@pytest.mark.process
+def test_a_can_log_with_remote_frames_of_an_input_id_says_what_they_were(
+        tmp_path, multicast_on_loopback, capfd):
+    """Before: "skipped N frames of ids no input layout has: 0x110 (N)" for remote frames
+    of the input id 0x110.  Now the remote frames are said as such, the warning about
+    foreign ids names only foreign ids, and every data frame is replayed."""
+    import can
+
+    from quatd.cli import main
+    from tests.test_replay import _classic, _write_log
+
+    _, config = _classic(tmp_path)
+    plain = tmp_path / "plain.blf"
+    truth = _write_log(plain, _classic(tmp_path)[0], 1.0, foreign=False)
+    log = tmp_path / "remote.blf"
+    with can.Logger(str(log)) as logger:
+        for i, msg in enumerate(can.LogReader(str(plain))):
+            logger(msg)
+            if i % 40 == 0:  # the controller asked for sensor 0's frame, and a foreign id
+                logger(can.Message(timestamp=msg.timestamp, arbitration_id=0x110,
+                                   is_remote_frame=True, dlc=8, is_extended_id=False))
+                logger(can.Message(timestamp=msg.timestamp, arbitration_id=0x7A0,
+                                   data=b"\x01"))
+    capfd.readouterr()
+    out = tmp_path / "out.zarr"
+    assert main(["replay", str(log), "--config", str(config), "--record", str(out),
+                 "--speed", "2"]) == 0
+    err = capfd.readouterr().err
+    assert np.array_equal(xr.open_zarr(out)["seq"].values, np.arange(len(truth["angles"])))
+    assert "remote frames (requests for data, carrying none) of an input layout's id: " \
+        "0x110" in err, err
+    said = [line for line in err.splitlines() if "no input layout has" in line]
+    assert said and all("0x110" not in line and "0x7A0" in line for line in said), said

@@ -128,6 +128,7 @@ def test_a_can_log_replays_to_the_simulators_truth(tmp_path: Path, multicast_on_
     assert np.array_equal(off["world"].values, ds["world"].values, equal_nan=True)
 
 
+@pytest.mark.process
 def test_a_can_log_of_only_foreign_frames_is_refused_naming_them(tmp_path: Path,
                                                                  multicast_on_loopback,
                                                                  capfd) -> None:
@@ -139,7 +140,7 @@ def test_a_can_log_of_only_foreign_frames_is_refused_naming_them(tmp_path: Path,
                                data=b"\x00" * 8))
     assert main(["replay", str(log), "--config", str(config), "--speed", "0"]) == 2
     err = capfd.readouterr().err
-    assert "other.blf: no frame of the configured input layouts" in err, err
+    assert "other.blf: no data frame of the configured input layouts" in err, err
     assert "0x7A0" in err
 
 
