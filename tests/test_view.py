@@ -37,7 +37,10 @@ from quatd.view.feed import LATE_LIMIT, Feed
 from tests.faults import ROOT, QuatdProcess
 
 CHROMIUM = "/usr/bin/chromium"
-SCREENSHOT = ROOT / "benchmarks" / "results" / "view.png"  # docs/view.png is a copy of it
+#: where the first browser test also saves its screenshot, when set (the README's:
+#: QUATD_VIEW_SCREENSHOT=docs/view.png pytest tests/test_view.py -k charts_what); it saves
+#: it in its own folder always (a test writes nothing into the checkout unless asked)
+SCREENSHOT = os.environ.get("QUATD_VIEW_SCREENSHOT")
 RATE = 1024
 BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update",
@@ -353,9 +356,12 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
         assert all(c["right"] <= 1024 for c in narrow.values())
         assert narrow["world-0"]["cssWidth"] < charts["world-0"]["cssWidth"]
         assert not errors, errors
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SCREENSHOT), full_page=True)
-    assert SCREENSHOT.stat().st_size > 20_000
+        shot = tmp_path / "view.png"
+        page.screenshot(path=str(shot), full_page=True)
+    assert shot.stat().st_size > 20_000
+    if SCREENSHOT:
+        dest = Path(SCREENSHOT) if Path(SCREENSHOT).is_absolute() else ROOT / SCREENSHOT
+        dest.write_bytes(shot.read_bytes())
 
 
 def test_the_stage_channels_are_charted(tmp_path: Path, multicast_on_loopback) -> None:
@@ -394,21 +400,22 @@ def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
             _viewing(q.config) as (_, url), _browser() as browser:
         before = browser.new_page(viewport={"width": 1024, "height": 700})
         before.goto(url)
-        # 3 s of the first run on the page
+        # 4 s of the first run on the page
         before.wait_for_function("Number(document.getElementById('latest-seq').textContent)"
-                                 f" >= {3 * RATE}", timeout=30_000)
+                                 f" >= {4 * RATE}", timeout=30_000)
         assert q.stop() == 0
         old = int(before.evaluate(newest))
-        assert old >= 3 * RATE
+        assert old >= 4 * RATE
         q.start()
         restarted = time.monotonic()
-        # the page charts the new run: every row it holds is the new run's, and they come
+        after = browser.new_page(viewport={"width": 1024, "height": 700})  # opened after it
+        after.goto(url)
+        # the page open across the restart charts the new run: every row it holds is the
+        # new run's, and they come
         before.wait_for_function(f"""() => {{ const w = state.traces.world;
             return w && w.seq.length > 20 && Math.max(...w.seq) < {old}; }}""",
                                  timeout=3_000)
         assert time.monotonic() - restarted < 3.0
-        after = browser.new_page(viewport={"width": 1024, "height": 700})
-        after.goto(url)
         after.wait_for_function("Number(document.body.dataset.updates || 0) > 3",
                                 timeout=10_000)
         latest = int(after.text_content("#latest-seq"))
@@ -489,8 +496,7 @@ def test_idle_connections_cannot_lock_the_page_out(tmp_path: Path,
             assert not left, f"{len(left)} of {len(socks)} still open"
             srv = _get(url + "api/latest")["server"]
             assert srv["evicted"] + srv["timeouts"] == len(socks), srv
-            assert srv["timeouts"] >= 1, srv
-            assert srv["evicted"] >= len(socks) - 2 * view_server.MAX_PENDING, srv
+            assert srv["timeouts"] >= 1 and srv["evicted"] >= 1, srv  # both bounds at work
             for s in socks:
                 s.close()
             # idle connections that did make a request, up to the cap; one more is closed

@@ -137,6 +137,7 @@ class ViewServer:
         self.skipped = 0
         self.pushed = 0
         self.gate: ConnectionGate | None = None
+        self.sockets: set[Any] = set()  # the pages' WebSockets, closed at stop
 
     def app(self) -> Any:
         from aiohttp import web
@@ -196,6 +197,7 @@ class ViewServer:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         self.pages += 1
+        self.sockets.add(ws)
         after: dict[str, tuple[int, int]] = {}  # per kind: the (epoch, id) the page has
         loop = asyncio.get_running_loop()
         interval = 1.0 / PUSH_HZ
@@ -228,7 +230,16 @@ class ViewServer:
             pass  # the page went away mid-push
         finally:
             self.pages -= 1
+            self.sockets.discard(ws)
         return ws
+
+    async def close_pages(self) -> None:
+        """Say "going away" to every page (it reconnects to the next view)."""
+        from aiohttp import WSCloseCode
+
+        for ws in list(self.sockets):
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(ws.close(code=WSCloseCode.GOING_AWAY), 1.0)
 
 
 def _static(name: str) -> str:
@@ -333,7 +344,7 @@ async def _run(server: ViewServer, host: str, port: int, seconds: float | None) 
 
     from aiohttp import web
 
-    runner = web.AppRunner(server.app(), access_log=None,
+    runner = web.AppRunner(server.app(), access_log=None, shutdown_timeout=2.0,
                            keepalive_timeout=READ_TIMEOUT_S + 1.0, max_line_size=MAX_LINE,
                            max_field_size=MAX_LINE, max_headers=MAX_HEADERS)
     await runner.setup()
@@ -361,5 +372,6 @@ async def _run(server: ViewServer, host: str, port: int, seconds: float | None) 
         await asyncio.wait_for(stop.wait(), timeout=seconds)
     sweeper.cancel()
     listener.close()
+    await server.close_pages()
     await runner.cleanup()
     return 0

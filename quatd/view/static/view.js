@@ -229,12 +229,13 @@ function charts() {
 }
 
 function histogram(bins, lat) {
-  const lg = document.getElementById("latency").getContext("2d");
-  lg.clearRect(0, 0, 260, 90);
+  const cv = document.getElementById("latency"), lg = cv.getContext("2d");
+  const W = cv.width, span = W - 10;
+  lg.clearRect(0, 0, W, cv.height);
   if (!bins.length) return;
   const lo = Math.log10(bins[0][0]), hi = Math.log10(bins[bins.length - 1][0]) + 0.05;
   const top = Math.max(...bins.map(b => b[1]));
-  const bx = v => 4 + (Math.log10(v) - lo) / (hi - lo || 1) * 250;
+  const bx = v => 4 + (Math.log10(v) - lo) / (hi - lo || 1) * span;
   lg.fillStyle = "#1f77b4";
   for (const [edge, count] of bins) {
     const h = Math.max(1, count / top * 70);
@@ -242,7 +243,9 @@ function histogram(bins, lat) {
   }
   lg.fillStyle = "#222"; lg.font = "10px sans-serif";
   lg.fillText(`${bins[0][0].toFixed(0)} µs`, 2, 88);
-  lg.fillText(`${bins[bins.length - 1][0].toFixed(0)} µs`, 200, 88);
+  lg.textAlign = "right";
+  lg.fillText(`${bins[bins.length - 1][0].toFixed(0)} µs`, W - 2, 88);
+  lg.textAlign = "left";
   for (const [p, col] of [["p50", "#2ca02c"], ["p99", "#d62728"]]) {
     if (lat[p] === undefined) continue;
     lg.fillStyle = col; lg.fillRect(bx(lat[p]), 4, 1, 72); lg.fillText(p, bx(lat[p]) + 2, 12);
