@@ -605,6 +605,18 @@ def test_the_feed_follows_new_runs_late_datagrams_and_time_going_back(tmp_path: 
         settle(90, late=1 + LATE_LIMIT)
         t = feed.update({})["traces"]["world"]["t"]
         assert t[-1] >= 29 * 16 / RATE and np.all(np.diff(t) > 0)
+        # a block without a time: the numbers shown, no row charted, nothing broken
+        clock[0] += 10**7
+        tx.sendto(_datagram(200, np.arange(480, 496), np.full(16, np.nan), clock[0]),
+                  str(path))
+        settle(91, late=1 + LATE_LIMIT)
+        doc = feed.update({})
+        json.dumps(doc, allow_nan=False)  # what a page's JSON.parse takes
+        assert doc["latest"]["seq"] == 495 and doc["traces"]["world"]["t"] == t
+        assert doc["streams"]["errors"] == 0
+        send(201, 496)
+        settle(92, late=1 + LATE_LIMIT)
+        assert feed.update({})["traces"]["world"]["seq"][-1] >= 496
     finally:
         tx.close()
         feed.close()

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from quatd.stream.status import Status
+from quatd.stream.support import throttled
 
 log = logging.getLogger("quatd.view")
 
@@ -144,6 +145,7 @@ class Feed:
         self.last_restart = 0.0  # time.time() of the latest stream that started over
         self.control: dict[str, Any] = {}
         self.control_error = ""
+        self.errors: dict[str, int] = {}
         self.lock = threading.Lock()
         self.stop = threading.Event()
         self.streams: list[_Stream] = []
@@ -195,7 +197,12 @@ class Feed:
         while not self.stop.wait(DRAIN_S):
             for st in self.streams:
                 while (msg := st.sub.recv(0.0)) is not None:
-                    self._take(msg, st)
+                    try:
+                        self._take(msg, st)
+                    except Exception as exc:  # a datagram unlike any seen must not end the view
+                        throttled(log, self.errors, "errors", "udp sink %s: a block the view "
+                                  "could not take (%s: %s), skipped", st.address,
+                                  type(exc).__name__, exc)
 
     def _start_over(self, st: _Stream, why: str) -> None:
         """``st`` started over (``why``: a ``_Stream.counts`` key): its traces are emptied."""
@@ -233,7 +240,8 @@ class Feed:
             st.late_run = 0
             st.last_block, st.last_sent = block, sent
             t_last = float(t[-1])
-            if math.isfinite(t_last):
+            timed = math.isfinite(t_last)
+            if timed:
                 st.last_t = t_last
             st.latest = msg
             st.read_at = time.monotonic()
@@ -247,7 +255,7 @@ class Feed:
                         if b.name:
                             self.status_counts[b.name] += int(np.count_nonzero(status & b))
             # cheap: no array work for a block that opens no new slot
-            if not math.floor(t_last * self.points_per_s) > st.slot:
+            if timed and not math.floor(t_last * self.points_per_s) > st.slot:
                 if world and msg.status.any():
                     st.flag_acc |= int(np.bitwise_or.reduce(msg.status))
                 return
@@ -297,7 +305,8 @@ class Feed:
         b = self.owner["body"].latest if "body" in self.owner else None
         if w is not None:
             n = len(w.seq)
-            out.update(seq=int(w.seq[-1]), t=float(w.t[-1]), status=int(w.status[-1]),
+            out.update(seq=int(w.seq[-1]), t=_json(np.asarray(w.t[-1:], dtype=np.float64))[0],
+                       status=int(w.status[-1]),
                        world=_json(np.asarray(w.data[-1], dtype=np.float64).reshape(-1)))
             if w.angles is not None:
                 out["angles"] = _json(np.asarray(w.angles[-1], dtype=np.float64))
@@ -352,7 +361,8 @@ class Feed:
                     "latest": self._latest(),
                     "status_counts": dict(self.status_counts),
                     "samples": self.samples, "blocks": self.blocks, "missed": self.missed,
-                    "streams": dict(counts, last_restart=self.last_restart),
+                    "streams": dict(counts, last_restart=self.last_restart,
+                                    errors=self.errors.get("errors", 0)),
                     "control": dict(self.control), "control_error": self.control_error}
 
 
