@@ -274,6 +274,47 @@ def encode(values, nframes, sigs, nbytes, bits, payloads):  # pragma: no cover -
 
 
 @nb.njit(cache=True, nogil=True)
+def unrepresentable(values, nframes, per, sigs, status_col, n, sat,
+                    counts):  # pragma: no cover - compiled
+    """The samples of a block (value-matrix rows ``f · per + row``, as ``encode`` reads
+    them; rows past ``n - 1`` repeat sample ``n - 1``) whose value in an integer signal of
+    this layout ``encode`` does not write as it is: beyond the raw range (clipped;
+    ``counts[0]``) or not a number (written as 0; ``counts[1]``): ``sat[sample] = 1``.
+    The status signals (column ``status_col``) are not values.  Counts samples below
+    ``n`` only (the repeats are not samples)."""
+    for f in range(nframes):
+        for j in range(sigs.shape[0]):
+            s = sigs[j]
+            if s.col == status_col or s.kind == KIND_F32 or s.kind == KIND_F64:
+                continue
+            r = f * per + s.row
+            x = values[r, s.col]
+            if s.scale != 1.0 or s.offset != 0.0:  # as encode computes it
+                x = (x - s.offset) / s.scale
+            if not np.isfinite(x):
+                which = 1
+            else:
+                q = np.rint(x)
+                if s.lo <= q <= s.hi:
+                    continue
+                which = 0
+            sample = min(r, n - 1)
+            sat[sample] = 1
+            if r < n:
+                counts[which] += 1
+
+
+@nb.njit(cache=True, nogil=True)
+def flag_status(values, rows, status_col, n, sat, flag):  # pragma: no cover - compiled
+    """OR ``flag`` into the status column of the value-matrix rows ``0 .. rows - 1``
+    whose sample (row ``r`` is sample ``min(r, n - 1)``, as ``stage_block`` fills them)
+    ``sat`` marks."""
+    for r in range(rows):
+        if sat[min(r, n - 1)]:
+            values[r, status_col] = np.float64(np.int64(values[r, status_col]) | flag)
+
+
+@nb.njit(cache=True, nogil=True)
 def stage_block(world, seq, status, n, mod, rows, values):  # pragma: no cover - compiled
     """Fill the value matrix of an output layout from a block, for ``encode``.
 

@@ -17,12 +17,19 @@ from quatd.drivers.can import codec as cc
 from quatd.drivers.can import mcast as can_mcast
 from quatd.drivers.can.bus import BusHandle
 from quatd.drivers.can.config import CanConfig, bus_endpoint
-from quatd.drivers.can.layout import FrameEncoder, Layout, compile_layouts, layout_problems
+from quatd.drivers.can.layout import (
+    FrameEncoder,
+    Layout,
+    columns,
+    compile_layouts,
+    layout_problems,
+)
 
 from quatd.rotation import compiled
 from quatd.stream.block import Block
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Sink
+from quatd.stream.status import Status
 
 log = logging.getLogger("quatd.can")
 
@@ -35,6 +42,13 @@ class CanSink(Sink):
 
     A frame the bus refuses (full transmit queue) is dropped and counted; after
     ``FAILS_BEFORE_REOPEN`` refusals in a row the bus is treated as failed and reopened.
+
+    A sample with a value an integer signal cannot hold (clipped to its raw range, or not
+    a number, written as 0), in any of its frames, is sent with ``Status.SATURATED`` in
+    its status signals: the controller never reads a clipped value with status 0.  Every
+    frame of a block is encoded before any is sent, so a status frame sent before the
+    frame that clipped still says so.  Counted: ``saturated`` values clipped,
+    ``invalid_written`` values not a number written as 0.
     """
 
     FAILS_BEFORE_REOPEN = 32
@@ -87,6 +101,14 @@ class CanSink(Sink):
         #: NumPy indexing on the hot path)
         self.views = {lay.name: [memoryview(row) for row in lay.payloads]
                       for lay in self.layouts}
+        #: the status column of the value matrices, and the layouts carrying it
+        self.status_col = columns(self.k)["status"]
+        self.with_status = [bool((lay.sigs["col"] == self.status_col).any())
+                            for lay in self.layouts]
+        #: per block sample: a value of it did not fit (``cc.unrepresentable``)
+        self.sat = np.zeros(table.block_size, dtype=np.uint8)
+        #: values clipped, values not a number written as 0 (since last counted)
+        self.flag_counts = np.zeros(2, dtype=np.int64)
         self._tx_bus: object = None
         #: per output message, for the bus ``_tx_bus``: its layout, the udp_multicast fast
         #: path's writer (None: ``bus.send``), its packed datagrams (None: not packed), its
@@ -118,6 +140,10 @@ class CanSink(Sink):
             for lay, g in zip(self.layouts, gathers, strict=True):
                 self.encoder.prepare(lay, block, world, self.mod)
                 self.encoder.encode_block(lay, block, world, self.mod, 1, g)
+                cc.unrepresentable(lay.values, 0, lay.samples, lay.sigs, self.status_col, 1,
+                                   self.sat, self.flag_counts)
+                cc.flag_status(lay.values, 0, self.status_col, 1, self.sat,
+                               int(Status.SATURATED))
         finally:
             block.n = n
 
@@ -159,9 +185,15 @@ class CanSink(Sink):
         before = self.encoder.clipped
         n = block.n
         sent = 0
-        for i, (lay, fast, packed, views, msgs) in enumerate(self._writers(bus)):
+        writers = self._writers(bus)
+        for i, tx in enumerate(writers):  # every frame before any is sent
+            lay = tx[0]
+            self.encoder.encode_block(lay, block, world, self.mod, -(-n // lay.samples),
+                                      gathers[i])
+        if self.encoder.clipped != before:  # rare: some value did not fit
+            self._flag(n)
+        for lay, fast, packed, views, msgs in writers:
             nframes = -(-n // lay.samples)
-            self.encoder.encode_block(lay, block, world, self.mod, nframes, gathers[i])
             for f in range(nframes):
                 try:
                     if packed is not None:
@@ -184,8 +216,27 @@ class CanSink(Sink):
                     self.send_errors = 0
                     sent += 1
         self.count("frames", sent)
-        if self.encoder.clipped != before:
-            self.count("saturated", self.encoder.clipped - before)
+
+    def _flag(self, n: int) -> None:
+        """Some value of this block did not fit its signal: the samples it belongs to get
+        ``SATURATED`` in every status signal, their frames encoded again (compiled)."""
+        sat = self.sat
+        sat[:] = 0
+        for lay in self.layouts:
+            cc.unrepresentable(lay.values, -(-n // lay.samples), lay.samples, lay.sigs,
+                               self.status_col, n, sat, self.flag_counts)
+        for lay, has in zip(self.layouts, self.with_status, strict=True):
+            if has:
+                nframes = -(-n // lay.samples)
+                cc.flag_status(lay.values, nframes * lay.samples, self.status_col, n, sat,
+                               int(Status.SATURATED))
+                self.encoder.encode(lay, nframes)
+        clipped, nonfinite = (int(v) for v in self.flag_counts)
+        self.flag_counts[:] = 0
+        if clipped:
+            self.count("saturated", clipped)
+        if nonfinite:
+            self.count("invalid_written", nonfinite)
 
     def close(self) -> None:
         self.handle.close()
