@@ -418,15 +418,51 @@ PLC_SINK = [{"quantity": f"world.{k}.{a}", "address": 1000 + 2 * (3 * k + i),
     {"quantity": "counter", "address": 1102, "type": "uint16"}]
 
 
+#: what the test's PLC promises (``registers.quiet_s``): after writing a counter it leaves
+#: its map alone this long (the test writes its next sample no sooner), so quatd may take
+#: this long, from its last read of the old counter, to read a new sample
+QUIET_S = 0.05
+
+
 def _plc_config(port: int) -> dict:
     conn = {"driver": "modbus", "port": port, "timeout_s": 1.0}
     return {"table": {"sensors": K, "sample_rate_hz": 100.0, "block_size": 1,
                       "angle_units": "deg"},
             "assembler": {"join": "seq"},
             "source": [{**conn, "poll_hz": 500.0,
-                        "registers": {"layout": "fields", "fields": PLC_SOURCE}}],
+                        "registers": {"layout": "fields", "fields": PLC_SOURCE,
+                                      "quiet_s": QUIET_S}}],
             "sink": [{**conn, "registers": {"layout": "fields", "fields": PLC_SINK}},
                      {"driver": "memory"}]}
+
+
+def _watch(p: Pipeline, seconds: float = 0.2) -> None:
+    """Step ``p`` until its one-slot source has read the counter the PLC holds now, and
+    on for ``seconds``: that sample (present at connect, of no known age) is never
+    published."""
+    src = p.sources[0]
+    deadline = time.monotonic() + 5
+    while src.seen is None and time.monotonic() < deadline:
+        p.step(0.01)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        p.step(0.01)
+    assert src.seen is not None and p.counters.samples_out == 0
+
+
+def _as_a_plc(p: Pipeline, last_counter_t: float, write) -> float:
+    """``write()`` one sample (its values, then its counter) as the PLC keeps its promise:
+    ``QUIET_S`` after its last counter at the earliest, and just after a poll of quatd's
+    read the old counter (the read that dates the change); returns when it wrote."""
+    src = p.sources[0]
+    while time.monotonic() < last_counter_t + QUIET_S:
+        p.step(0.002)
+    polls = src.counters.get("polls", 0)
+    deadline = time.monotonic() + 5
+    while src.counters.get("polls", 0) == polls and time.monotonic() < deadline:
+        p.step(0.002)
+    write()
+    return time.monotonic()
 
 
 def test_a_plc_map_quatds_old_shape_cannot_express(plc):
@@ -438,18 +474,21 @@ def test_a_plc_map_quatds_old_shape_cannot_express(plc):
     raw_acc = rng.integers(-4000, 4000, size=(n, K, 3))  # ±2 g in 0.5 mg
     raw_ang = rng.integers(-1500, 1500, size=(n, 3))  # ±15° in 0.01°
     try:
-        bank.set_holding_registers(10, [start])
+        bank.set_holding_registers(10, [start])  # registers never written: all 0
         p.open()
-        deadline = time.monotonic() + 5
-        while p.counters.samples_out < 1 and time.monotonic() < deadline:
-            p.step(0.01)  # a one-slot map's first poll publishes what it holds (sample start)
+        _watch(p)  # what the PLC holds at connect (counter start) is never published
         seen = []
+        wrote = 0.0
         for i in range(n):
-            bank.set_input_registers(200, [int(v) & 0xFFFF for v in raw_acc[i].reshape(-1)])
-            bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
-            bank.set_holding_registers(10, [(start + i + 1) & 0xFFFF])
+            def write(i=i):
+                bank.set_input_registers(200, [int(v) & 0xFFFF
+                                               for v in raw_acc[i].reshape(-1)])
+                bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
+                bank.set_holding_registers(10, [(start + i + 1) & 0xFFFF])
+
+            wrote = _as_a_plc(p, wrote, write)
             end = time.monotonic() + 5
-            while p.counters.samples_out < i + 2 and time.monotonic() < end:
+            while p.counters.samples_out < i + 1 and time.monotonic() < end:
                 p.step(0.005)
             out = bank.get_holding_registers(1000, 24)
             status, tag, counter = bank.get_holding_registers(1100, 3)
@@ -461,10 +500,11 @@ def test_a_plc_map_quatds_old_shape_cannot_express(plc):
         ang = np.deg2rad(raw_ang * 0.01)
         world = scipy_apply("body", ang, acc)
         mem = p.sinks[1].arrays()
-        # a one-slot map numbers its sample by the counter: start + 1 .. start + n, unwrapped
-        np.testing.assert_array_equal(mem["seq"][1:], start + 1 + np.arange(n))
+        # a one-slot map numbers its sample by the counter: start + 1 .. start + n, unwrapped;
+        # the sample held at connect (start) is not among them
+        np.testing.assert_array_equal(mem["seq"], start + 1 + np.arange(n))
         assert np.all(mem["status"] == 0)
-        np.testing.assert_allclose(mem["world"][1:], world, atol=1e-12)
+        np.testing.assert_allclose(mem["world"], world, atol=1e-12)
         for i, (vals, status, tag, counter) in enumerate(seen):
             np.testing.assert_allclose(vals.reshape(K, 3), world[i], atol=1e-6)
             assert status == 0
@@ -498,23 +538,26 @@ def test_the_controllers_fault_bits_flag_the_samples_they_mark(plc):
     try:
         bank.set_holding_registers(10, [0])
         p.open()
-        deadline = time.monotonic() + 5
-        while p.counters.samples_out < 1 and time.monotonic() < deadline:
-            p.step(0.01)
+        _watch(p)
+        wrote = 0.0
         for i in range(n):
-            bank.set_input_registers(200, [int(v) & 0xFFFF for v in raw_acc[i].reshape(-1)])
-            bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
-            bank.set_discrete_inputs(40, [marks[i][0]])
-            bank.set_coils(7, [marks[i][1]])
-            bank.set_holding_registers(10, [i + 1])
+            def write(i=i):
+                bank.set_input_registers(200, [int(v) & 0xFFFF
+                                               for v in raw_acc[i].reshape(-1)])
+                bank.set_holding_registers(300, [int(v) & 0xFFFF for v in raw_ang[i]])
+                bank.set_discrete_inputs(40, [marks[i][0]])
+                bank.set_coils(7, [marks[i][1]])
+                bank.set_holding_registers(10, [i + 1])
+
+            wrote = _as_a_plc(p, wrote, write)
             end = time.monotonic() + 5
-            while p.counters.samples_out < i + 2 and time.monotonic() < end:
+            while p.counters.samples_out < i + 1 and time.monotonic() < end:
                 p.step(0.005)
         mem = p.sinks[0].arrays()
         world = scipy_apply("body", np.deg2rad(raw_ang * 0.01), raw_acc * 0.0005)
-        np.testing.assert_array_equal(mem["seq"][1:], 1 + np.arange(n))
+        np.testing.assert_array_equal(mem["seq"], 1 + np.arange(n))
         for i, (one, whole) in enumerate(marks):
-            got, st = mem["world"][1 + i], int(mem["status"][1 + i])
+            got, st = mem["world"][i], int(mem["status"][i])
             bad = set(range(K)) if whole else {1} if one else set()
             assert bool(st & Status.INVALID_INPUT) == bool(bad), (i, st)
             for k in range(K):
@@ -607,10 +650,15 @@ def test_explain_prints_the_plan(capsys):
     root = __import__("pathlib").Path(__file__).resolve().parent.parent
     assert main(["check-config", "--explain", str(root / "config/modbus_plc.toml")]) == 0
     out = capsys.readouterr().out
-    assert ("source.0 (modbus): 19 fields a slot, 1 slot; a poll of 1 sample: 4 reads, 16 "
+    assert ("source.0 (modbus): 19 fields a slot, 1 slot; a poll of 1 sample: 5 reads, 18 "
             "registers and 4 bits") in out, out
-    assert "read input 200..211 (12)" in out and "write holding 1100..1102 (3)" in out
-    assert "read discrete 0..3 (4)" in out
+    # the counter first, alone; then the fields, whatever their tables and addresses; then
+    # the counter and the sample being written ('writing'), after every field
+    reads = [line.strip() for line in out.splitlines() if line.startswith("  read ")]
+    assert reads[0] == "read holding 10..10 (1)" and reads[-1] == "read holding 10..11 (2)"
+    assert sorted(reads[1:-1]) == ["read discrete 0..3 (4)", "read holding 300..302 (3)",
+                                   "read input 200..211 (12)"], out
+    assert "write holding 1100..1102 (3)" in out
 
 
 def test_planner_runs_are_planned_once():
@@ -697,9 +745,7 @@ def test_the_simulated_plc_speaks_the_shipped_plc_map():
     got: list = []
     try:
         p.open()
-        deadline = time.monotonic() + 5
-        while p.sources[0].next is None and time.monotonic() < deadline:
-            p.step(0.01)
+        _watch(p, 0.0)
         for s in range(1, 64):
             plc.push(np.array([s]), truth["body"][s:s + 1], truth["angles"][s:s + 1])
             end = time.monotonic() + 5
@@ -757,13 +803,15 @@ def test_status_bits_as_coils_of_the_plc(plc):
         bank.set_holding_registers(10, [100])
         bank.set_coils(5, [True, True])  # stale: quatd must write both
         p.open()
-        deadline = time.monotonic() + 5
-        while p.counters.samples_out < 1 and time.monotonic() < deadline:
-            p.step(0.01)
+        _watch(p)
         seen = []
+        wrote = 0.0
         for count in (101, 102, 104, 105):  # 103 never comes: 104 follows a gap
-            bank.set_input_registers(200, [count] * 12)
-            bank.set_holding_registers(10, [count])
+            def write(count=count):
+                bank.set_input_registers(200, [count] * 12)
+                bank.set_holding_registers(10, [count])
+
+            wrote = _as_a_plc(p, wrote, write)
             end = time.monotonic() + 5
             while (bank.get_holding_registers(1101, 1) or [0])[0] != count and (
                     time.monotonic() < end):

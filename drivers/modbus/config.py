@@ -34,6 +34,11 @@ class RegisterMap(Strict):
     fields: list[FieldSpec] | None = Field(None, min_length=1)
     #: ``layout = "fields"`` with ``slots`` > 1: registers from one slot to the next
     stride: int | None = Field(None, ge=1, le=65535)
+    #: one-slot source without a ``writing`` field: the least time (s) the controller
+    #: leaves its map untouched after writing a counter before it starts on the next
+    #: sample's values (default half the sample period); a sample quatd cannot show it
+    #: read within that time of the counter changing is dropped (``slow_reads``)
+    quiet_s: float | None = Field(None, gt=0, le=60)
 
     @model_validator(mode="before")
     @classmethod

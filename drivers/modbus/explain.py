@@ -51,6 +51,11 @@ def section_problems(options: ModbusConfig, table: TableConfig, direction: str,
             return str(exc.args[0])
         return None
 
+    if regs.quiet_s is not None and (direction != "in" or fm.slots > 1
+                                     or fm.writing is not None):
+        problems.append("registers.quiet_s: only for a one-slot source map without a "
+                        "'writing' field (a ring trusts write_ahead; 'writing' needs no "
+                        "timing)")
     if regs.layout == "fields":
         problems += map_problems(fm, table.sensors, direction, channel_ok)
         if fm.slots > 1 and direction == "in" and fm.write_ahead >= fm.slots:

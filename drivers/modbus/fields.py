@@ -15,6 +15,9 @@ Quantities
     sample (or sensor K's reading) is bad, any value but 0, often a discrete input or a
     coil; such a reading is published as NaN, so the corrected sample is flagged
     ``INVALID_INPUT``, never passed on as good;
+    ``writing`` (optional, one-slot maps): the number of the sample the controller is
+    writing, set *before* its values (the counter, after them, then equals it): with it a
+    reader proves a sample whole without any assumption on the controller's timing;
     sink: ``counter`` (samples written so far, advanced after the slots), ``tag`` (the
     sample number modulo the type's range), ``status`` (the ``quatd.Status`` bits), and any
     channel element the pipeline offers (``world.0.x``, ``dof.rx``).
@@ -68,10 +71,10 @@ class FieldSpec(Strict):
     @model_validator(mode="before")
     @classmethod
     def _default_order(cls, data: Any) -> Any:
-        if isinstance(data, dict) and data.get("order") is None and data.get(
-                "type", "float32") in WORDS:
-            data = {**data, "order": "AB" if WORDS[data.get("type", "float32")] == 1
-                    else "ABCD"}
+        typ = data.get("type", "float32") if isinstance(data, dict) else None
+        if isinstance(typ, str) and typ in WORDS and data.get("order") is None:
+            # (any other type is refused by its own check, naming it)
+            data = {**data, "order": "AB" if WORDS[typ] == 1 else "ABCD"}
         return data
 
     @model_validator(mode="after")
@@ -117,6 +120,9 @@ class FieldMap:
     #: each slot field's key path in the configuration, for messages
     keys: tuple[str, ...] = ()
     counter_key: str = "counter"
+    #: one-slot source: the sample the controller is writing, set before its values
+    writing: FieldSpec | None = None
+    writing_key: str = "writing"
 
     @property
     def counter_bits(self) -> int:
@@ -129,13 +135,16 @@ class FieldMap:
     def end(self) -> int:
         """One past the highest register the map uses (what a server must serve)."""
         ends = [f.address + f.words + (self.slots - 1) * self.stride for f in self.fields]
-        if self.counter is not None:
-            ends.append(self.counter.address + self.counter.words)
+        ends += [f.address + f.words for f in self.checks()]
         return max(ends)
+
+    def checks(self) -> list[FieldSpec]:
+        """The counter and the ``writing`` field, those of them the map has."""
+        return [f for f in (self.counter, self.writing) if f is not None]
 
     def tables(self) -> list[tuple[str, int]]:
         """The (table, unit) of every field, unit -1 for the section's ``device_id``."""
-        fs = [*self.fields, *([self.counter] if self.counter is not None else [])]
+        fs = [*self.fields, *self.checks()]
         return list(dict.fromkeys((f.table, _unit(f)) for f in fs))
 
     def spans(self, slot: int) -> list[tuple[str, int, int, int]]:
@@ -163,6 +172,9 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
         fault = re.fullmatch(r"fault(\.(\d+))?", q)
         if q == "counter":
             out.append((key, f"quantity: one counter per map, and {fm.counter_key} is it"))
+        elif q == "writing":
+            out.append((key, f"quantity: one 'writing' field per map, and {fm.writing_key} "
+                        "is it"))
         elif direction == "in" and fault:
             if fault.group(2) is not None and int(fault.group(2)) >= sensors:
                 out.append((key, f"quantity: sensor {fault.group(2)} of a {sensors}-sensor "
@@ -183,9 +195,9 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
                             "table"))
             elif not m and q != "timestamp" and not (
                     q.startswith("attitude.") and q[9:] in ANGLES):
-                out.append((key, f"quantity: a source field carries counter, timestamp, "
-                            f"accel.K.x|y|z, attitude.roll|pitch|yaw or fault[.K], not "
-                            f"{q!r}"))
+                out.append((key, f"quantity: a source field carries counter, writing, "
+                            f"timestamp, accel.K.x|y|z, attitude.roll|pitch|yaw or fault[.K], "
+                            f"not {q!r}"))
         elif f.table == "coil":
             pass  # a status bit, checked above
         else:
@@ -216,6 +228,25 @@ def _quantity_problems(fm: FieldMap, sensors: int, direction: str,
                         "uint64) without scale or offset"))
         if direction == "out" and c.table != "holding":
             out.append((fm.counter_key, "table: a sink writes holding registers"))
+    w = fm.writing
+    if w is not None:
+        if direction == "out":
+            out.append((fm.writing_key, "quantity: 'writing' is a source's field (the "
+                        "sample the controller is writing, set before its values)"))
+        elif fm.slots > 1:
+            out.append((fm.writing_key, "quantity: 'writing' is for a one-slot map (a "
+                        "ring's reader trusts write_ahead instead)"))
+        elif w.bit:
+            out.append((fm.writing_key, "table: 'writing' is a register (holding or "
+                        "input), not a bit"))
+        elif c is not None and (w.type, w.order, w.scale, w.offset) != (
+                c.type, c.order, 1.0, 0.0):
+            out.append((fm.writing_key, f"writing: the counter's type and order ({c.type} "
+                        f"{c.order}), without scale or offset"))
+    if direction == "out" and not any(f.quantity == "status" for f in fm.fields):
+        out.append(("fields", "a sink map needs a 'status' field (a register, or a coil: "
+                    "any bit): without it the controller cannot tell a flagged, clipped or "
+                    "missing sample from a good one, and takes every value as good"))
     return out
 
 
@@ -226,7 +257,8 @@ def map_problems(fm: FieldMap, sensors: int, direction: str, channel_ok=lambda q
              for key, why in _quantity_problems(fm, sensors, direction, channel_ok)]
     # every register of every slot, once: overlaps and the end of the table
     owner: dict[tuple[str, int, int], str] = {}
-    items = [(fm.counter_key, fm.counter, 0)] if fm.counter is not None else []
+    items = [(key, f, 0) for key, f in ((fm.counter_key, fm.counter),
+                                         (fm.writing_key, fm.writing)) if f is not None]
     for s in range(fm.slots):
         items += [(fm.keys[i], f, s * fm.stride) for i, f in enumerate(fm.fields)]
     for key, f, base in items:
@@ -251,9 +283,13 @@ def build_map(fields: list[FieldSpec], slots: int = 1, stride: int = 0,
               write_ahead: int = 0, prefix: str = "fields") -> FieldMap:
     """A ``FieldMap`` from a configured field list (the ``counter`` field taken out)."""
     counter = [(i, f) for i, f in enumerate(fields) if f.quantity == "counter"]
-    rest = [(i, f) for i, f in enumerate(fields) if f.quantity != "counter" or (
-        counter and i != counter[0][0])]  # a second counter: reported as one too many
+    writing = [(i, f) for i, f in enumerate(fields) if f.quantity == "writing"]
+    taken = {lst[0][0] for lst in (counter, writing) if lst}
+    # a second counter (or writing field) stays a slot field: reported as one too many
+    rest = [(i, f) for i, f in enumerate(fields) if i not in taken]
     return FieldMap(counter=counter[0][1] if counter else None,
                     fields=tuple(f for _, f in rest), slots=slots, stride=stride,
                     write_ahead=write_ahead, keys=tuple(f"{prefix}.{i}" for i, _ in rest),
-                    counter_key=f"{prefix}.{counter[0][0]}" if counter else prefix)
+                    counter_key=f"{prefix}.{counter[0][0]}" if counter else prefix,
+                    writing=writing[0][1] if writing else None,
+                    writing_key=f"{prefix}.{writing[0][0]}" if writing else prefix)

@@ -10,7 +10,14 @@ from typing import Any
 
 import numpy as np
 from quatd.drivers.modbus.config import ModbusConfig
-from quatd.drivers.modbus.link import Batch, Fault, PymodbusLink, TcpLink, batch_of
+from quatd.drivers.modbus.link import (
+    Batch,
+    Fault,
+    PymodbusLink,
+    TcpLink,
+    batch_of,
+    describe,
+)
 
 from quatd.stream.support import Backoff, throttled
 
@@ -79,18 +86,18 @@ class ClientIO:
     def wait_s(self) -> float:
         return self.backoff.wait_s()
 
-    def _failed(self, exc: Exception, what: str, address: int, n: int) -> bool:
-        """Count and log a failed request with its address; a transport failure or a reply
-        out of step drops the connection.  Returns False."""
+    def _failed(self, exc: Exception, what: str) -> bool:
+        """Count and log a failed request, named (``what``: its table, addresses, place in
+        the batch); a transport failure or a reply out of step drops the connection.
+        Returns False."""
         if isinstance(exc, Fault):
-            throttled(log, self.counters, exc.kind, "%s: %s to a %s of %d registers at %d",
-                      self.name, exc, what, n, address)
+            throttled(log, self.counters, exc.kind, "%s: %s to %s", self.name, exc, what)
             if exc.drop:
                 self._lost("the replies are out of step")
             return False
         if isinstance(exc, TimeoutError):
             self._count("timeouts")
-        self._lost(f"{what} of {n} registers at {address} failed: {exc}")
+        self._lost(f"{what} failed: {exc}")
         return False
 
     def run(self, ops: list[tuple] | Batch) -> bool:
@@ -101,14 +108,9 @@ class ClientIO:
             return False
         try:
             self.link.run(ops)
-        except (Fault, OSError) as exc:  # what was asked, worked out only now
-            b = batch_of(ops)
-            first = b.ops[0]
-            address = int(b.desc[0]["address"])
-            n = int(b.desc["count"].sum() + b.desc["wcount"].sum())
-            what = (f"{first[0]} batch ({len(b)} requests)" if len(b) > 1
-                    else first[0])
-            return self._failed(exc, what, address, n)
+        except (Fault, OSError) as exc:  # the request that failed, named only now
+            i = exc.op if isinstance(exc, Fault) else getattr(self.link, "failed_op", 0)
+            return self._failed(exc, describe(batch_of(ops), i))
         return True
 
     def close(self) -> None:

@@ -11,7 +11,8 @@ Registers are numbers (bits 15..8 the first byte on the wire).  A field's value 
 words most significant first (``reverse``: the wire has the least significant word first,
 CDAB / DCBA), each word's bytes exchanged when ``swap`` (BA, BADC, DCBA).  Physical value =
 raw · scale + offset; encoding rounds half to even and saturates integers at their range
-(NaN encodes as 0), counting both, as ``drivers.can.codec`` does for CAN signals.
+(NaN encodes as 0), counting both, as ``drivers.can.codec`` does for CAN signals; a sink
+flags such a sample ``SATURATED`` in the status it writes (``flag_unrepresentable``).
 
 Operations (``OP_DTYPE``) name flat indices into one register array (``at``: where a read's
 registers go or a write's come from; ``wat`` the write half of function 23).
@@ -296,6 +297,52 @@ def fill_slots(rows, span, index, status, status_col, no_sample, bit_cols, bit_m
 
 
 @nb.njit(cache=True, nogil=True)
+def flag_unrepresentable(rows, index, fields, value_cols, status_col, bit_cols, bit_masks,
+                         flag, counts):  # pragma: no cover - compiled
+    """A sink's block rows (``rows[index[i]]``): the values of fields ``value_cols`` that
+    ``encode`` will not write as they are, a finite value beyond an integer type's range
+    (clipped; ``counts[0]``, and for float32 beyond its range: ±inf) or a value that is
+    not a number in an integer type (written as 0; ``counts[1]``).  A row with either
+    gets ``flag`` in its status column and in every status coil whose mask has it (mask
+    0: any bit), so the status written with the values says they are not quatd's.
+    Returns the rows flagged."""
+    rows_hit = 0
+    for i in range(index.shape[0]):
+        r = index[i]
+        hit = False
+        for c in range(value_cols.shape[0]):
+            f = fields[value_cols[c]]
+            kind = f.kind
+            if kind in (F64, BIT):
+                continue
+            x = rows[r, f.col]
+            if f.scale != 1.0 or f.offset != 0.0:  # as encode computes it
+                x = (x - f.offset) / f.scale
+            if not np.isfinite(x):
+                if kind != F32:  # float32 keeps NaN: the reader sees it
+                    counts[1] += 1
+                    hit = True
+            elif kind == F32:
+                if not np.isfinite(np.float32(x)):
+                    counts[0] += 1
+                    hit = True
+            else:
+                q = np.rint(x)
+                if q < f.lo or q > f.hi:
+                    counts[0] += 1
+                    hit = True
+        if hit:
+            rows_hit += 1
+            if status_col >= 0:
+                rows[r, status_col] = np.float64(np.int64(rows[r, status_col]) | flag)
+            for b in range(bit_cols.shape[0]):
+                m = bit_masks[b]
+                if m == 0 or (m & flag) != 0:
+                    rows[r, bit_cols[b]] = 1.0
+    return rows_hit
+
+
+@nb.njit(cache=True, nogil=True)
 def place(rows, span, index, channel, src, dst):  # pragma: no cover - compiled
     """Elements ``src`` of a block's channel (rows as ``index`` says, (n, width)) into
     columns ``dst`` of ``rows``; NaN in every other row up to ``span`` (missing)."""
@@ -364,6 +411,8 @@ def warm() -> None:
     cols = np.zeros(1, dtype=np.intp)
     fill_slots(rows, 1, index, np.zeros(1, dtype=np.uint16), 0, 1, cols,
                np.zeros(1, dtype=np.int64), -1, 0, 1)
+    flag_unrepresentable(rows, index, fields, cols[:0], -1, cols, np.zeros(1, dtype=np.int64),
+                         1024, np.zeros(2, dtype=np.int64))
     for dt in (np.float64, np.float32):  # a block's channels in either precision
         place(rows, 1, index, np.zeros((1, 1), dtype=dt), cols, cols)
     split(rows, 0, 1, cols, np.zeros(3, dtype=np.intp), -1, cols, cols, 0, 1.0,

@@ -39,11 +39,13 @@ MAX_REQUEST, MAX_REPLY = 6 + 11 + 2 * 121, 9 + 2 * 125
 class Fault(Exception):
     """A reply that is not the answer; ``kind`` names the counter it goes to."""
 
-    def __init__(self, kind: str, message: str, drop: bool = False) -> None:
+    def __init__(self, kind: str, message: str, drop: bool = False, op: int = 0) -> None:
         super().__init__(message)
         self.kind = kind
         #: the stream may be out of step (a reply may still come): reconnect
         self.drop = drop
+        #: the operation of the batch the reply answered (its index)
+        self.op = op
 
 
 def _flat_of(arrays: list[np.ndarray]) -> np.ndarray | None:
@@ -182,20 +184,49 @@ def _state_fault(st: np.ndarray, at: int, batch: Batch) -> Fault:
     op = batch.desc[i]
     if kind == kernel.F_MBAP:
         return Fault("short_responses", f"malformed MBAP header (protocol {a}, length {b})",
-                     drop=True)
+                     drop=True, op=i)
     if kind == kernel.F_TID:
-        return Fault("tid_mismatches", f"reply to transaction {a}, expected {b}", drop=True)
+        return Fault("tid_mismatches", f"reply to transaction {a}, expected {b}", drop=True,
+                     op=i)
     if kind == kernel.F_FC:
-        return Fault("short_responses", f"reply of function {a} to function {b}", drop=True)
+        return Fault("short_responses", f"reply of function {a} to function {b}", drop=True,
+                     op=i)
     if kind == kernel.F_TRAILING:
-        return Fault("short_responses", f"{a} bytes after the last reply", drop=True)
+        return Fault("short_responses", f"{a} bytes after the last reply", drop=True, op=i)
     if kind == kernel.F_EXCEPTION:
         return Fault("exceptions", f"exception response {a} "
-                     f"({EXCEPTIONS.get(a, 'unknown')})")
+                     f"({EXCEPTIONS.get(a, 'unknown')})", op=i)
     if kind == kernel.F_SHORT:
-        return Fault("short_responses", f"{a} registers, asked for {b}")
+        return Fault("short_responses", f"{a} registers, asked for {b}", op=i)
     return Fault("short_responses", f"write acknowledged {b} registers at {a}, sent "
-                 f"{op['count']} at {op['address']}")
+                 f"{op['count']} at {op['address']}", op=i)
+
+
+#: what a read of each function code reads
+READS = {3: "holding registers", 4: "input registers", 2: "discrete inputs", 1: "coils"}
+
+
+def describe(batch: Batch, i: int) -> str:
+    """Operation ``i`` of ``batch`` in words: ``a read of input registers 200..211``, with
+    its place in the batch when there are several (``request 4 of 5``) and its unit id when
+    it is not the section's."""
+    d = batch.desc[min(max(i, 0), len(batch) - 1)]
+    a, n = int(d["address"]), int(d["count"])
+    kind = int(d["kind"])
+    if kind in (kernel.READ, kernel.READ_BITS):
+        what = f"a read of {READS.get(int(d['fc']), 'registers')} {a}..{a + n - 1}"
+    elif kind == kernel.WRITE:
+        what = f"a write of holding registers {a}..{a + n - 1}"
+    elif kind == kernel.COILS:
+        what = f"a write of coils {a}..{a + n - 1}"
+    else:
+        w, m = int(d["waddress"]), int(d["wcount"])
+        what = (f"a read of holding registers {a}..{a + n - 1} writing {w}..{w + m - 1} "
+                "(function 23)")
+    extra = [f"unit {int(d['unit'])}"] if int(d["unit"]) >= 0 else []
+    if len(batch) > 1:
+        extra.append(f"request {i + 1} of {len(batch)}")
+    return what + (f" ({', '.join(extra)})" if extra else "")
 
 
 class TcpLink:
@@ -223,6 +254,8 @@ class TcpLink:
         self.rsp = np.zeros(depth * MAX_REPLY + 512, dtype=np.uint8)
         self.req_view, self.view = memoryview(self.req), memoryview(self.rsp)
         self.state = np.zeros(kernel.STATE, dtype=np.int64)
+        #: the operation a transport failure (``OSError``) of ``run`` came in (its index)
+        self.failed_op = 0
         kernel.warm()
 
     def connect(self) -> bool:
@@ -249,24 +282,28 @@ class TcpLink:
         b = batch_of(ops)
         if b.copy:
             b.put()
+        st = self.state
         for g0 in range(0, len(b), self.depth):
             g1 = min(len(b), g0 + self.depth)
             tid = self.tid
             n = kernel.frame(self.req, b.desc, g0, g1, b.flat, tid, self.unit)
-            self.sock.sendall(self.req_view[:n])
-            self.tid = (tid + g1 - g0) & 0xFFFF
-            st = self.state
             st[:] = 0
-            end, code = 0, kernel.NEED
-            while code == kernel.NEED:  # receive, then parse what is in (resuming)
-                if end == len(self.rsp):
-                    raise Fault("short_responses", "more reply bytes than the batch asked "
-                                "for", drop=True)
-                k = self.sock.recv_into(self.view[end:])
-                if k == 0:
-                    raise ConnectionResetError("the server closed the connection")
-                end += k
-                code = kernel.parse(self.rsp, end, b.desc, g0, g1, b.flat, tid, st)
+            try:
+                self.sock.sendall(self.req_view[:n])
+                self.tid = (tid + g1 - g0) & 0xFFFF
+                end, code = 0, kernel.NEED
+                while code == kernel.NEED:  # receive, then parse what is in (resuming)
+                    if end == len(self.rsp):
+                        raise Fault("short_responses", "more reply bytes than the batch "
+                                    "asked for", drop=True, op=max(int(st[1]), g0))
+                    k = self.sock.recv_into(self.view[end:])
+                    if k == 0:
+                        raise ConnectionResetError("the server closed the connection")
+                    end += k
+                    code = kernel.parse(self.rsp, end, b.desc, g0, g1, b.flat, tid, st)
+            except OSError:
+                self.failed_op = max(int(st[1]), g0)  # the first reply not yet in
+                raise
             if code == kernel.DROP:
                 raise _state_fault(st, 2, b)
             if st[6]:
@@ -289,6 +326,8 @@ class PymodbusLink:
         self.client = client
         #: the unit id of requests that give -1
         self.unit = unit
+        #: the operation a transport failure (``OSError``) of ``run`` came in (its index)
+        self.failed_op = 0
 
     def connect(self) -> bool:
         return bool(self.client.connect())
@@ -351,5 +390,10 @@ class PymodbusLink:
         """One request at a time (a serial line has one in flight by nature)."""
         calls = {"read": self.read, "coils": self.write_coils, "write": self.write,
                  "read_write": self.read_write}
-        for op in batch_of(ops).ops:
-            calls[op[0]](*op[1:])
+        for i, op in enumerate(batch_of(ops).ops):
+            self.failed_op = i
+            try:
+                calls[op[0]](*op[1:])
+            except Fault as exc:
+                exc.op = i
+                raise

@@ -81,6 +81,24 @@ class Planner:
         """The counter's request (none for a map without one), made once."""
         return self._counter
 
+    def latest(self) -> tuple[Request, ...]:
+        """A one-slot source's reads once its counter (read alone, first) shows a new
+        sample: the fields, then what checks them.  With a ``writing`` field the fields
+        (without the counter and ``writing``), then the counter and ``writing`` alone, last
+        (read after every field: the proof needs that); without, the fields with the
+        counter merged in where it neighbours them, its request last (a catch, not the
+        proof: that is the counter read first and the time, ``ModbusSource``)."""
+        fm = self.fm
+        if fm.writing is None:
+            reqs = self.run(0, 1, True)
+            c = self._counter[0]
+            return tuple(sorted(reqs, key=lambda r: (r.table, r.unit) == c[:2] and (
+                r.address <= c.address < r.address + r.count)))
+        fields = merge(list(fm.spans(0)), self.limit, self.fill, self.bit_limit)
+        checks = merge([(f.table, -1 if f.unit is None else f.unit, f.address, f.words)
+                        for f in fm.checks()], self.limit, 0, self.bit_limit)
+        return fields + checks
+
     def _run(self, first: int, n: int, with_counter: bool = False) -> tuple[Request, ...]:
         """Requests for slots ``first .. first + n - 1`` (consecutive, no wrap), with the
         counter among them when ``with_counter`` (merged where it neighbours them)."""
@@ -162,6 +180,8 @@ def cycle(planner: Planner, direction: str, block: int) -> tuple[int, tuple[Requ
     fm = planner.fm
     n = samples_per_poll(fm, direction, block)
     if fm.slots == 1:
+        if direction == "in":  # the counter first, alone; then the fields and their check
+            return n, planner.counter() + planner.latest()
         return n, planner.run(0, 1, True)
     reqs = planner.run(0, n)
     return n, (reqs + planner.counter()) if direction == "out" else (

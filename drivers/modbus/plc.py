@@ -7,7 +7,9 @@ expects quatd's results.
 (the controller's ``--config``).  Holding and input registers are two images, as in a PLC.
 Publishing follows quatd's reading of a map: a ring slot per sample, then the counter
 (samples written so far); a one-slot map holds the newest sample and a counter equal to
-its number.  Reading back follows the sink: a ring's counter is samples written so far, a
+its number (and its ``writing`` field, if the map has one, set to that number before the
+values).  Each sample is written in one step under the server's lock: a request never sees
+half of one.  Reading back follows the sink: a ring's counter is samples written so far, a
 one-slot map's newest sample is the counter less one; a slot whose tag is not its sample's
 is not taken (a late write), nor one marked missing.
 """
@@ -62,6 +64,9 @@ class MapController:
                               run)
         self.rows = np.zeros((run, len(self.inp.fields)))
         self.in_counter = CounterCodec(self.inp.counter, self.image)
+        #: a one-slot map's ``writing`` field: the sample being written, set before its values
+        self.in_writing = (CounterCodec(self.inp.writing, self.image)
+                           if self.inp.writing is not None else None)
         self.dec = FieldCodec(self.out.fields, self.out.slots, self.out.stride, self.image,
                               self.out.slots)
         self.out_rows = np.zeros((self.out.slots, len(self.out.fields)))
@@ -104,6 +109,8 @@ class MapController:
             seq, body, angles = seq[-fm.slots:], body[-fm.slots:], angles[-fm.slots:]
         self._source_rows(seq, body, angles)
         with self.server.lock:
+            if self.in_writing is not None:
+                self.in_writing.encode(int(seq[-1]))
             done = 0
             while done < len(seq):
                 slot = fm.slot_of(int(seq[done]))

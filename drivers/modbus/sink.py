@@ -23,12 +23,20 @@ from quatd.stream.block import Block
 from quatd.stream.channels import resolve
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Sink
+from quatd.stream.status import Status
+
+#: the status bit of a sample one of whose values the map's type cannot hold as computed
+SATURATED = int(Status.SATURATED)
 
 
 class ModbusSink(Sink):
     """Write corrected samples into a register map.  A failed write drops the block and
     counts it; a ring slot whose sample never reached quatd is written with status all ones
-    (``0xFFFF``) and NaN values (0 for integer types), never left stale."""
+    (``0xFFFF``) and NaN values (0 for integer types), never left stale.  A sample with a
+    value its field's type cannot hold (clipped to an integer range, or not a number in
+    an integer, written as 0) is written with ``Status.SATURATED`` in its status, so the
+    controller never reads such a value with status 0 (counted: ``saturated`` values
+    clipped, ``invalid_written`` values not a number written as 0)."""
 
     Config = ModbusSinkConfig
 
@@ -90,6 +98,11 @@ class ModbusSink(Sink):
                 dst.append(j)
         self.picks = [(name, np.array(src, dtype=np.intp), np.array(dst, dtype=np.intp))
                       for name, (src, dst) in picks.items()]
+        #: the channel values' columns (checked against their types, ``_flag``)
+        self.value_cols = np.array(sorted(j for _, _, dst in self.picks for j in dst),
+                                   dtype=np.intp)
+        #: values clipped, values not a number written as 0, since last counted
+        self.flag_counts = np.zeros(2, dtype=np.int64)
         self.bit_cols = np.array([c for c, _ in self.bits], dtype=np.intp)
         self.bit_masks = np.array([m for _, m in self.bits], dtype=np.int64)
         #: a ring whose slots carry their sample's tag (readers check it)
@@ -126,6 +139,15 @@ class ModbusSink(Sink):
         for name, src, dst in self.picks:
             ch = block.channels[name].reshape(block.size, -1)[sel]
             kernel.place(rows, span, index, ch, src, dst)
+        if kernel.flag_unrepresentable(rows, index, self.codec.desc, self.value_cols,
+                                       self.status_col, self.bit_cols, self.bit_masks,
+                                       SATURATED, self.flag_counts):
+            clipped, nonfinite = (int(v) for v in self.flag_counts)
+            self.flag_counts[:] = 0
+            if clipped:
+                self.count("saturated", clipped)
+            if nonfinite:
+                self.count("invalid_written", nonfinite)
 
     def _write(self, reqs: tuple[Request, ...]) -> bool:
         """Write ``reqs`` from the image, in order (pipelined up to ``pipeline``)."""
@@ -147,12 +169,11 @@ class ModbusSink(Sink):
         fm = self.fm
         last = int(block.seq[n - 1])
         rows = self.values
-        bad = 0
         if not self.ring:
             idx = self.slot_index[:1]
             idx[0] = 0
             self._fill(rows, block, slice(n - 1, n), idx, last, 1)  # the newest only
-            bad = self.codec.encode(rows, 0, 1, self.image)
+            self.codec.encode(rows, 0, 1, self.image)
             self._encode_counter(last + 1)
             # the counter's request after the others are acknowledged: a reader of the
             # newest sample trusts the counter, it has no ring of tags to check
@@ -177,7 +198,7 @@ class ModbusSink(Sink):
                 m = first + done
                 slot = fm.slot_of(m)
                 take = min(span - done, fm.slots - slot, wrap - m % wrap)
-                bad += self.codec.encode(rows[done:done + take], slot, take, self.image)
+                self.codec.encode(rows[done:done + take], slot, take, self.image)
                 reqs += self.planner.run(slot, take)
                 done += take
             if fm.counter is None:
@@ -195,8 +216,6 @@ class ModbusSink(Sink):
                 if ok:
                     self._encode_counter(last + 1)
                     ok = self._write(self.planner.counter())
-        if bad:
-            self.count("saturated", bad)
         if ok:
             self.written = last + 1
             self.count("blocks")

@@ -63,7 +63,9 @@ class ModbusSource(Source):
         self.ring = fm.slots > 1
         self.interval = 1.0 / (options.poll_hz or DEFAULT_POLL_HZ)
         self.next_poll = 0.0
-        self.hold_per_sample = 0.75 / self.rate
+        # a one-slot map holds for less: the poll just before its next change is what
+        # dates that change (``_poll_latest``), so it must come before the change
+        self.hold_per_sample = (0.75 if fm.slots > 1 else 0.5) / self.rate
         self.hold_max = max(1, (fm.slots - fm.write_ahead) // 4) if self.ring else 1
         self.recent: deque[int] = deque(maxlen=8)
         self.planner = Planner(fm, "in", options.max_registers, options.max_fill)
@@ -91,10 +93,18 @@ class ModbusSource(Source):
         self.angles = np.zeros((run, 3))
         self.seq = np.zeros(run, dtype=np.int64)
         self.t = np.zeros(run)
-        #: a one-slot map whose counter and values come in one reply is one snapshot;
-        #: otherwise the counter is read again after the values (a torn read is dropped)
-        self.latest_reqs = self.planner.run(0, 1, True)
-        self.snapshot = len(self.latest_reqs) == 1
+        #: a one-slot map: after its counter (read alone) shows a new sample, the fields
+        #: and their check (``Planner.latest``; ``_poll_latest`` says why)
+        self.latest_reqs = self.planner.latest() if not self.ring else ()
+        self.writing_codec = (CounterCodec(fm.writing, self.image)
+                              if fm.writing is not None else None)
+        #: a one-slot map without ``writing``: the longest a poll may take from the last
+        #: read of the old counter to its last reply (the controller's quiet time)
+        self.quiet = options.registers.quiet_s or 0.5 / self.rate
+        #: a one-slot map: the last counter read (unwrapped; None before the first) and
+        #: when the read that returned it was sent (monotonic s)
+        self.seen: int | None = None
+        self.seen_at = 0.0
         where = (f"{options.host}:{options.port}" if options.transport == "tcp"
                  else str(options.serial_port))
         self.io = make_io(options, fm.end(), self.counters, f"modbus source {where}")
@@ -269,19 +279,53 @@ class ModbusSource(Source):
         return m
 
     def _poll_latest(self, into: Readings) -> int:
+        """A one-slot map: the counter alone; when it shows a new sample, the fields and
+        their check (``Planner.latest``).
+
+        The controller writes a sample's values, then its counter.  The counter is read
+        first: the values of the sample it shows were all written before it, so every
+        field read after it holds that sample's value, unless the controller has since
+        started on the next sample (a one-slot map is overwritten in place).  Two ways to
+        rule that out:
+
+        * a ``writing`` field (the sample being written, set before the values), read last:
+          equal to the counter, the controller had not started on the next sample when
+          the last field was read (it only grows), so none of the fields is of another
+          sample, whatever the timing;
+        * without it, time: the counter changed after the previous poll's read of it was
+          sent (that read still showed the old value), and the controller leaves its map
+          alone for ``quiet`` after writing a counter; a poll whose last reply came
+          within ``quiet`` of that send read nothing of the next sample.  A later one is
+          dropped (``slow_reads``): lost, never published wrong.
+
+        The counter, read again with the fields, catches a controller that broke its
+        promise (``torn_reads``).  Only a counter seen to change is taken: the sample held
+        at connect (or after a restart) has no known age, and nothing dates it."""
+        t0 = time.monotonic()  # before the counter's request is sent
+        if not self._fetch(self.planner.counter()):
+            return 0
+        raw = self.counter_codec.decode()
+        c = self._counter()
+        last, since = self.seen, self.seen_at
+        self.seen, self.seen_at = c, t0
+        if last is None or c <= last:
+            return 0  # the first value, the same one, or a counter that went back
+        if self.writing_codec is None and time.monotonic() - since > self.quiet:
+            self.count("slow_reads")  # too late already: the next one may be under way
+            return 0
+        t1 = time.monotonic()
         if not self._fetch(self.latest_reqs):
             return 0
-        c = self._counter()
-        if self.next is not None and c < self.next:
+        if self.counter_codec.decode() != raw or (
+                self.writing_codec is not None and self.writing_codec.decode() != raw):
+            self.count("torn_reads")  # the controller was writing while we read
             return 0
+        if self.writing_codec is None:
+            if time.monotonic() - since > self.quiet:
+                self.count("slow_reads")
+                return 0
+            self.seen_at = t1  # the counter read again after t1 still showed c
         self.codec.decode(self.image, 0, 1, self.values)
-        if not self.snapshot:  # the values may be of another sample than the counter read
-            again = self._read_counter()
-            if again is None:
-                return 0
-            if again != c:
-                self.count("torn_reads")
-                return 0
         return self._publish(into, 0, 1, c)
 
     def close(self) -> None:
