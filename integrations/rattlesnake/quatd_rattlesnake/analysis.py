@@ -1,0 +1,184 @@
+"""What was achieved: the plant's truth against the reference, per way (scipy only).
+
+For each run folder (``closedloop.run_way``), the control phase's last ``tail_s`` seconds:
+
+* the world-frame ASD of the reference point (X, Y, Z), Welch, Hann, the controller's own
+  line spacing, against the reference ASD: the dB error per line, its mean, its RMS
+  (Rattlesnake's own measure), its largest magnitude, the band level (all lines' power)
+  and the largest error of 1/3-octave bands;
+* the uncontrolled directions: roll and pitch (degrees, RMS and peak) and the angular
+  acceleration about x, y (rad/s², RMS);
+* what Rattlesnake reported: its last RMS dB error per control channel;
+* for the body-frame run, what the rocking predicts: the body-frame channels Rattlesnake
+  controlled, rotated into the world with the truth's attitude (scipy ``Rotation``), give
+  the world-frame error expected from the geometric distortion alone.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy import signal
+from scipy.spatial.transform import Rotation
+
+AXES = ("X", "Y", "Z")
+
+
+def load_run(folder: Path) -> dict:
+    folder = Path(folder)
+    run = json.loads((folder / "run.json").read_text())
+    truth = dict(np.load(folder / "truth.npz"))
+    report = dict(np.load(folder / "report.npz"))
+    return {"folder": folder, "run": run, "truth": truth, "report": report}
+
+
+def reference(settings: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(frequencies, (lines, 3) reference ASD g²/Hz, 0 out of band) from the settings."""
+    from quatd_rattlesnake.headless import RandomSettings
+
+    s = RandomSettings(**{k: (tuple(v) if isinstance(v, list) else v)
+                          for k, v in settings.items()})
+    return s.frequencies(), np.real(np.einsum("fii->fi", s.spectrum()))
+
+
+def control_tail(truth: dict, rate: float, tail_s: float) -> np.ndarray:
+    """Indices of the last ``tail_s`` seconds of the last segment (control)."""
+    seg = truth["segment"]
+    idx = np.flatnonzero(seg == seg.max())
+    n = round(tail_s * rate)
+    return idx[-n:] if idx.size > n else idx
+
+
+def asd(x: np.ndarray, rate: float, nperseg: int) -> tuple[np.ndarray, np.ndarray]:
+    f, p = signal.welch(x, fs=rate, nperseg=nperseg, window="hann", axis=0, detrend=False)
+    return f, p
+
+
+def third_octave_errors(f: np.ndarray, got: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(bands, axes) dB error of the power in each 1/3-octave band of the reference's band."""
+    band = ref[:, 0] > 0
+    lo, hi = f[band].min(), f[band].max()
+    edges = lo * 2.0 ** (np.arange(0, np.log2(hi / lo) * 3 + 1) / 3.0)
+    edges[-1] = hi + 1e-9
+    out = []
+    for a, b in itertools.pairwise(edges):
+        sel = band & (f >= a) & (f < b)
+        if sel.any():
+            out.append(10 * np.log10(got[sel].sum(0) / ref[sel].sum(0)))
+    return np.array(out)
+
+
+def errors(f: np.ndarray, got: np.ndarray, ref: np.ndarray) -> dict:
+    band = ref[:, 0] > 0
+    d = 10 * np.log10(got[band] / ref[band])
+    level = 10 * np.log10(got[band].sum(0) / ref[band].sum(0))
+    third = third_octave_errors(f, got, ref)
+    return {"mean_db": d.mean(0).tolist(), "rms_db": np.sqrt((d ** 2).mean(0)).tolist(),
+            "max_abs_db": np.abs(d).max(0).tolist(), "level_db": level.tolist(),
+            "third_octave_max_abs_db": np.abs(third).max(0).tolist()}
+
+
+def analyse(folder: Path, tail_s: float = 20.0) -> dict:
+    """The metrics of one run (the module doc)."""
+    r = load_run(folder)
+    s = r["run"]["settings"]
+    rate, nper = float(s["sample_rate"]), int(s["samples_per_frame"])
+    fref, ref = reference(s)
+    tr = r["truth"]
+    idx = control_tail(tr, rate, tail_s)
+    f, world = asd(tr["accel"][idx], rate, nper)
+    assert np.allclose(f, fref)
+    ang = np.degrees(tr["angles"][idx])
+    out = {"way": r["run"]["way"], "seconds": idx.size / rate,
+           "world": errors(f, world, ref),
+           "roll_pitch_rms_deg": np.sqrt((ang[:, :2] ** 2).mean(0)).tolist(),
+           "roll_pitch_peak_deg": np.abs(ang[:, :2]).max(0).tolist(),
+           "alpha_xy_rms": np.sqrt((tr["alpha_w"][idx][:, :2] ** 2).mean(0)).tolist(),
+           "rattlesnake_rms_db_error": r["run"].get("rattlesnake_rms_db_error"),
+           "elapsed_s": r["run"].get("elapsed_s")}
+    # the body-frame control channels (Rattlesnake's 0.25-weight mean of the sensors) and,
+    # rotated with the truth's attitude, what the rocking predicts for the world
+    body = tr["sensors"][idx].mean(axis=1)
+    rot = Rotation.from_euler("XYZ", tr["angles"][idx])
+    _, pb = asd(body - [0.0, 0.0, 1.0], rate, nper)
+    _, pp = asd(rot.apply(body) - [0.0, 0.0, 1.0], rate, nper)
+    out["body_channels"] = errors(f, pb, ref)
+    out["predicted_world"] = errors(f, pp, ref)
+    out["_asd"] = {"f": f, "world": world, "ref": ref, "body": pb}
+    out["_angles"] = tr["angles"][idx]
+    return out
+
+
+def table(results: list[dict]) -> str:
+    """A Markdown table of the runs, side by side."""
+    rows = ["| way | world error, level X / Y / Z (dB) | world error, 1/3-octave worst "
+            "X / Y / Z (dB) | world error per line, RMS X / Y / Z (dB) | Rattlesnake's own "
+            "RMS error X / Y / Z (dB) | roll / pitch RMS, peak (°) |",
+            "| --- | --- | --- | --- | --- | --- |"]
+
+    def fmt(v: list[float] | None, p: int = 2) -> str:
+        return " / ".join(f"{x:+.{p}f}" for x in v) if v else "n/a"
+
+    for r in results:
+        w = r["world"]
+        rows.append(
+            f"| {r['way']} | {fmt(w['level_db'])} | {fmt(w['third_octave_max_abs_db'])} | "
+            f"{fmt(w['rms_db'])} | {fmt(r['rattlesnake_rms_db_error'])} | "
+            f"{r['roll_pitch_rms_deg'][0]:.2f} / {r['roll_pitch_rms_deg'][1]:.2f}, "
+            f"{r['roll_pitch_peak_deg'][0]:.1f} / {r['roll_pitch_peak_deg'][1]:.1f} |")
+    return "\n".join(rows)
+
+
+def figure(results: list[dict], path: Path) -> None:
+    """Reference vs achieved world-frame ASD (X, Y, Z), with and without quatd; the
+    table's pitch over the analysed stretch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8))
+    styles = {"body": ("tab:red", "without quatd (body-frame channels)"),
+              "in-process": ("tab:blue", "with quatd, in process"),
+              "daemon": ("tab:green", "with quatd, through quatd run")}
+    for a, ax in enumerate(axes.flat[:3]):
+        first = results[0]["_asd"]
+        band = first["ref"][:, 0] > 0
+        f = first["f"][band]
+        ref = first["ref"][band, a]
+        ax.fill_between(f, ref * 10 ** -0.1, ref * 10 ** 0.1, color="0.85",
+                        label="reference ±1 dB")
+        ax.plot(f, ref, "k--", lw=1, label="reference")
+        for r in results:
+            c, lab = styles.get(r["way"], ("k", r["way"]))
+            ax.plot(f, r["_asd"]["world"][band, a], color=c, lw=1.2, label=lab)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(f"world {AXES[a]} at the reference point (truth)")
+        ax.set_xlabel("Hz")
+        ax.set_ylabel("g²/Hz")
+        ax.grid(True, which="both", alpha=0.3)
+    axes.flat[0].legend(fontsize=8)
+    ax = axes.flat[3]
+    for r in results:
+        c, lab = styles.get(r["way"], ("k", r["way"]))
+        th = np.degrees(r["_angles"][:, 1])
+        t = np.arange(th.size) / (th.size / r["seconds"])
+        ax.plot(t, th, color=c, lw=0.8, label=lab)
+    ax.set_title("pitch of the table (truth)")
+    ax.set_xlabel("s (control, analysed stretch)")
+    ax.set_ylabel("°")
+    ax.grid(True, alpha=0.3)
+    fig.suptitle("Rattlesnake 3.0.2 MIMO random on the rocking table: world-frame control "
+                 "with and without quatd")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def public(r: dict) -> dict:
+    """The result without the arrays (for JSON)."""
+    return {k: v for k, v in r.items() if not k.startswith("_")}
