@@ -21,6 +21,8 @@ onto quatd's sensors::
     [daemon]                    # the daemon way
     listen = "127.0.0.1:9100"   # where the daemon's udp sink sends (world, and lever)
     timeout_s = 1.0             # no data for this long: a clear error, not a hang
+    late_s = 0.25               # a frame's samples still missing this long after quatd's
+                                # last datagram are lost (NaN, GAP_BEFORE, counted)
 
 A direction with ``-`` (``"1:X-"``) is a channel that reads the negated axis; the value
 written back keeps that meaning.  Every problem is reported at once, by key.
@@ -89,6 +91,7 @@ class WayConfig:
     status: ChannelRef | None = None
     listen: str = "127.0.0.1:9100"
     timeout_s: float = 1.0
+    late_s: float = 0.25
 
     @classmethod
     def load(cls, path: str | Path) -> WayConfig:
@@ -147,12 +150,18 @@ class WayConfig:
         d = data.get("daemon", {})
         listen = str(d.get("listen", "127.0.0.1:9100"))
         timeout_s = float(d.get("timeout_s", 1.0))
+        late_s = float(d.get("late_s", 0.25))
         if not timeout_s > 0:
             problems.append("daemon.timeout_s: must be > 0")
+        if not 0 < late_s <= timeout_s:
+            problems.append("daemon.late_s: must be > 0 and at most timeout_s")
+        bad = sorted(set(d) - {"listen", "timeout_s", "late_s"})
+        if bad:
+            problems.append(f"daemon: unknown key(s) {bad}")
         if problems:
             raise WayConfigError(problems, str(p))
         return cls(p, table, rigid, qpath, way, write, sensors,
-                   att, status, listen, timeout_s)  # type: ignore[arg-type]
+                   att, status, listen, timeout_s, late_s)  # type: ignore[arg-type]
 
 
 def _refs(value: Any, n: int, key: str, problems: list[str]) -> tuple[ChannelRef, ...] | None:

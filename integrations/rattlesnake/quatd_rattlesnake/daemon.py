@@ -10,8 +10,10 @@ rows from that stream:
 * frames are assembled by sample number: the first sample quatd publishes after the
   hardware starts is the frame's first (the table's sample counter, ``seq``, and the
   acquisition share the sample clock); each frame takes the next ``N`` samples in order;
-* a sample that never comes (a gap in ``seq``) is NaN with ``GAP_BEFORE`` set, a
-  duplicate is dropped; both are counted (``DaemonReader.counters``), never silently;
+* a sample that never comes (a gap in ``seq``; the frame's tail still missing ``late_s``
+  after quatd's last datagram) is NaN with ``GAP_BEFORE`` set, a duplicate (or a sample
+  that comes after its frame was delivered) is dropped; both are counted
+  (``DaemonReader.counters``), never silently;
 * each sample's ``quatd.Status`` word goes to the ``status`` channel when configured, and
   flagged samples are counted and logged (throttled);
 * no data for ``timeout_s`` while a frame waits raises an error naming the address and the
@@ -78,8 +80,8 @@ class DaemonReader:
         self.buf_val = self.buf_val[:0]
         self.buf_st = self.buf_st[:0]
 
-    def _take(self) -> bool:
-        msg = self.sub.recv(timeout=self.config.timeout_s)
+    def _take(self, timeout: float) -> bool:
+        msg = self.sub.recv(timeout=max(0.0, timeout))
         if msg is None:
             return False
         if self.channel == "lever":
@@ -98,14 +100,19 @@ class DaemonReader:
         return True
 
     def frame(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The next ``n`` samples by seq: (seq (n,), values (n, K, 3), status (n,))."""
-        deadline = time.monotonic() + self.config.timeout_s
+        """The next ``n`` samples by seq: (seq (n,), values (n, K, 3), status (n,)).
+
+        Waits for the frame's last sample; once some of the frame has come, samples still
+        missing ``late_s`` after the last datagram are lost; none at all within
+        ``timeout_s`` is an error."""
+        start = last = time.monotonic()
+        cfg = self.config
         while True:
             if self.next_seq is None and self.buf_seq.size:
                 self.next_seq = int(self.buf_seq[0])
+            some = False
             if self.next_seq is not None:
-                # drop what was already delivered (duplicates)
-                old = self.buf_seq < self.next_seq
+                old = self.buf_seq < self.next_seq   # delivered already: duplicates, late
                 if old.any():
                     self.counters["duplicated"] += int(old.sum())
                     keep = ~old
@@ -114,16 +121,20 @@ class DaemonReader:
                 end = self.next_seq + n
                 if self.buf_seq.size and self.buf_seq.max() >= end - 1:
                     break
-            if time.monotonic() > deadline or not self._take():
-                if time.monotonic() <= deadline:
-                    continue
+                some = bool(np.any(self.buf_seq < end))
+            now = time.monotonic()
+            if some and now - last > cfg.late_s:
+                break
+            if not some and now - start > cfg.timeout_s:
                 awaited = "its first sample" if self.next_seq is None else (
                     f"samples {self.next_seq}..{self.next_seq + n - 1}")
                 raise DaemonError(
-                    f"quatd-rattlesnake: no data from quatd at {self.config.listen} for "
-                    f"{self.config.timeout_s:g} s while waiting for {awaited}: is `quatd run` "
+                    f"quatd-rattlesnake: no data from quatd at {cfg.listen} for "
+                    f"{cfg.timeout_s:g} s while waiting for {awaited}: is `quatd run` "
                     "running, and does its udp sink send there?")
-            deadline = time.monotonic() + self.config.timeout_s
+            wait = (cfg.late_s - (now - last)) if some else (cfg.timeout_s - (now - start))
+            if self._take(min(wait, 0.1)):
+                last = time.monotonic()
         seq = np.arange(self.next_seq, end, dtype=np.int64)
         vals = np.full((n, self.k, 3), np.nan)
         st = np.zeros(n, dtype=np.uint16)
