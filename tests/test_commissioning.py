@@ -521,6 +521,7 @@ def _live(order: str, seconds: float, still_s: float, sim: dict | None = None,
     return p, out, p.stages[1].counters
 
 
+@pytest.mark.process
 def test_a_wrong_order_raises_convention_suspect_within_5_s_of_motion_and_says_why() -> None:
     p, out, c = _live("zyx", 24.0, 12.0)
     truth = p.sources[0].truth(out["seq"])
@@ -539,6 +540,7 @@ def test_a_wrong_order_raises_convention_suspect_within_5_s_of_motion_and_says_w
     assert not (out["status"] & ~np.uint16(quatd.Status.CONVENTION_SUSPECT)).any()
 
 
+@pytest.mark.process
 def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() -> None:
     """40 s here; ``benchmarks/convention_check.py`` runs the issue's 10 minutes."""
     _, out, c = _live("xyz", 40.0, 5.0)
@@ -550,6 +552,7 @@ def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() ->
     assert not (out["status"] & quatd.Status.CONVENTION_SUSPECT).any()
 
 
+@pytest.mark.process
 def test_the_live_check_says_which_sensor_is_bolted_otherwise_than_configured() -> None:
     turned = [{"euler_deg": [0.0, 0.0, 0.0]}] * 4
     turned[2] = {"euler_deg": [0.0, 0.0, 90.0]}  # sensor 2 turned a quarter about z
@@ -557,6 +560,55 @@ def test_the_live_check_says_which_sensor_is_bolted_otherwise_than_configured() 
     assert c["checks"] > 0, c
     assert abs(c["sensor_2_misalignment_deg"] - 90.0) < 1.0, c
     assert all(c[f"sensor_{k}_misalignment_deg"] < 1.0 for k in (0, 1, 3)), c
+
+
+def test_the_live_checks_averages_are_of_the_valid_samples_only() -> None:
+    """The block path's box-car (compiled, over blocks that do not align with the boxes or
+    the messages) against NumPy: each row the mean of its box's valid samples (status without the
+    unusable bits, readings and angles finite: one NaN spoils no average), NaN when fewer
+    than half are valid, the flag ORed into every sample's status."""
+    from quatd.stream.health import _UNUSABLE, decimate
+
+    rng = np.random.default_rng(7)
+    k, step, rows = 2, 8, 12
+    n = step * rows * 5
+    accel, angles = rng.normal(size=(n, k, 3)), rng.normal(size=(n, 3))
+    status = np.zeros(n, dtype=np.uint16)
+    accel[rng.choice(n, 30, replace=False), rng.integers(k), rng.integers(3)] = np.nan
+    angles[rng.choice(n, 10, replace=False), rng.integers(3)] = np.inf
+    status[rng.choice(n, 20, replace=False)] = int(quatd.Status.INVALID_INPUT)
+    status[rng.choice(n, 20, replace=False)] |= np.uint16(quatd.Status.GAP_BEFORE)  # usable
+    for box in (3, 7):  # these two boxes as planned below, nothing else wrong in them
+        rows_of = slice(step * box, step * box + step)
+        accel[rows_of], angles[rows_of], status[rows_of] = 1.0 + box, -1.0 - box, 0
+    status[step * 3:step * 3 + 5] = int(quatd.Status.HELD)  # a box of 3 valid: NaN
+    status[step * 7 + 2:step * 7 + 6] = int(quatd.Status.STALE)  # of 4 valid: kept
+    before = status.copy()
+    width = 3 * k + 3
+    message = np.zeros((rows, width))
+    sums, state = np.zeros(width), np.zeros(3, dtype=np.int64)
+    sent, r = [], 0
+    # blocks across the boxes' and the messages' edges (a block of 40 rows fills one
+    # message and starts the next: each is sent whole)
+    for size in itertools.cycle((24, 7, 40, 1, 96)):
+        m, at = min(size, n - r), 0
+        while at := decimate(accel[r:r + m], angles[r:r + m], status[r:r + m], at, m, step,
+                             sums, state, message, 512, _UNUSABLE, step // 2):
+            sent.append(message.copy())
+        r += m
+        if r == n:
+            break
+    got = np.concatenate(sent)
+    flat = np.concatenate([accel.reshape(n, -1), angles], axis=1).reshape(-1, step, width)
+    valid = ((before & _UNUSABLE) == 0) & np.isfinite(flat.reshape(n, width)).all(axis=1)
+    valid = valid.reshape(-1, step)
+    count = valid.sum(axis=1)
+    want = np.where(valid[..., None], flat, 0.0).sum(axis=1) / np.maximum(count, 1)[:, None]
+    want[count < step // 2] = np.nan
+    assert 3 in count and 4 in count and (count == step).any()
+    np.testing.assert_allclose(got, want, rtol=1e-12, equal_nan=True)
+    assert np.isnan(got[3]).all() and np.isfinite(got[7]).all()
+    assert np.array_equal(status, before | 512)
 
 
 def test_the_convention_check_refuses_a_time_join_naming_the_key() -> None:

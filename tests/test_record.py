@@ -4,6 +4,7 @@ for bit.  The oracle for "what was published" is the memory sink of the same pip
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -43,6 +44,7 @@ def _pipeline(tmp: Path, join: str = "seq", sim_keys: dict | None = None,
     return p
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("join", ["seq", "time"])
 def test_the_recording_is_what_was_published_and_corrects_to_it_bit_for_bit(
         tmp_path: Path, join: str) -> None:
@@ -52,6 +54,7 @@ def test_the_recording_is_what_was_published_and_corrects_to_it_bit_for_bit(
     live = p.sinks[0].arrays()
     rec = p.sinks[1]
     assert rec.counters["dropped"] == 0 and rec.counters["samples"] == len(live["seq"]) > 3000
+    assert rec.counters["recorded"] == rec.counters["samples"] and rec.counters["lost"] == 0
     ds = xr.open_zarr(tmp_path / "rec.zarr")
     assert ds["world"].dims == ("time", "sensor", "axis")
     assert list(ds["axis"].values) == ["x", "y", "z"] and ds["angles"].attrs["units"] == "rad"
@@ -69,6 +72,7 @@ def test_the_recording_is_what_was_published_and_corrects_to_it_bit_for_bit(
     assert np.array_equal(off["status"].values, live["status"])
 
 
+@pytest.mark.process
 def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path: Path) -> None:
     p = _pipeline(tmp_path, queue_s=0.05)
     rec = p.sinks[1]
@@ -85,11 +89,13 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path: Path) -> None:
     p.close()
     assert ran < 10.0
     ds = xr.open_zarr(tmp_path / "rec.zarr")
-    assert ds.sizes["time"] == rec.counters["samples"]
+    assert ds.sizes["time"] == rec.counters["samples"] == rec.counters["recorded"]
+    assert rec.counters["lost"] == 0
     seq = ds["seq"].values
     assert np.all(np.diff(seq) > 0), "a dropped block leaves a gap, never a repeat"
 
 
+@pytest.mark.process
 def test_a_writer_that_dies_is_restarted_and_appends(tmp_path: Path) -> None:
     p = _pipeline(tmp_path, sim_keys={"realtime": True, "duration_s": 1.5}, restart_s=0.01)
     rec = p.sinks[1]
@@ -103,21 +109,60 @@ def test_a_writer_that_dies_is_restarted_and_appends(tmp_path: Path) -> None:
         p.step(0.05)
     p.run(max_seconds=60)
     p.close()
-    assert rec.counters["writer_exits"] == 1 and rec.counters["dropped"] > 0
+    c = rec.counters
+    assert c["writer_exits"] == 1 and c["dropped"] > 0
     ds = xr.open_zarr(tmp_path / "rec.zarr")
     seq = ds["seq"].values
     assert np.all(np.diff(seq) > 0)
-    assert ds.sizes["time"] == rec.counters["samples"] - _lost_in_flight(rec, ds)
+    # every published sample recorded or counted: handed over and committed (recorded),
+    # handed to the killed writer and never committed (lost: its unfinished chunk and
+    # what was queued to it), or never handed over (dropped)
+    assert ds.sizes["time"] == c["recorded"]
+    assert c["samples"] == c["recorded"] + c["lost"]
+    assert len(p.sinks[0].arrays()["seq"]) == c["samples"] + c["dropped"]
+    assert 0 <= c["lost"] <= 1000 + rec.rows_per_message * 8  # a chunk and the socket's
 
 
-def _lost_in_flight(rec, ds) -> int:
-    """Rows the killed writer held in its unfinished chunk: handed over, never written
-    (at most one chunk, the documented loss of a writer crash)."""
-    lost = rec.counters["samples"] - ds.sizes["time"]
-    assert 0 <= lost <= 1000 + rec.rows_per_message * 8  # one chunk, and what was in the socket
-    return lost
+@pytest.mark.process
+def test_a_writer_that_cannot_finish_at_close_is_counted_not_waited_for(
+        tmp_path: Path) -> None:
+    """A writer that does not finish (stopped) when the daemon closes: waited for
+    ``close_timeout_s``, then killed; the rows it never acknowledged are counted ``lost``
+    and said, the store holds exactly the ``recorded`` ones."""
+    p = _pipeline(tmp_path, close_timeout_s=1.0)
+    p.run(max_seconds=60)
+    rec = p.sinks[1]
+    total = len(p.sinks[0].arrays()["seq"])
+    _idle_after(rec.proc.pid, tmp_path / "rec.zarr", total // 1000 * 1000)
+    os.kill(rec.proc.pid, signal.SIGSTOP)
+    t0 = time.perf_counter()
+    p.close()
+    assert time.perf_counter() - t0 < 10.0
+    c = rec.counters
+    assert c["samples"] == total and c["dropped"] == 0
+    assert c["lost"] > 0 and c["recorded"] + c["lost"] == total, c
+    assert c["recorded"] % 1000 == 0  # whole chunks: the last, partial one never written
+    ds = xr.open_zarr(tmp_path / "rec.zarr", consolidated=False)
+    assert ds.sizes["time"] == c["recorded"]
 
 
+def _idle_after(pid: int, path: Path, rows: int) -> None:
+    """Wait until the writer ``pid`` has committed ``rows`` to ``path`` and waits in its
+    socket's ``recv`` again (its acknowledgement sent)."""
+    import zarr
+
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        with contextlib.suppress(Exception):
+            done = zarr.open_group(path, mode="r").attrs.get("rows", 0) >= rows
+            call = Path(f"/proc/{pid}/syscall").read_text().split()[0]
+            if done and call in ("45", "47"):  # recvfrom, recvmsg (x86-64)
+                return
+        time.sleep(0.02)
+    raise AssertionError(f"the writer did not commit {rows} rows and wait")
+
+
+@pytest.mark.process
 def test_a_store_of_another_layout_is_refused_by_name(tmp_path: Path) -> None:
     p = _pipeline(tmp_path)
     p.close()
@@ -135,6 +180,7 @@ def test_a_store_of_another_layout_is_refused_by_name(tmp_path: Path) -> None:
         validate(data)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
 def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig: int) -> None:
     """``quatd record`` is stopped while running: SIGTERM to the whole group (as systemd
@@ -153,7 +199,7 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
         end = time.monotonic() + 60
         while not (out / "zarr.json").exists() and time.monotonic() < end:
             time.sleep(0.1)
-        snap = q.wait_for(lambda s: s["counters"]["samples_out"] > 4000, timeout=60)
+        snap = q.wait_for(lambda s: s["sinks"][1]["samples"] > 4000, timeout=60)
         sent = snap["sinks"][1]["samples"]
         if sig == signal.SIGTERM:
             os.killpg(proc.pid, sig)  # the whole group, as systemd stops a service
@@ -180,6 +226,7 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
     assert {ds[v].shape[0] for v in ds.data_vars} == {len(seq)}
 
 
+@pytest.mark.process
 def test_the_rigid_body_channels_are_recorded_and_made_again_offline_bit_for_bit(
         tmp_path: Path) -> None:
     """A rigid-body run (noisy sensors against a tight residual limit: some samples

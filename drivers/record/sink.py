@@ -9,21 +9,29 @@ thread because a thread would hold the daemon's GIL for Zarr's Python work (tens
 chunk), stalling the block path behind it; the process shares nothing with it but the
 socket.
 
+Every sample handed to the sink is recorded or counted as not recorded: ``dropped`` (a
+full queue, or no writer), or ``lost`` (handed to a writer that stopped before it
+committed them: the writer acknowledges every chunk it commits, so the rows handed over
+and not acknowledged when it dies are what it took with it).  ``recorded`` counts the
+acknowledged rows.
+
 The writer outlives nothing: it ignores SIGTERM / SIGINT (systemd signals the whole
 service) and ends when the daemon closes the socket (its shutdown, or its death), after
-writing what it holds and consolidating the metadata.  If it dies (a full disk), the sink
-counts ``writer_exits``, drops blocks meanwhile, and starts a new one that appends to the
-same store, after ``restart_s``.
+writing what it holds and consolidating the metadata.  If it dies (killed, a full disk:
+said in one line), the sink counts ``writer_exits`` and drops blocks meanwhile; a thread of
+its own (``quatd.stream.support.Relauncher``, never the block path) starts a new one that
+appends to the same store after ``restart_s``, doubling up to ``restart_max_s`` while the
+writers keep dying before they commit a chunk.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import socket
-import subprocess
-import time
+import struct
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -35,7 +43,13 @@ from quatd.stream.block import Block
 from quatd.stream.channels import ChannelSpec
 from quatd.stream.config import ConfigPath, Strict, TableConfig
 from quatd.stream.plugins import Sink
-from quatd.stream.support import spawn_helper, throttled
+from quatd.stream.support import (
+    Backoff,
+    HelperProcess,
+    Relauncher,
+    spawn_helper,
+    throttled,
+)
 
 log = logging.getLogger("quatd.record")
 
@@ -43,6 +57,11 @@ log = logging.getLogger("quatd.record")
 MESSAGE_BYTES = 1 << 16
 #: message header: the number of rows that follow (int64)
 HEADER = 8
+#: seconds a writer may take to answer (its imports, at a low priority, take seconds on a
+#: busy machine; the block path never waits for it)
+START_S = 60.0
+#: the writer's acknowledgements are read every this many blocks (and when it stops)
+ACK_EVERY = 32
 
 
 class RecordSink(Sink):
@@ -58,8 +77,10 @@ class RecordSink(Sink):
         if_exists: Literal["append", "fail", "replace"] = "append"
         #: the bounded queue to the writer, seconds of samples at the table's rate
         queue_s: float = Field(2.0, gt=0, le=60)
-        #: seconds before a writer that died is started again
+        #: seconds before a writer that died is started again (doubling, up to
+        #: ``restart_max_s``, while the writers die before they commit a chunk)
         restart_s: float = Field(1.0, gt=0, le=3600)
+        restart_max_s: float = Field(60.0, gt=0, le=86400)
         #: seconds the writer may take to write what it holds when the daemon stops
         close_timeout_s: float = Field(30.0, gt=0, le=3600)
 
@@ -98,12 +119,24 @@ class RecordSink(Sink):
         self.attrs: dict[str, Any] = {"table_config": table.model_dump_json(),
                                       "rate_hz": table.sample_rate_hz}
         self.sock: socket.socket | None = None
-        #: a restarted writer's socket until it answers ``ok`` (never waited for)
-        self.starting: socket.socket | None = None
-        self.proc: subprocess.Popen | None = None
+        self.proc: HelperProcess | None = None
+        self.helper: Relauncher | None = None
         self.if_exists = options.if_exists
-        self._restart_at = 0.0
-        for key in ("blocks", "samples", "dropped", "writer_exits", "start_errors"):
+        #: the writer's header, encoded at ``open`` (never on the restart thread: a big
+        #: JSON encoding would hold the GIL the block path waits for)
+        self._heads: dict[str, bytes] = {}
+        #: rows handed to the current writer, and acknowledged by it as committed
+        self.sent = 0
+        self.acked = 0
+        #: the store's committed rows when the current writer opened it; after one
+        #: stopped, the rows it should have (``_took`` compares the next one's)
+        self.base = 0
+        self.expect: int | None = None
+        #: what the current writer said of its failure (``E``), if it did
+        self.failure = ""
+        self._until_acks = ACK_EVERY
+        for key in ("blocks", "samples", "recorded", "dropped", "lost", "writer_exits",
+                    "start_errors"):
             self.counters[key] = 0
 
     def attach(self, provenance: Mapping[str, str]) -> None:
@@ -123,100 +156,121 @@ class RecordSink(Sink):
     def open(self) -> None:
         """Start the writer and wait for its answer: a store it cannot open fails here,
         at start-up, naming why."""
-        self._spawn()
-        ours, self.starting = self.starting, None
-        ours.settimeout(max(10.0, self.options.close_timeout_s))
-        try:
-            reply = ours.recv(1 << 16).decode() or "the writer exited"
-        except OSError as exc:
-            reply = f"no answer from the writer ({exc})"
-        self._answered(ours, reply)
+        self._heads = {mode: self._head(mode) for mode in {self.if_exists, "append"}}
+        self.helper = Relauncher("restart-record", self._start,
+                                 Backoff(self.options.restart_s, self.options.restart_max_s),
+                                 self._start_failed, reap_s=self.options.close_timeout_s)
+        self._took(self.helper.first())
+        # the store exists now: a restarted writer appends to it, whatever if_exists said
+        self.if_exists = "append"
         log.info("recording to %s (%d rows per chunk)", self.options.path,
                  self.options.chunk)
 
-    def _answered(self, ours: socket.socket, reply: str, reap: bool = True) -> None:
-        """The writer's answer: take its socket, or raise with its reason (``reap``: wait
-        for it to exit, at start-up; a restart leaves that to the next attempt, which
-        looks whether it has)."""
-        if reply != "ok":
+    def _head(self, if_exists: str) -> bytes:
+        return json.dumps({
+            "path": self.options.path, "chunk": self.options.chunk, "if_exists": if_exists,
+            "sensors": self.table.sensors, "rows": self.rows_per_message,
+            "specs": [[s.name, s.dtype, [list(d) for d in s.labels], s.doc]
+                      for s in self.specs], "attrs": self.attrs}, default=str).encode()
+
+    def _start(self) -> tuple[HelperProcess, socket.socket, int]:
+        """Start a writer and wait for its ``ok`` and the rows the store has committed (at
+        ``open``, or on the restart thread); raises with its reason when it cannot open the
+        store."""
+        proc, ours = spawn_helper("quatd.drivers.record.writer", self._heads[self.if_exists],
+                                  self.queue_bytes)
+        ours.settimeout(max(START_S, self.options.close_timeout_s))
+        try:
+            said = ours.recv(1 << 16)
+            reply = said[:2].decode(errors="replace") if said else "the writer exited"
+        except OSError as exc:
+            said, reply = b"", f"no answer from the writer ({exc})"
+        if reply != "ok" or len(said) != 10:
             ours.close()
-            if reap:
-                self._reap()
-            raise RuntimeError(f"record {self.options.path}: {reply}")
+            proc.reap(self.options.close_timeout_s)
+            raise RuntimeError(f"record {self.options.path}: "
+                               f"{said.decode(errors='replace') or reply}")
         ours.setblocking(False)
-        self.sock = ours
-        # the store exists now: a restarted writer appends to it, whatever if_exists said
-        self.if_exists = "append"
+        return proc, ours, struct.unpack("<q", said[2:])[0]
 
-    def _spawn(self) -> None:
-        """Start a writer and send it the header; its socket waits in ``starting`` (the
-        answer is read by ``open`` or, after a restart, by the block path when it comes)."""
-        head = {"path": self.options.path, "chunk": self.options.chunk,
-                "if_exists": self.if_exists, "sensors": self.table.sensors,
-                "rows": self.rows_per_message,
-                "specs": [[s.name, s.dtype, [list(d) for d in s.labels], s.doc]
-                          for s in self.specs], "attrs": self.attrs}
-        self.proc, ours = spawn_helper("quatd.drivers.record.writer", head, self.queue_bytes)
-        self.starting = ours
+    def _start_failed(self, exc: Exception, delay: float) -> None:
+        throttled(log, self.counters, "start_errors", "%s; trying again in %g s", exc, delay)
 
-    def _reap(self) -> None:
-        if self.proc is not None:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(timeout=self.options.close_timeout_s)
-            if self.proc.poll() is None:
-                self.proc.kill()
-                self.proc.wait()
-            self.proc = None
+    def _took(self, got: tuple[HelperProcess, socket.socket, int]) -> None:
+        """A writer that answered: from now on, its rows.  The rows its store had committed
+        tell what the writer before it committed and never acknowledged (killed between the
+        two): counted ``lost`` then, they are ``recorded``."""
+        self.proc, self.sock, rows = got
+        if self.expect is not None and rows > self.expect:
+            late = min(rows - self.expect, self.counters["lost"])
+            self.counters["lost"] -= late
+            self.counters["recorded"] += late
+        self.base = rows
+        self.expect = None
+        self.sent = self.acked = 0
+        self.failure = ""
+
+    def _acks(self, sock: socket.socket) -> bool:
+        """Read what the writer said (never waits unless ``sock`` has a timeout): its
+        commits into ``recorded``, its failure into ``failure``.  False at its end of
+        file or once it said ``D`` (done)."""
+        while True:
+            try:
+                said = sock.recv(1 << 16)
+            except (BlockingIOError, TimeoutError):
+                return True
+            except OSError:
+                return False
+            if not said:
+                return False
+            kind = said[:1]
+            if kind == b"E":
+                self.failure = said[1:].decode(errors="replace")
+            elif kind in (b"R", b"D") and len(said) == 9:
+                rows = struct.unpack("<q", said[1:])[0]
+                if rows > self.acked:
+                    if not self.acked and self.helper is not None:
+                        self.helper.succeeded()  # it commits: restarts are quick again
+                    self.counters["recorded"] += rows - self.acked
+                    self.acked = rows
+                if kind == b"D":
+                    return False
 
     def _lost_writer(self, why: str) -> None:
+        """The writer stopped: what it said is read, the rows it never committed counted
+        ``lost``, one line logged, and a new one started (off the block path)."""
         if self.sock is not None:
+            self._acks(self.sock)
             self.sock.close()
             self.sock = None
-        code = self.proc.poll() if self.proc is not None else None
-        if code is not None:
-            self.proc = None
-        throttled(log, self.counters, "writer_exits", "record %s: the writer stopped (%s, "
-                  "exit %s); restarting in %g s", self.options.path, why, code,
-                  self.options.restart_s)
-        self._restart_at = time.monotonic() + self.options.restart_s
+        lost = self.sent - self.acked
+        self.counters["lost"] += lost
+        self.expect = self.base + self.acked
+        delay = self.helper.lost(self.proc)
+        self.proc = None
+        throttled(log, self.counters, "writer_exits", "record %s: the writer stopped: %s; %d "
+                  "samples handed to it were not recorded (%d lost, %d dropped so far); "
+                  "restarting in %g s", self.options.path, self.failure or why, lost,
+                  self.counters["lost"], self.counters["dropped"], delay,
+                  level=logging.ERROR)
 
     # -- the block path -------------------------------------------------------------------
-
-    def _restart(self) -> None:
-        """No writer: look for the answer of one starting, or start one when it is time.
-        Never waits (the block that called is dropped and counted meanwhile)."""
-        if self.starting is not None:
-            try:
-                reply = self.starting.recv(1 << 16).decode() or "the writer exited"
-            except BlockingIOError:
-                return  # still importing: the next block looks again
-            except OSError as exc:
-                reply = str(exc)
-            ours, self.starting = self.starting, None
-            try:
-                self._answered(ours, reply, reap=False)
-            except RuntimeError as exc:
-                throttled(log, self.counters, "start_errors", "%s", exc)
-                self._restart_at = time.monotonic() + self.options.restart_s
-            return
-        if time.monotonic() < self._restart_at:
-            return
-        self._restart_at = time.monotonic() + self.options.restart_s
-        if self.proc is not None and self.proc.poll() is None:
-            return  # the old writer is still finishing
-        self.proc = None
-        try:
-            self._spawn()
-        except Exception as exc:
-            throttled(log, self.counters, "start_errors", "record %s: %s",
-                      self.options.path, exc)
 
     def send(self, block: Block) -> None:
         n = block.n
         if self.sock is None:
-            self.count("dropped", n)
-            self._restart()
-            return
+            got = self.helper.take() if self.helper is not None else None
+            if got is None:  # a writer is being started, off the block path
+                self.count("dropped", n)
+                return
+            self._took(got)
+        self._until_acks -= 1
+        if self._until_acks <= 0:
+            self._until_acks = ACK_EVERY
+            if not self._acks(self.sock):
+                self.count("dropped", n)
+                self._lost_writer("it closed its socket")
+                return
         whole = self.whole[block.slot] if block.slot < len(self.whole) else None
         if whole is not None and n == block.size:  # the usual block: one message
             self.count_view[0] = n
@@ -249,22 +303,37 @@ class RecordSink(Sink):
             self._lost_writer(exc.strerror or str(exc))
             return False
         self.counters["samples"] += m
+        self.sent += m
         return True
 
     def close(self) -> None:
-        if self.starting is not None:
-            self.starting.close()  # a writer that never answered: its EOF
-            self.starting = None
-        if self.sock is not None:
+        """Let the writer write what it holds and wait for its last acknowledgement
+        (``close_timeout_s``); rows it never acknowledged are counted ``lost``."""
+        left = self.helper.close(self.options.close_timeout_s) if self.helper else None
+        self.helper = None
+        if left is not None:
+            left = left[:2]
+        for got in [(self.proc, self.sock), left]:
+            if got is None or got[1] is None:
+                continue
+            self.proc, self.sock = got
+            if got is left:
+                self.sent = self.acked = 0
             with contextlib.suppress(OSError):
                 self.sock.shutdown(socket.SHUT_WR)  # the writer's EOF: write, consolidate
-            self.sock.setblocking(True)
             self.sock.settimeout(self.options.close_timeout_s)
-            with contextlib.suppress(OSError):
-                self.sock.recv(16)  # it answers (or closes) when the store is complete
+            self._acks(self.sock)  # until it says D (done), closes, or the timeout
             self.sock.close()
             self.sock = None
-        self._reap()
+            if self.sent > self.acked:
+                self.counters["lost"] += self.sent - self.acked
+                log.error("record %s: %d samples handed to the writer were not recorded "
+                          "(%s)", self.options.path, self.sent - self.acked,
+                          self.failure or "it did not confirm them")
+            self.sent = self.acked = 0
+            if self.proc is not None:
+                self.proc.reap(self.options.close_timeout_s)
+            self.proc = None
 
 
 def row_bytes(specs: list[ChannelSpec]) -> int:

@@ -58,6 +58,9 @@ def prometheus_text(snap: dict, table_id: str) -> str:
                 if isinstance(value, int | float) and not isinstance(value, bool):
                     lines.append(f'quatd_{kind[:-1]}_{key}{{{lab},index="{idx}",'
                                  f'driver="{drv}"}} {value}')
+            if isinstance(entry.get("state"), str):  # a named state (the live check's)
+                lines.append(f'quatd_{kind[:-1]}_state{{{lab},index="{idx}",driver="{drv}",'
+                             f'state="{_label(entry["state"])}"}} 1')
     for name in ("block_time_us", "latency_us"):
         h = snap[name]
         lines.append(f"# TYPE quatd_{name} summary")

@@ -1,9 +1,11 @@
 """``quatd record`` and ``quatd replay``: the daemon run on a configuration changed for the job.
 
 * ``record``: the configuration with a ``record`` sink added (a Zarr recording of every
-  published sample); with ``capture``, every CAN source's bus is also captured into a
-  python-can log by a process of its own (``quatd.drivers.can.capture``) for as long as the
-  daemon runs.
+  published sample); it says at the end whether every published sample was recorded, and
+  exits ``EXIT_INCOMPLETE`` (3) when any was not (dropped or lost, each counted; so does
+  ``replay`` with a record sink); with ``capture``, every CAN source's bus is also
+  captured into a python-can log by a process of its own (``quatd.drivers.can.capture``)
+  for as long as the daemon runs.
 * ``replay`` of a recording or a file ``quatd correct`` reads: every source replaced by one
   ``replay`` source (``quatd.drivers.replay``); the daemon stops when it is played.
 * ``replay`` of a python-can log: the configuration's CAN sources and sinks moved to a
@@ -32,6 +34,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from quatd.drivers.record.sink import RecordSink
 from quatd.service.daemon import Daemon
 from quatd.service.notify import Notifier
 
@@ -103,9 +106,9 @@ def record(config: str, out: str, seconds: float | None = None, chunk: int | Non
             path = p if len(buses) == 1 else p.with_name(f"{p.stem}-{i + 1}{p.suffix}")
             captures.append(_start_capture(bus, str(path)))
     try:
-        return Daemon(config, amend=lambda d: _with_sink(without_sinks(d) if only_record else d,
-                                                         section),
-                      max_seconds=seconds).run()
+        daemon = Daemon(config, amend=lambda d: _with_sink(
+            without_sinks(d) if only_record else d, section), max_seconds=seconds)
+        return recorded(daemon, daemon.run(), section["path"])
     finally:
         for proc in captures:
             proc.send_signal(signal.SIGTERM)
@@ -116,6 +119,33 @@ def record(config: str, out: str, seconds: float | None = None, chunk: int | Non
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+
+
+#: ``quatd record``'s exit code when the run ended well but samples are missing from the
+#: recording (each counted, and said)
+EXIT_INCOMPLETE = 3
+
+
+def recorded(daemon: Daemon, rc: int, path: str) -> int:
+    """The run's exit code, ``EXIT_INCOMPLETE`` when it was 0 but the record sink into
+    ``path`` did not record every sample the daemon published; says which it was."""
+    sinks = daemon.pipeline.sinks if daemon.pipeline is not None else []
+    sink = next((s for s in sinks if isinstance(s, RecordSink)
+                 and RecordSink.endpoint(s.options) == path), None)
+    if sink is None or rc:
+        return rc
+    c = sink.counters
+    published = daemon.pipeline.counters.samples_out
+    missing = c["dropped"] + c["lost"]
+    if missing:
+        log.error("record %s: %d of %d published samples are not in the recording (%d "
+                  "dropped: the queue to the writer was full or no writer ran; %d lost: "
+                  "held by a writer that stopped; %d writer exits); it holds %d", path,
+                  missing, published, c["dropped"], c["lost"], c["writer_exits"],
+                  c["recorded"])
+        return EXIT_INCOMPLETE
+    log.info("record %s: every one of the %d published samples recorded", path, published)
+    return rc
 
 
 def _start_capture(bus: dict[str, Any], path: str) -> subprocess.Popen:
@@ -183,7 +213,9 @@ def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = 
             src = {"driver": "replay", "path": str(path), "speed": speed}
             return _with_sink({**(without_sinks(data) if only_record else data), "source": [src]},
                               section)
-        return Daemon(config, amend=swap).run()
+        daemon = Daemon(config, amend=swap)
+        rc = daemon.run()
+        return recorded(daemon, rc, section["path"]) if section else rc
     return _replay_can_log(path, config, speed, section, only_record)
 
 
@@ -239,6 +271,8 @@ def _replay_can_log(path: Path, config: str, speed: float, section: dict | None,
     daemon = Daemon(config, notifier=notifier, amend=swap)
     notifier.taken = lambda: daemon.pipeline.counters.samples_in if daemon.pipeline else 0
     rc = daemon.run()
+    if section is not None:
+        rc = recorded(daemon, rc, section["path"])
     player = notifier.player
     if player is None:
         return rc

@@ -1,12 +1,21 @@
 """The live convention check's process (``quatd.stream.health``): ``python -m
 quatd.stream.health_worker FD``.
 
-Reads, on the ``SOCK_SEQPACKET`` socket ``FD``, a JSON header (the table, the options) then
-messages of decimated rows (K·3 readings, then roll, pitch, yaw radians, float64); keeps the
-last ``window_s`` of them; every ``interval_s`` of rows runs ``quatd.identify_convention``
-on them and answers with a JSON verdict.  The configured convention, once the corrector has
-mapped the columns, is the table's ``order`` on (roll, pitch, yaw) radians as they are.  It
-ends when the daemon closes the socket; SIGTERM / SIGINT are the daemon's to act on.
+Reads, on the ``SOCK_SEQPACKET`` socket ``FD``, a JSON header (the table, the options, and
+the verdict the daemon holds: a restarted worker starts from it) then messages of decimated
+rows (K·3 readings, then roll, pitch, yaw radians, float64; a row of NaN where too few of
+the table's samples were valid); keeps the last ``window_s`` of them; every ``interval_s``
+of rows runs ``quatd.identify_convention`` on them and answers: the verdict (one byte,
+``1``: suspect), whether this window decided (one byte, ``ANSWER_CODES``), then JSON.  The
+configured convention, once the corrector has mapped the columns, is the table's ``order``
+on (roll, pitch, yaw) radians as they are.
+
+Only a decisive check moves the verdict: a failing one (the configured convention is told
+apart from the best) towards raising it, a passing one (the configured convention is the
+best and told apart from every other) towards clearing it.  A window that cannot decide
+(filling, still, too much invalid input, no check applies, or the configured convention is
+among several the window cannot tell apart) leaves the verdict as it is, and is said so.
+It ends when the daemon closes the socket; SIGTERM / SIGINT are the daemon's to act on.
 """
 
 from __future__ import annotations
@@ -22,9 +31,18 @@ import numpy as np
 from quatd.rotation import identify as ident
 from quatd.rotation import mounting
 from quatd.rotation.rigid import mount_matrices
+from quatd.stream.support import helper_logging
 
 #: the per-sensor mountings are found on every this many checks
 SENSORS_EVERY = 4
+#: a window with more of its averages invalid than this gives no verdict (the rest are
+#: bridged over time, so the attitude track holds)
+INVALID_MAX = 0.02
+#: the answer's second byte: the window decided (``d``), is filling (``f``), the table is
+#: still (``s``), or the window cannot decide (``x``: invalid input, no check applies, or
+#: the configured convention not told apart from others)
+ANSWER_CODES = {"ok": b"d", "suspect": b"d", "filling": b"f", "still": b"s",
+                "invalid": b"x", "no-check": b"x", "undecided": b"x"}
 
 
 class Checker:
@@ -46,8 +64,9 @@ class Checker:
         self.filled = 0
         self.since = 0
         self.fails = self.passes = 0
-        self.suspect = False
-        self.checks = self.failed = 0
+        #: the daemon's verdict when this worker started (a restart keeps it)
+        self.suspect = bool(head.get("suspect", False))
+        self.checks = self.failed = self.undecided = 0
         self.sensor_state: dict[str, float] = {}
         self.configured = next(c for c in ident.candidates() if ident.spell(
             head["order"], (0, 1, 2), (1, 1, 1), "rad", False) in c.names)
@@ -65,16 +84,24 @@ class Checker:
 
     def _answer(self, state: str, reason: str, **more: object) -> dict:
         return {"state": state, "suspect": self.suspect, "reason": reason,
-                "checks": self.checks, "fails": self.failed, **more}
+                "checks": self.checks, "fails": self.failed, "undecided": self.undecided,
+                **more}
+
+    def _no_verdict(self, state: str, why: str, **more: object) -> dict:
+        """A window that cannot decide: the verdict stays as it was, and says so."""
+        kept = "set" if self.suspect else "clear"
+        return self._answer(state, f"no verdict: {why}; CONVENTION_SUSPECT stays {kept}",
+                            **more)
 
     def check(self) -> dict:
         if self.filled < self.window:
-            return self._answer("filling", f"{self.filled / self.rate:.1f} s of "
-                                f"{self.window / self.rate:.1f} s")
-        data = self.ring
+            return self._no_verdict("filling", f"{self.filled / self.rate:.1f} s of "
+                                    f"{self.window / self.rate:.1f} s of the window so far")
+        data = self.ring.copy()  # bridged below: the ring keeps what was received
         bad = ~np.isfinite(data).all(axis=1)
-        if bad.mean() > 0.02:
-            return self._answer("still", f"{bad.mean():.0%} of the window is invalid input")
+        if bad.mean() > INVALID_MAX:
+            return self._no_verdict("invalid", f"{bad.mean():.1%} of the window's averages "
+                                    f"are invalid input (at most {INVALID_MAX:.0%})")
         if bad.any():  # a few bad rows: bridged over time, so the attitude track holds
             x = np.arange(len(data))
             for j in range(data.shape[1]):
@@ -83,23 +110,29 @@ class Checker:
         angles = data[:, 3 * self.k:]
         motion = float(np.max(np.abs(angles - np.median(angles, axis=0))))
         if motion < self.min_motion:
-            return self._answer("still", f"the table turned {math.degrees(motion):.2f}° "
-                                "(below min_motion_deg): no verdict")
+            return self._no_verdict("still", f"the table turned {math.degrees(motion):.2f}° "
+                                    "(below min_motion_deg)")
         try:
             res = ident.identify_convention(vectors, angles, self.rate, self.positions,
                                             units=self.units, mount=self.mount)
         except ValueError as exc:
-            return self._answer("no-check", str(exc))
+            return self._no_verdict("no-check", str(exc))
         self.checks += 1
         mine = next(c for c in res.ranking if c.spelling == self.configured.spelling)
         agree = any(c.spelling == mine.spelling for c in res.tied)
+        if agree and len(res.tied) > 1:  # not told apart from the others: not a pass
+            self.undecided += 1
+            return self._no_verdict(
+                "undecided", f"{' + '.join(res.checks)} check: the configured "
+                f"{mine.spelling} is among {len(res.tied)} conventions the window cannot "
+                "tell apart", misfit=mine.score, convention_health=1.0 / mine.score,
+                separation=mine.separation, best=res.best.spelling)
         if agree:
             self.passes, self.fails = self.passes + 1, 0
             if self.suspect and self.passes >= self.clear_after:
                 self.suspect = False
             reason = (f"{' + '.join(res.checks)} check: the configured {mine.spelling} "
-                      + ("explains the data best" if mine.spelling == res.best.spelling else
-                         f"is among {len(res.tied)} the window cannot tell apart"))
+                      "explains the data best")
         else:
             self.failed += 1
             self.fails, self.passes = self.fails + 1, 0
@@ -133,6 +166,7 @@ class Checker:
 def main(argv: list[str]) -> int:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # the daemon's: it closes our socket
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    helper_logging()
     sock = socket.socket(fileno=int(argv[0]))
     head = json.loads(sock.recv(1 << 16))
     checker = Checker(head)
@@ -148,9 +182,10 @@ def main(argv: list[str]) -> int:
         if answer is not None:
             # the daemon reads a few times a second: when it is full, the next one will do
             try:
-                # the verdict first (the daemon reads only it on its block path)
-                sock.send((b"1" if answer["suspect"] else b"0") + json.dumps(answer).encode(),
-                          socket.MSG_DONTWAIT)
+                # the verdict and whether this window decided first (the daemon reads only
+                # them on its block path)
+                sock.send((b"1" if answer["suspect"] else b"0") + ANSWER_CODES[answer["state"]]
+                          + json.dumps(answer).encode(), socket.MSG_DONTWAIT)
             except BlockingIOError:
                 continue
             except OSError:  # the daemon has gone

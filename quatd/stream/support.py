@@ -6,8 +6,10 @@
 * ``throttled``: count a recurring problem and log it on its 1st, 2nd, 4th, 8th ...
   occurrence, so a flood of bad frames costs a few log lines, not one per frame.
 * ``SeqUnwrapper``: a wrapping N-bit sample counter as a monotonically increasing number.
-* ``background_child``, ``spawn_helper``: a helper process beside the block path (the
-  record writer, the convention check), scheduled away from it.
+* ``spawn_helper``, ``Relauncher``: a helper process beside the block path (the record
+  writer, the convention check), scheduled away from it, started without ``fork`` and
+  restarted from a thread of its own with backoff, never from the block path;
+  ``helper_logging``: its log lines as the daemon's.
 """
 
 from __future__ import annotations
@@ -16,10 +18,16 @@ import contextlib
 import json
 import logging
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
 
 
 class Backoff:
@@ -89,27 +97,124 @@ class SeqUnwrapper:
         return self.base + raw
 
 
-def background_child() -> None:
-    """A helper process's scheduling (``preexec_fn``, run in the child before exec: the
-    record writer, the convention check): never the daemon's real-time class, on the CPUs
-    the daemon is not pinned to (when there are any), at a lower priority: its work must
-    never take the block path's CPU."""
+#: the helper's end of its socket, as the helper sees it (``python -m module 3``)
+HELPER_FD = 3
+#: a helper's niceness: its work yields to everything else on its CPUs
+HELPER_NICE = 10
+#: prctl(2): set the calling thread's name
+PR_SET_NAME = 15
+
+
+def other_cpus() -> set[int]:
+    """The CPUs the daemon's main thread is not pinned to (empty: it is not pinned)."""
+    with contextlib.suppress(OSError):
+        return set(range(os.cpu_count() or 1)) - os.sched_getaffinity(os.getpid())
+    return set()
+
+
+def background_thread(name: str = "") -> None:
+    """The calling thread off the block path's CPU and class (``SCHED_OTHER``, the other
+    CPUs), but *not* niced: it shares the daemon's GIL, and a thread that holds it must
+    never wait behind the rest of the machine while the block path waits for it.  ``name``:
+    its name in ``top -H`` and ``/proc/PID/task/TID/comm`` (15 bytes at most)."""
+    if name:
+        with contextlib.suppress(OSError, AttributeError):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_NAME, name.encode()[:15], 0, 0, 0)
     with contextlib.suppress(OSError, AttributeError):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    with contextlib.suppress(OSError):
-        others = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
-        if others:
+    others = other_cpus()
+    if others:
+        with contextlib.suppress(OSError):
             os.sched_setaffinity(0, others)
-    with contextlib.suppress(OSError):
-        os.nice(10)
 
 
-def spawn_helper(module: str, head: dict, buffer_bytes: int | None = None,
-                 ) -> tuple[subprocess.Popen, socket.socket]:
-    """``python -m module FD`` on one end of a ``SOCK_SEQPACKET`` socket pair, scheduled by
-    ``background_child``; ``head`` (JSON) is its first message.  Returns the process and
-    our end, non-blocking.  ``buffer_bytes``: both ends' buffers (forced past the system's
-    maximum where allowed), the bounded queue between the block path and the helper."""
+#: syslog priorities of the logging levels (``<N>`` at a line's start: journald's)
+_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3,
+             logging.CRITICAL: 2}
+
+
+class _Journal(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        return f"<{_PRIORITY.get(record.levelno, 6)}>{record.name}: {super().format(record)}"
+
+
+def helper_logging(level: int = logging.INFO) -> None:
+    """A helper process logs as the daemon does (``quatd.service.logs``), on the stderr it
+    shares with it: under journald each line starts with its syslog priority ``<N>`` and
+    the logger's name, on a terminal with the time; never a bare line."""
+    handler = logging.StreamHandler(sys.stderr)
+    if os.environ.get("JOURNAL_STREAM") or not sys.stderr.isatty():
+        handler.setFormatter(_Journal("%(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)-7s %(name)s: "
+                                               "%(message)s", "%H:%M:%S"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+
+
+class HelperProcess:
+    """A helper started by ``spawn_helper``: what ``subprocess.Popen`` offers of it
+    (``pid``, ``returncode``, ``poll``, ``wait``, ``kill``), for a process that
+    ``os.posix_spawn`` made."""
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        self.returncode: int | None = None
+
+    def poll(self) -> int | None:
+        """The exit code once it has exited (reaped here), else None.  Never blocks."""
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:  # reaped elsewhere: gone, its code unknown
+                self.returncode = -1
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        """Wait at most ``timeout`` s (None: for ever) for it to exit; its exit code.
+        ``subprocess.TimeoutExpired`` when it has not.  Never on the block path."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if end is not None and time.monotonic() >= end:
+                raise subprocess.TimeoutExpired(f"helper {self.pid}", timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+    def kill(self) -> None:
+        if self.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+
+    def reap(self, timeout: float) -> int:
+        """Wait ``timeout`` s for it to exit, then kill it; its exit code."""
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            return self.wait(timeout)
+        self.kill()
+        return self.wait()
+
+
+def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = None,
+                 ) -> tuple[HelperProcess, socket.socket]:
+    """``python -m module 3`` with descriptor 3 one end of a ``SOCK_SEQPACKET`` socket pair;
+    ``head`` (a dict as JSON, or bytes as they are) is its first message.  Returns the
+    process and our end, non-blocking.  ``buffer_bytes``: both ends' buffers (forced past
+    the system's maximum where allowed), the bounded queue between the block path and the
+    helper.
+
+    Made by ``os.posix_spawn`` (a vfork-style clone: the daemon's memory is never copied,
+    the calling thread waits only until the helper has exec'd, ~0.4 ms, with the GIL
+    released), never ``fork``: copying the page tables of a daemon of Numba and NumPy
+    stalls every thread of it for ~10 ms.  The helper starts in ``SCHED_OTHER`` (never the
+    daemon's real-time class), and is moved at once to the CPUs the daemon is not pinned
+    to, at niceness ``HELPER_NICE``: its work never takes the block path's CPU.  SIGPIPE and
+    SIGXFSZ are back to their defaults and no signal is blocked, as ``subprocess`` would
+    leave them."""
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     try:
         if buffer_bytes:
@@ -119,10 +224,24 @@ def spawn_helper(module: str, head: dict, buffer_bytes: int | None = None,
                 if hasattr(socket, force):  # past rmem_max / wmem_max when allowed (root)
                     with contextlib.suppress(OSError):
                         s.setsockopt(socket.SOL_SOCKET, getattr(socket, force), buffer_bytes)
-        proc = subprocess.Popen([sys.executable, "-m", module, str(theirs.fileno())],
-                                pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL,
-                                preexec_fn=background_child)
-        ours.sendall(json.dumps(head, default=str).encode())
+        # dup2 onto itself would leave close-on-exec set: from another number then
+        src = theirs.fileno() if theirs.fileno() != HELPER_FD else os.dup(HELPER_FD)
+        actions = [(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
+                   (os.POSIX_SPAWN_DUP2, src, HELPER_FD)]
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-m", module, str(HELPER_FD)],
+                             os.environ, file_actions=actions, setsigmask=(),
+                             setsigdef=(signal.SIGPIPE, signal.SIGXFSZ),
+                             scheduler=(os.SCHED_OTHER, os.sched_param(0)))
+        if src != theirs.fileno():
+            os.close(src)
+        proc = HelperProcess(pid)
+        others = other_cpus()
+        if others:
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(pid, others)
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, pid, HELPER_NICE)
+        ours.sendall(head if isinstance(head, bytes) else json.dumps(head, default=str).encode())
     except BaseException:
         ours.close()
         raise
@@ -130,3 +249,105 @@ def spawn_helper(module: str, head: dict, buffer_bytes: int | None = None,
         theirs.close()
     ours.setblocking(False)
     return proc, ours
+
+
+class Relauncher(Generic[T]):
+    """Starts a helper process again after it stopped, never on the block path.
+
+    The block path only says the helper is gone (``lost``: an event set, the backoff's next
+    delay returned for its log line) and, later, takes the new one (``take``: an attribute
+    read).  A thread of its own (``background_thread``) reaps the old process (``reap_s``,
+    then SIGKILL), waits the delay, then calls ``start`` (the owner's spawn and handshake:
+    it may block, here) and leaves its result for ``take``.  A ``start`` that raises is
+    retried after the next delay (``on_error`` is told why and when).  The delays are
+    ``backoff``'s: doubling while the helper keeps failing, back to the shortest once the
+    owner says it did its work (``succeeded``), so a helper that dies at once (a full disk)
+    is not restarted in a tight loop.
+    """
+
+    def __init__(self, name: str, start: Callable[[], T], backoff: Backoff,
+                 on_error: Callable[[Exception, float], None] | None = None,
+                 reap_s: float = 5.0) -> None:
+        self.name = name
+        self.start = start
+        self.backoff = backoff
+        self.on_error = on_error
+        self.reap_s = reap_s
+        self.result: T | None = None
+        #: restarts made (helpers started by the thread)
+        self.restarts = 0
+        self._old: HelperProcess | None = None
+        self._due = 0.0
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def first(self) -> T:
+        """Start the first helper in the calling thread (at start-up, before any block:
+        its failure is the caller's) and the restart thread."""
+        result = self.start()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+        self._thread.start()
+        return result
+
+    # -- the block path -------------------------------------------------------------------
+
+    def lost(self, proc: HelperProcess | None) -> float:
+        """The helper is gone: start another after the backoff's delay; returns it (s)."""
+        delay = self.backoff.failed()
+        self._old = proc
+        self._due = time.monotonic() + delay
+        self._wake.set()
+        return delay
+
+    def take(self) -> T | None:
+        """The helper started since ``lost``, once (None while there is none yet)."""
+        result = self.result
+        if result is not None:
+            self.result = None
+        return result
+
+    def succeeded(self) -> None:
+        """The helper did its work: the next restart comes after the shortest delay."""
+        self.backoff.succeeded()
+
+    # -- the thread -----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        background_thread(self.name)
+        while not self._stop.is_set():
+            self._wake.wait()
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            old, self._old = self._old, None
+            if old is not None:
+                old.reap(self.reap_s)
+            if self._stop.wait(max(0.0, self._due - time.monotonic())):
+                break
+            try:
+                result = self.start()
+            except Exception as exc:
+                delay = self.backoff.failed()
+                self._due = time.monotonic() + delay
+                if self.on_error is not None:
+                    self.on_error(exc, delay)
+                self._wake.set()
+                continue
+            self.restarts += 1
+            self.result = result
+
+    def close(self, timeout: float = 30.0) -> T | None:
+        """Stop the thread (a ``start`` under way is waited for, ``timeout`` at most); the
+        helper it started and nobody took, for the caller to close; the old helper it
+        had not reaped yet is reaped here."""
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+        old, self._old = self._old, None
+        if old is not None:
+            old.reap(self.reap_s)
+        return self.take()
