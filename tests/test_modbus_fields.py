@@ -769,6 +769,44 @@ def test_the_simulated_plc_speaks_the_shipped_plc_map():
     assert plc.stale_slots == 0
 
 
+def test_a_server_mode_one_slot_map_publishes_nothing_before_a_controller_writes():
+    """quatd serving a ``latest`` map: what it holds at start-up (counter 0, registers
+    never written) is never published; a sample an independent client (pyModbusTCP)
+    writes, values then counter, is, equal to scipy's rotation of what it wrote."""
+    from pyModbusTCP.client import ModbusClient
+
+    cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0, "block_size": 1},
+                          "source": [{"driver": "modbus", "mode": "server", "port": 0,
+                                      "registers": {"layout": "latest",
+                                                    "quiet_s": QUIET_S}}],
+                          "sink": [{"driver": "memory"}]})
+    p = Pipeline.from_config(cfg, opts)
+    p.open()
+    writer = ModbusClient(host="127.0.0.1", port=p.sources[0].io.port, auto_open=True,
+                          timeout=2)
+    acc, ang = np.array([0.3, -0.2, 0.9]), np.array([0.05, -0.1, 0.2])
+    try:
+        _watch(p, 0.3)  # start-up: counter 0, every value 0 (world (0, 0, 0)): not published
+        regs = [r for v in (*acc, *ang) for r in _pymodbus_regs(float(v), "float32", "ABCD")]
+
+        def write() -> None:
+            assert writer.write_multiple_registers(2, regs)
+            assert writer.write_multiple_registers(0, [0, 5])  # the counter: sample 5
+
+        _as_a_plc(p, 0.0, write)
+        end = time.monotonic() + 5
+        while p.counters.samples_out < 1 and time.monotonic() < end:
+            p.step(0.005)
+        mem = p.sinks[0].arrays()
+    finally:
+        writer.close()
+        p.close()
+    np.testing.assert_array_equal(mem["seq"], [5])
+    want = scipy_apply("body", np.float32(ang)[None], np.float32(acc)[None, None])
+    np.testing.assert_allclose(mem["world"], want, atol=1e-12)
+    assert mem["status"].tolist() == [0]
+
+
 def test_a_server_mode_map_cannot_use_one_register_in_both_tables():
     fields = [{"quantity": "counter", "address": 0, "type": "uint16"},
               *[{"quantity": f"accel.0.{a}", "table": "input", "address": 2 * i}
@@ -824,6 +862,47 @@ def test_status_bits_as_coils_of_the_plc(plc):
     assert [(c, st & gap, coils) for c, st, coils in seen] == [
         (101, 0, (False, False)), (102, 0, (False, False)), (104, gap, (True, True)),
         (105, 0, (False, False))], seen
+
+
+def test_a_value_that_does_not_fit_sets_saturated_in_the_status_and_its_coils(plc):
+    """A sink of int16 world values (0.5 mg: ±16.38 g) with a status register and the
+    coils ``status.10`` (SATURATED) and ``status`` (any bit): the sample with 20 g is
+    written clipped, with SATURATED in the register and both coils set, read back from
+    pyModbusTCP's data bank; the next, in range, clears them.  The block itself keeps
+    its status (other sinks see what the pipeline published)."""
+    from quatd.drivers.modbus.sink import ModbusSink
+
+    from quatd.stream.block import Block
+    from quatd.stream.status import Status
+
+    port, bank = plc
+    fields = [{"quantity": f"world.0.{a}", "address": 20 + i, "type": "int16",
+               "scale": 0.0005} for i, a in enumerate("xyz")] + [
+        {"quantity": "status", "address": 30, "type": "uint16"},
+        {"quantity": "counter", "address": 31, "type": "uint16"},
+        {"quantity": "status.10", "table": "coil", "address": 3},
+        {"quantity": "status", "table": "coil", "address": 4}]
+    cfg, opts = validate({"table": {"sensors": 1, "sample_rate_hz": 100.0, "block_size": 1},
+                          "source": [{"driver": "sim"}],
+                          "sink": [{"driver": "modbus", "port": port, "registers": {
+                              "layout": "fields", "fields": fields}}]})
+    sink = ModbusSink(opts[("sink", 0)], cfg.table)
+    sink.open()
+    b = Block(1, 1)
+    seen = []
+    try:
+        for seq, x in ((7, 20.0), (8, 1.0)):
+            b.n, b.seq[0], b.status[0] = 1, seq, 0
+            b.world[0, 0] = (x, -0.25, 0.5)
+            sink.send(b)
+            seen.append((bank.get_holding_registers(20, 3), bank.get_holding_registers(30, 2),
+                         bank.get_coils(3, 2), int(b.status[0])))
+    finally:
+        sink.close()
+    sat = int(Status.SATURATED)
+    assert seen[0] == ([32767, (-500) & 0xFFFF, 1000], [sat, 8], [True, True], 0), seen[0]
+    assert seen[1] == ([2000, (-500) & 0xFFFF, 1000], [0, 9], [False, False], 0), seen[1]
+    assert sink.counters["saturated"] == 1 and "invalid_written" not in sink.counters
 
 
 def test_coils_are_for_sinks_and_status_bits():

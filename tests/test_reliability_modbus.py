@@ -502,7 +502,7 @@ def test_a_saturated_or_invalid_result_is_never_read_by_the_plc_with_status_0(tm
     NaN one; counted as ``saturated`` (clipped values) and ``invalid_written``."""
     plc = Plc("holding", faults=True, writing=True, acc_scale=0.001, big_every=5)
     with plc, QuatdProcess(tmp_path, results_config(plc)) as q:
-        time.sleep(min(SECONDS, 4.0))
+        time.sleep(SECONDS)
         plc.halt()
         snap = q.wait_for(lambda s: s["sinks"][0].get("blocks", 0) == len(plc.results)
                           and len(plc.results) > 0, timeout=5)

@@ -101,6 +101,9 @@ class ModbusSource(Source):
         #: a one-slot map without ``writing``: the longest a poll may take from the last
         #: read of the old counter to its last reply (the controller's quiet time)
         self.quiet = options.registers.quiet_s or 0.5 / self.rate
+        #: a one-slot map with ``writing``: a poll longer than half the counter's wrap
+        #: could meet an equal counter of another lap (16 bits at 4096 Hz: 8 s)
+        self.lap_s = 0.5 * (1 << fm.counter_bits) / self.rate
         #: a one-slot map: the last counter read (unwrapped; None before the first) and
         #: when the read that returned it was sent (monotonic s)
         self.seen: int | None = None
@@ -291,7 +294,8 @@ class ModbusSource(Source):
         * a ``writing`` field (the sample being written, set before the values), read last:
           equal to the counter, the controller had not started on the next sample when
           the last field was read (it only grows), so none of the fields is of another
-          sample, whatever the timing;
+          sample, whatever the timing (but a poll of half a counter lap or more: the same
+          number could be another lap's);
         * without it, time: the counter changed after the previous poll's read of it was
           sent (that read still showed the old value), and the controller leaves its map
           alone for ``quiet`` after writing a counter; a poll whose last reply came
@@ -320,10 +324,11 @@ class ModbusSource(Source):
                 self.writing_codec is not None and self.writing_codec.decode() != raw):
             self.count("torn_reads")  # the controller was writing while we read
             return 0
+        start, limit = (since, self.quiet) if self.writing_codec is None else (t0, self.lap_s)
+        if time.monotonic() - start > limit:
+            self.count("slow_reads")
+            return 0
         if self.writing_codec is None:
-            if time.monotonic() - since > self.quiet:
-                self.count("slow_reads")
-                return 0
             self.seen_at = t1  # the counter read again after t1 still showed c
         self.codec.decode(self.image, 0, 1, self.values)
         return self._publish(into, 0, 1, c)
