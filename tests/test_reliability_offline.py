@@ -401,3 +401,179 @@ def test_a_can_log_with_remote_frames_of_an_input_id_says_what_they_were(
         "0x110" in err, err
     said = [line for line in err.splitlines() if "no input layout has" in line]
     assert said and all("0x110" not in line and "0x7A0" in line for line in said), said
+
+
+# -- finding 5: a geometry whose angular outputs are noise; finding 10: the residual limit ----
+
+#: the issue's geometry: 1 mm off one line over 2 m
+NEARLY_ON_A_LINE = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.001, 0.0]]
+#: 15 cm off it: accepted, its rx noise 80 % of the limit at 1 mg
+NEAR_THE_LIMIT = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.15, 0.0]]
+#: config/rigid.toml's: four triaxials at the corners of a 1.5 m square, 0.5 m below
+SQUARE = [[0.75, 0.75, -0.5], [-0.75, 0.75, -0.5], [-0.75, -0.75, -0.5], [0.75, -0.75, -0.5]]
+
+
+def _toml(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return f'"{v}"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + " }"
+    return repr(v)
+
+
+def _rigid_config(tmp: Path, positions: list, rigid: dict, sim: dict, rate: float = RATE,
+                  seconds: float = 20.0) -> tuple[Path, dict, dict]:
+    """A table of sensors at ``positions`` fed by the simulator's rigid table (as fast as
+    the daemon takes it, ``seconds`` of it), recorded whole (a record sink whose queue
+    holds the run): the file, its [table] and its [[source]] as dicts."""
+    table = {"sensors": len(positions), "sample_rate_hz": rate, "block_size": 64,
+             "units": "g", "gravity": 1.0, "position": positions}
+    # the table turns 8° at 0.5-1 Hz under the seismic envelope: rx-rz peak at 9.9 rad/s²,
+    # within the default max_angular_accel (10 rad/s²)
+    source = {"profile": "seismic", "rotation_deg": 8.0, "rotation_f_high_hz": 1.0,
+              "accel_amplitude": 0.5, "gravity": 1.0, "rigid": True, "realtime": False,
+              "duration_s": seconds, "period_s": seconds, **sim}
+    body = "\n".join(f"{k} = {_toml(v)}" for k, v in table.items())
+    rb = "\n".join(f"{k} = {_toml(v)}" for k, v in {"enabled": True, **rigid}.items())
+    src = "\n".join(f"{k} = {_toml(v)}" for k, v in source.items())
+    path = tmp / "rigid.toml"
+    path.write_text(f"[table]\n{body}\n\n[rigid_body]\n{rb}\n\n[daemon]\ncontrol_socket = "
+                    f"\"{tmp / 'q.ctl'}\"\n\n[[source]]\ndriver = \"sim\"\n{src}\n\n[[sink]]\n"
+                    f"driver = \"record\"\npath = \"{tmp / 'run.zarr'}\"\nqueue_s = 60.0\n")
+    return path, table, source
+
+
+def _run_and_truth(path: Path, table: dict, source: dict) -> tuple[xr.Dataset, dict]:
+    """``quatd run`` of ``path`` to its end; what it published (its recording) and the
+    simulator's truth for those samples."""
+    from quatd.drivers.sim.source import SimSource
+
+    from quatd.stream.config import TableConfig
+
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", "run", "--config", str(path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    ds = xr.open_zarr(path.parent / "run.zarr").load()
+    assert ds.sizes["time"] == round(source["duration_s"] * table["sample_rate_hz"])
+    t = TableConfig.model_validate(table)
+    sim = SimSource(SimSource.Config.model_validate(source), t)
+    return ds, sim.truth(ds["seq"].values)
+
+
+def _angular_error(ds: xr.Dataset, truth: dict) -> tuple[float, float, float]:
+    """The published rx, ry, rz against the truth (world frame, rad/s²): rms and largest
+    length of the error vector (from the fourth sample: ω needs history), the truth's peak."""
+    err = ds["dof"].values[3:, 3:] - truth["dof"][3:, 3:]
+    size = np.linalg.norm(err, axis=1)
+    return (float(np.sqrt(np.mean(size ** 2))), float(size.max()),
+            float(np.linalg.norm(truth["dof"][:, 3:], axis=1).max()))
+
+
+@pytest.mark.process
+def test_a_geometry_whose_angular_outputs_are_noise_is_refused(tmp_path):
+    """Before: check-config OK (condition number 4.18e4) and the daemon published rx-rz off
+    by tens of rad/s² against a 12 rad/s² peak with status 0.  Now check-config and run
+    refuse it, saying the limit and why; the daemon's dof against the simulator's truth
+    shows the refusal is right (the noise gain predicts the error), and that a geometry
+    near the limit, accepted, publishes angular outputs within it."""
+    from quatd.rotation import rigid
+
+    sim = {"noise": 0.001}
+    # as the issue's file: no noise said (1 mg assumed), and with the sensors' 1 mg stated
+    for rb, assumed in (({}, " (assumed: noise not given)"), ({"noise": 0.001}, "")):
+        path, table, source = _rigid_config(tmp_path, NEARLY_ON_A_LINE, rb, sim)
+        for cmd in (["check-config", str(path)], ["run", "--config", str(path)]):
+            r = subprocess.run([sys.executable, "-m", "quatd.cli", *cmd], cwd=ROOT,
+                               capture_output=True, text=True, timeout=120)
+            assert r.returncode == 2, r.stdout + r.stderr
+            said = r.stdout + r.stderr
+            assert ("rigid_body: the sensors' geometry makes the angular outputs noise: at "
+                    f"noise = 0.001 g rms per axis{assumed}, rx carries 24 rad/s² rms"
+                    ) in said, said
+            assert "above 2% of max_angular_accel = 10 rad/s² (0.2 rad/s²)" in said, said
+    assert not (tmp_path / "run.zarr").exists()
+    # the refused geometry run all the same, by stating a noise 1000x below the real one:
+    # the published rx-rz are the pseudo-inverse's gain times the sensors' noise, larger
+    # than the motion itself
+    geo = rigid.make_geometry(np.asarray(NEARLY_ON_A_LINE), "g")
+    predicted = float(np.linalg.norm(geo.gain[3:])) * sim["noise"]
+    path, table, source = _rigid_config(tmp_path, NEARLY_ON_A_LINE, {"noise": 1e-6}, sim)
+    ds, truth = _run_and_truth(path, table, source)
+    rms, worst, peak = _angular_error(ds, truth)
+    print(f"refused geometry: rx-rz error rms {rms:.3g} (predicted {predicted:.3g}), max "
+          f"{worst:.3g} rad/s², against a peak of {peak:.3g} rad/s²")
+    assert 0.8 * predicted < rms < 1.25 * predicted
+    assert rms > peak and 5 < peak <= 10.0
+    # near the limit: accepted, and what it publishes is within what the limit promises
+    shutil.rmtree(tmp_path / "run.zarr")
+    path, table, source = _rigid_config(tmp_path, NEAR_THE_LIMIT, {"noise": 0.001}, sim)
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", "check-config", str(path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout
+    geo = rigid.make_geometry(np.asarray(NEAR_THE_LIMIT), "g")
+    sigma = geo.gain[3:] * sim["noise"]
+    assert 0.6 * 0.2 < sigma.max() <= 0.2  # near the limit (2 % of 10 rad/s²), inside it
+    ds, truth = _run_and_truth(path, table, source)
+    rms, worst, peak = _angular_error(ds, truth)
+    predicted = float(np.linalg.norm(sigma))
+    print(f"near the limit: rx-rz error rms {rms:.3g} (predicted {predicted:.3g}), max "
+          f"{worst:.3g} rad/s², against a peak of {peak:.3g} rad/s²")
+    assert 0.8 * predicted < rms < 1.25 * predicted
+    assert worst < rigid.PEAK_RMS * 1.3 * predicted < 0.15 * peak
+    assert not (ds["status"].values & (1 << 8)).any()  # no sensor flagged at 1 mg
+
+
+def _check(path: Path) -> str:
+    r = subprocess.run([sys.executable, "-m", "quatd.cli", "check-config", str(path)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r.stdout
+
+
+@pytest.mark.process
+def test_the_residual_limit_follows_the_stated_noise_and_still_flags_a_bad_sensor(tmp_path):
+    """Before: at 5 mg rms of noise the default 0.02 g flagged a healthy sensor on 4 097 of
+    61 440 samples (30 s at 2048 Hz), and nothing said what noise the limit assumes.  Now
+    the limit follows ``[rigid_body] noise`` (0.033 g at 5 mg: a healthy sensor passes it
+    once in 10^12 samples), check-config warns of the noise it assumes when none is given
+    and of a limit the stated noise passes; a sensor mounted wrong is still flagged, alone."""
+    sim = {"noise": 0.005, "rotation_deg": 12.0, "rotation_f_high_hz": 2.0}
+    run = dict(rate=2048.0, seconds=30.0)
+    path, *_ = _rigid_config(tmp_path, SQUARE, {}, sim, **run)
+    said = _check(path)
+    assert ("warning: rigid_body.noise: not given: the sensors' noise is assumed 0.001 g rms "
+            "per axis; residual_limit 0.02 g flags a healthy sensor (SENSOR_INCONSISTENT) "
+            "once in 10^12 samples only while its noise is at most 0.00301 g") in said, said
+    path, *_ = _rigid_config(tmp_path, SQUARE, {"noise": 0.005, "residual_limit": 0.02},
+                             sim, **run)
+    assert ("warning: rigid_body.residual_limit: 0.02 g holds noise up to 0.00301 g, not the "
+            "sensors' 0.005 g: healthy sensors will be flagged") in _check(path)
+    path, table, source = _rigid_config(tmp_path, SQUARE, {"noise": 0.005}, sim, **run)
+    said = _check(path)
+    assert not [line for line in said.splitlines() if line.startswith("warning:")], said
+    assert "residual_limit 0.0332 g holds noise up to 0.005 g" in said, said
+    ds, _ = _run_and_truth(path, table, source)
+    assert ds.sizes["time"] == 61440
+    assert not ds["inconsistent"].values.any()
+    assert not (ds["status"].values & (1 << 8)).any()
+    assert float(np.nanmax(ds["residual"].values)) > 0.02  # the old limit would have flagged
+    # sensor 2 bolted 180° about z (its x and y inverted), the configuration saying it is
+    # not: its error is twice its x-y reading (tilt and translation), so it is flagged,
+    # alone, on every sample where that error is well beyond the limit (and held a second
+    # after); as the event dies out at the end, there is nothing left to see
+    shutil.rmtree(tmp_path / "run.zarr")
+    bad = {**sim, "sensor_mount": [{"euler_deg": [0.0, 0.0, 180.0 if m == 2 else 0.0]}
+                                   for m in range(4)]}
+    path, table, source = _rigid_config(tmp_path, SQUARE, {"noise": 0.005}, bad, **run)
+    ds, truth = _run_and_truth(path, table, source)
+    inc = ds["inconsistent"].values
+    assert set(np.unique(inc).tolist()) == {0, 1 << 2}  # never another sensor
+    wrong_by = 2 * np.linalg.norm(truth["body"][:, 2, :2], axis=1)  # g
+    seen = wrong_by > 3 * 0.0332
+    assert seen.mean() > 0.8
+    assert (inc[seen] == 1 << 2).all()
+    assert ((ds["status"].values[seen] & (1 << 8)) != 0).all()

@@ -5,6 +5,8 @@ elementary rotations, α by a 4th-order central difference of that analytic ω w
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -256,6 +258,7 @@ def test_the_stage_flags_a_bad_sensor_within_one_block_and_counts_it():
     assert set(c) == {"inconsistent", "sensor_1_inconsistent"}
 
 
+@pytest.mark.process
 def test_check_config_refuses_a_geometry_without_six_dof_and_notes_its_condition(tmp_path):
     import subprocess
     import sys
@@ -335,3 +338,66 @@ def test_the_passes_take_the_attitude_as_quaternions_too():
     for a, b in zip(got[False], got[True], strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
     assert np.abs(got[True][0][3:, :3] - (tt["spec"][3:] - [0, 0, 1])).max() < 1e-6
+
+
+# --- what the sensors' noise does (issue 31: the geometry's limit, the residual's) ----------
+
+
+def test_the_noise_figures_against_scipy_and_monte_carlo():
+    """``gain`` is each output's rms per unit of sensor noise and ``residual_need`` the
+    limit a healthy sensor passes once in 1/p samples: checked by pushing Gaussian noise
+    through the fit itself (``quatd.rigid_body``, no motion), and the χ²₃ quantile against
+    scipy's."""
+    from scipy.stats import chi2
+
+    from quatd.rotation import rigid
+
+    for p in (1e-3, 1e-6, 1e-12):
+        assert rigid._chi3_isf(p) == pytest.approx(chi2(3).isf(p), rel=1e-9)
+    rng = np.random.default_rng(11)
+    n, sigma = 200_000, 0.004
+    for pos in (RING, SQUARE, np.array([[0, 0, 0], [1, 0, 0], [2, 0.15, 0.0]])):
+        geo = make_geometry(pos, "g")
+        noise = rng.normal(0.0, sigma, (n, len(pos), 3))
+        r = quatd.rigid_body(noise, np.zeros((n, 3)), pos, rate_hz=RATE, units="g",
+                             residual_limit=1e9)
+        rms = np.sqrt(np.mean(r.dof ** 2, axis=0))
+        np.testing.assert_allclose(rms, geo.gain * sigma, rtol=0.02)
+        # the residual's tail: at p = 1e-3 the limit the bound gives is passed at most that
+        # often by any sensor, and not far less by the worst (the bound is its own block's)
+        lim = math.sqrt(rigid._chi3_isf(1e-3)) * sigma * math.sqrt(geo.weight)
+        worst = (r.residual > lim).mean(axis=0).max()
+        print(f"{len(pos)} sensors: weight {geo.weight:.3f}, worst sensor passes the "
+              f"1e-3 limit on {worst:.2e} of samples")
+        assert 0.05e-3 < worst < 1.2e-3, worst  # a bound, not far from the worst
+
+
+@pytest.mark.process
+def test_check_config_says_the_noise_the_rigid_stage_assumes(tmp_path):
+    """The geometry's angular noise, the residual limit and the noise it holds are noted; a
+    noise not given is warned of; a geometry whose angular outputs would be noise is
+    refused with the limit and why (``tests/testcases/rigid_geometry_noise`` has the
+    issue's)."""
+    import subprocess
+    import sys
+
+    def check(position, **rb):
+        f = tmp_path / "c.toml"
+        rbl = "".join(f"{k} = {v!r}\n" for k, v in rb.items())
+        f.write_text(f"[table]\nsensors = {len(position)}\nposition = {position}\n"
+                     f"[rigid_body]\nenabled = true\n{rbl}[[source]]\ndriver = \"sim\"\n"
+                     "[[sink]]\ndriver = \"memory\"\n")
+        return subprocess.run([sys.executable, "-m", "quatd.cli", "check-config", str(f)],
+                              capture_output=True, text=True, timeout=60)
+
+    r = check(SQUARE_CFG, noise=0.002)
+    assert r.returncode == 0 and not [x for x in r.stdout.splitlines() if "warning:" in x]
+    assert "at noise 0.002 g rms per axis the angular outputs carry up to" in r.stdout
+    r = check(SQUARE_CFG)
+    assert r.returncode == 0 and "warning: rigid_body.noise: not given" in r.stdout
+    near = [[0.0, 0, 0], [1.0, 0, 0], [2.0, 0.15, 0]]
+    assert check(near, noise=0.001).returncode == 0
+    r = check(near, noise=0.0015)  # 1.5 mg: rx 0.24 rad/s² rms, above 0.2
+    assert r.returncode == 2 and "rx carries 0.24 rad/s² rms" in r.stdout, r.stdout
+    r = check(near, noise=0.0015, max_angular_accel=20.0)  # a table that turns faster
+    assert r.returncode == 0, r.stdout

@@ -47,6 +47,16 @@ Outputs, per sample, in the world frame (``R``):
 
 A sample with one sensor missing (NaN) is fitted without it (its outputs NaN); with more
 missing, or its attitude invalid, every output is NaN.
+
+What the sensors' noise does (independent, rms σ per axis, table units): each output's rms
+is its row's norm of P times σ (``Geometry.gain``).  Rank 6 is not enough: three sensors
+1 mm off one line over 2 m have rank 6, and rx's gain is 24 000 rad/s² per g, 24 rad/s² of
+noise at 1 mg.  ``angular_noise_problem`` refuses a geometry whose rx, ry or rz would carry
+more than ``ANGULAR_NOISE_SHARE`` (2 %) of the table's peak angular acceleration as rms
+noise (a long run reaches ~5× the rms: a tenth of the motion).  A healthy sensor's residual
+is its noise through its 3 × 3 block of (I − G P), so |e|² ≤ weight · σ² · χ²₃;
+``residual_need`` is the limit it passes once in 10¹² samples (7.7 σ √weight), and the
+stage's default limit is the larger of 0.02 g and that (``residual_limit``).
 """
 
 from __future__ import annotations
@@ -70,7 +80,15 @@ class Geometry:
     """The sensors' positions (K, 3) metres from the reference point, and what the fit
     needs of them: ``pinv`` (6, 3K), per sensor left out ``loo`` (K, 6, 3K; zero columns
     for that sensor) with ``loo_ok`` where the others still give rank 6, and the condition
-    number of G."""
+    number of G.
+
+    What the sensors' noise does to the outputs (independent noise of rms σ on every axis
+    of every sensor, in the table's units): ``gain`` (6) is each output's rms per unit of σ,
+    the norm of its row of P (x, y, z: table units per table unit; rx, ry, rz: rad/s² per
+    table unit, so a gain of 24 000 rad/s² per g is 24 rad/s² of noise at 1 mg);
+    ``weight`` is the most a healthy sensor's residual can hold of its own noise: the
+    largest eigenvalue of its 3 × 3 block of (I − G P), over the fit of all sensors and
+    each fit with one left out (≤ 1; ``residual_need``)."""
 
     positions: np.ndarray
     scale: float
@@ -78,6 +96,8 @@ class Geometry:
     loo: np.ndarray
     loo_ok: np.ndarray
     condition: float
+    gain: np.ndarray
+    weight: float
 
 
 def design(positions: np.ndarray, scale: float) -> np.ndarray:
@@ -123,7 +143,103 @@ def make_geometry(positions: np.ndarray, units: str = "m/s^2") -> Geometry:
             loo[m][:, cols] = np.linalg.pinv(g[cols])
             ok[m] = True
     s = np.linalg.svd(g, compute_uv=False)
-    return Geometry(p, scale, np.linalg.pinv(g), loo, ok, float(s[0] / s[-1]))
+    pinv = np.linalg.pinv(g)
+    weight = 0.0
+    for m, fit in [(-1, pinv), *((m, loo[m]) for m in range(k) if ok[m])]:
+        rest = np.eye(3 * k) - g @ fit  # the residual's map of the noise
+        for j in range(k):
+            if j != m:
+                block = rest[3 * j:3 * j + 3, 3 * j:3 * j + 3]
+                weight = max(weight, float(np.linalg.eigvalsh((block + block.T) / 2).max()))
+    return Geometry(p, scale, pinv, loo, ok, float(s[0] / s[-1]),
+                    np.linalg.norm(pinv, axis=1), min(weight, 1.0))
+
+
+# -- what the sensors' noise does: the geometry's limit and the residual's ----------------------
+
+#: the sensors' noise assumed where ``[rigid_body] noise`` is not given: 1 mg rms per axis
+DEFAULT_NOISE_G = 0.001
+#: the table's peak angular acceleration assumed where ``max_angular_accel`` is not given,
+#: rad/s² (12° of rotation at 1 Hz is 8.3 rad/s²)
+DEFAULT_MAX_ANGULAR = 10.0
+#: the angular outputs' noise (rms) may be at most this share of the table's peak angular
+#: acceleration: a long run reaches about 5× the rms (a Gaussian passes 5σ once in 1.7
+#: million samples, every 7 minutes at 4096 Hz), so this keeps the worst error of rx, ry,
+#: rz within a tenth of the motion they measure; beyond it they are noise, not motion
+ANGULAR_NOISE_SHARE = 0.02
+#: the peak a long run reaches, in rms (see above)
+PEAK_RMS = 5.0
+#: the chance, per sensor and sample, that a healthy sensor's residual passes the limit
+#: ``residual_need`` gives (once in 10¹² samples: four sensors at 4096 Hz, once in 2 years)
+FALSE_FLAG = 1e-12
+FALSE_FLAG_SAID = "10^12"
+_ANGULAR = ("rx", "ry", "rz")
+
+
+def noise_of(noise: float | None, units: str) -> float:
+    """The sensors' rms noise per axis in ``units``: ``noise`` as given, else 1 mg."""
+    if noise is not None:
+        return float(noise)
+    return DEFAULT_NOISE_G * (1.0 if units == "g" else G0)
+
+
+def _chi3_isf(p: float) -> float:
+    """x with P(χ²₃ > x) = p: the survival function erfc(√(x/2)) + √(2x/π)·e^(−x/2),
+    inverted by bisection (monotone; no SciPy on the daemon's path)."""
+    def sf(x: float) -> float:
+        return math.erfc(math.sqrt(x / 2)) + math.sqrt(2 * x / math.pi) * math.exp(-x / 2)
+
+    lo, hi = 0.0, 400.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if sf(mid) > p else (lo, mid)
+    return hi
+
+
+#: the residual limit's multiple of σ·√weight (7.66 for 10⁻¹²)
+NEED_SIGMAS = math.sqrt(_chi3_isf(FALSE_FLAG))
+
+
+def residual_need(geo: Geometry, noise: float) -> float:
+    """The residual limit a healthy sensor with ``noise`` (rms per axis, table units) passes
+    at most once in ``1 / FALSE_FLAG`` samples: its residual is its noise through its block
+    of (I − G P), |e|² ≤ weight · σ² χ²₃ (Gaussian noise)."""
+    return NEED_SIGMAS * noise * math.sqrt(geo.weight)
+
+
+def noise_held(geo: Geometry, limit: float) -> float:
+    """The most noise (rms per axis, table units) a residual ``limit`` holds: what
+    ``residual_need`` is ``limit`` for."""
+    return limit / (NEED_SIGMAS * math.sqrt(max(geo.weight, 1e-300)))
+
+
+def angular_noise(geo: Geometry, noise: float) -> np.ndarray:
+    """rx, ry, rz's rms noise (rad/s²) at the sensors' ``noise`` (rms per axis, table units)."""
+    return geo.gain[3:] * noise
+
+
+def angular_noise_problem(geo: Geometry, noise: float, max_angular: float,
+                          units: str, stated: bool = True) -> str | None:
+    """Why the geometry's angular outputs would be noise rather than motion, or None: their
+    rms at the sensors' ``noise`` above ``ANGULAR_NOISE_SHARE`` of the table's peak angular
+    acceleration ``max_angular`` (rad/s²)."""
+    sigma = angular_noise(geo, noise)
+    worst = int(np.argmax(sigma))
+    limit = ANGULAR_NOISE_SHARE * max_angular
+    if sigma[worst] <= limit:
+        return None
+    name = _ANGULAR[worst]
+    said = "" if stated else " (assumed: noise not given)"
+    peak = PEAK_RMS * sigma[worst]
+    return (f"the sensors' geometry makes the angular outputs noise: at noise = {noise:g} "
+            f"{units} rms per axis{said}, {name} carries {sigma[worst]:.3g} rad/s² rms (the "
+            f"fit's gain {geo.gain[3 + worst]:.3g} rad/s² per {units}; condition number "
+            f"{geo.condition:.3g}), above {ANGULAR_NOISE_SHARE:.0%} of max_angular_accel = "
+            f"{max_angular:g} rad/s² ({limit:.3g} rad/s²): a run reaches ~{PEAK_RMS:g}x the "
+            f"rms, {peak:.3g} rad/s², {peak / max_angular:.0%} of the table's motion. Spread "
+            "the sensors (nearly on one line, or too close together: the gain must fall "
+            f"{sigma[worst] / limit:.3g}x), or give the sensors' "
+            "[rigid_body] noise and the table's max_angular_accel if they are smaller / larger")
 
 
 @nb.njit(cache=True, inline="always")
@@ -391,6 +507,15 @@ def mount_matrices(mount: np.ndarray | None, k: int) -> np.ndarray:
 def default_limit(units: str) -> float:
     """The residual beyond which a sensor is inconsistent: 0.02 g, in ``units``."""
     return 0.02 if units == "g" else 0.02 * G0
+
+
+def residual_limit(geo: Geometry, units: str, limit: float | None,
+                   noise: float | None) -> float:
+    """The limit the stage uses: ``limit`` when given, else 0.02 g or, for noisier sensors,
+    ``residual_need`` at their ``noise`` (so a healthy sensor is not flagged)."""
+    if limit is not None:
+        return float(limit)
+    return max(default_limit(units), residual_need(geo, noise_of(noise, units)))
 
 
 @dataclass

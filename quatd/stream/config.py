@@ -271,8 +271,15 @@ class RigidBodyConfig(Strict):
     reference: tuple[FiniteMetres, FiniteMetres, FiniteMetres] = (0.0, 0.0, 0.0)
     #: where ω comes from: the attitude track (consecutive quaternions)
     omega: Literal["attitude"] = "attitude"
-    #: beyond this residual (table units) a sensor is inconsistent (default: 0.02 g)
+    #: beyond this residual (table units) a sensor is inconsistent (default: 0.02 g, or
+    #: what ``noise`` needs when more: a healthy sensor passes it once in 10^12 samples)
     residual_limit: float | None = Field(None, gt=0)
+    #: the sensors' noise, rms per axis, table units (default: 1 mg, and check-config warns
+    #: that it is assumed): the residual limit and the geometry check follow it
+    noise: float | None = Field(None, gt=0, le=1000.0)
+    #: the table's peak angular acceleration, rad/s²: a geometry whose angular outputs
+    #: carry more than 2 % of it as noise (rms, at ``noise``) is refused
+    max_angular_accel: float = Field(10.0, gt=0, le=1e6)
     #: a sensor found inconsistent stays flagged until it has been consistent this long
     hold_s: float = Field(1.0, ge=0, le=3600)
     #: the channels published besides ``inconsistent`` (the flagged sensors' bitmask)
@@ -374,9 +381,15 @@ class Config(Strict):
             return self
         if not self.table.position:
             raise ValueError("rigid_body: give every sensor's [table] position (metres)")
-        from quatd.rotation.rigid import geometry_problem
+        from quatd.rotation import rigid
 
-        why = geometry_problem(np.asarray(self.table.position) - np.asarray(rb.reference))
+        pos = np.asarray(self.table.position) - np.asarray(rb.reference)
+        why = rigid.geometry_problem(pos)
+        if why is None:  # six DOF: are the angular ones motion, at the sensors' noise?
+            units = self.table.units
+            why = rigid.angular_noise_problem(
+                rigid.make_geometry(pos, units), rigid.noise_of(rb.noise, units),
+                rb.max_angular_accel, units, stated=rb.noise is not None)
         if why is not None:
             raise ValueError(f"rigid_body: {why}")
         return self
@@ -509,22 +522,60 @@ def explain_config(cfg: Config, options: dict) -> list[str]:
     return out
 
 
+def _rigid_figures(cfg: Config) -> tuple[Any, float, float]:
+    """The rigid-body stage's geometry, the sensors' noise it assumes and its residual
+    limit (table units)."""
+    from quatd.rotation import rigid
+
+    rb, units = cfg.rigid_body, cfg.table.units
+    geo = rigid.make_geometry(np.asarray(cfg.table.position) - np.asarray(rb.reference),
+                              units)
+    noise = rigid.noise_of(rb.noise, units)
+    return geo, noise, rigid.residual_limit(geo, units, rb.residual_limit, rb.noise)
+
+
 def config_notes(cfg: Config) -> list[str]:
     """What ``check-config`` reports beside OK: facts of the configuration worth seeing."""
     out = []
     if cfg.rigid_body.enabled:
-        from quatd.rotation.rigid import make_geometry
+        from quatd.rotation import rigid
 
-        geo = make_geometry(np.asarray(cfg.table.position) - np.asarray(
-            cfg.rigid_body.reference), cfg.table.units)
+        geo, noise, limit = _rigid_figures(cfg)
+        units, top = cfg.table.units, cfg.rigid_body.max_angular_accel
+        sigma = float(rigid.angular_noise(geo, noise).max())
         out.append(f"rigid_body: {len(geo.positions)} sensors, the geometry's condition "
-                   f"number {geo.condition:.3g}")
+                   f"number {geo.condition:.3g}; at noise {noise:g} {units} rms per axis the "
+                   f"angular outputs carry up to {sigma:.3g} rad/s² rms ({sigma / top:.2%} of "
+                   f"max_angular_accel {top:g} rad/s², at most "
+                   f"{rigid.ANGULAR_NOISE_SHARE:.0%}); residual_limit {limit:.3g} {units} "
+                   f"holds noise up to {rigid.noise_held(geo, limit):.3g} {units} (a healthy "
+                   f"sensor passes it once in {rigid.FALSE_FLAG_SAID} samples)")
     return out
 
 
 def config_warnings(cfg: Config) -> list[str]:
     """What is valid but deserves a word (``check-config`` prints it, the daemon logs it)."""
     out = []
+    rb = cfg.rigid_body
+    if rb.enabled:
+        from quatd.rotation import rigid
+
+        geo, noise, limit = _rigid_figures(cfg)
+        units = cfg.table.units
+        held = rigid.noise_held(geo, limit)
+        if rb.noise is None:
+            out.append(f"rigid_body.noise: not given: the sensors' noise is assumed "
+                       f"{noise:g} {units} rms per axis; residual_limit {limit:g} {units} "
+                       f"flags a healthy sensor (SENSOR_INCONSISTENT) once in "
+                       f"{rigid.FALSE_FLAG_SAID} samples only while its noise is at most "
+                       f"{held:.3g} {units}: give the sensors' noise (the limit then "
+                       "follows it)")
+        elif limit < rigid.residual_need(geo, noise):
+            out.append(f"rigid_body.residual_limit: {limit:g} {units} holds noise up to "
+                       f"{held:.3g} {units}, not the sensors' {noise:g} {units}: healthy "
+                       "sensors will be flagged SENSOR_INCONSISTENT; leave it out (it then "
+                       f"follows noise: {rigid.residual_need(geo, noise):.3g} {units}) or "
+                       "raise it")
     d = cfg.daemon
     if d.prometheus_port is not None and not ipaddress.ip_address(
             d.prometheus_address).is_loopback:

@@ -6,7 +6,10 @@ runs right after the corrector and adds the channels ``dof`` (x, y, z, rx, ry, r
 ``inconsistent`` (a bitmask of the sensors that disagree with the others), all in the
 world frame; the math, its conventions and what it can and cannot tell apart are in
 ``quatd.rotation.rigid``, its block path in ``quatd.rotation.rigid_kernel``.  A sample
-with a sensor flagged gets ``SENSOR_INCONSISTENT``.
+with a sensor flagged gets ``SENSOR_INCONSISTENT``.  Its residual limit is
+``[rigid_body] residual_limit``, else 0.02 g or, for sensors noisier than it holds, what
+their ``[rigid_body] noise`` needs (``quatd.rotation.rigid.residual_limit``); check-config
+refuses a geometry whose angular outputs that noise would drown.
 
 Counted (``quatd status``, Prometheus): ``inconsistent`` (samples with a sensor flagged),
 ``sensor_K_inconsistent`` per sensor.  One compiled call per block, nothing allocated.
@@ -64,8 +67,9 @@ class RigidBodyStage(Stage):
             None if mount is None else normalize_mount(mount, k), k)
         self.signs = parse_order(table.order)
         self.dt = 1.0 / table.sample_rate_hz
-        self.limit = (rigid.default_limit(table.units) if options.residual_limit is None
-                      else options.residual_limit)
+        # the residual limit: as configured, else 0.02 g or what the sensors' noise needs
+        self.limit = rigid.residual_limit(self.geo, table.units, options.residual_limit,
+                                          options.noise)
         self.hold = round(options.hold_s * table.sample_rate_hz)
         self.plans = {use_quat: rigid_kernel.make_plan(
             self.geo, self.mount, self.signs, self.dt, float(table.gravity),
