@@ -308,15 +308,17 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
     time axis of seconds before now, the status band red from where the attitude stopped,
     the numbers the client's, ~30 pushes a second; the README's screenshot."""
     ports = _ports(2)
-    stop_s, sensors = 6.0, 2
+    stop_s, sensors = 8.0, 2
     with QuatdProcess(tmp_path, _config(ports, sensors, stop_s=stop_s)) as q, \
             _Client(f"{_group(ports[0])}:{ports[0]}") as client, \
             _viewing(q.config) as (_, url), _browser() as browser:
         page, errors = _open_page(browser, url)
-        n0, t0 = int(page.evaluate("state.updates")), time.monotonic()
         for _ in range(3):  # the latest numbers on the page against the client's
             _latest_matches(page, client.received, sensors)
             page.wait_for_function(f"state.updates > {page.evaluate('state.updates')}")
+        # the pushes a second from here (the page's first second, its first whole document
+        # and its code's warming up, aside) to a whole window held
+        n0, t0 = int(page.evaluate("state.updates")), time.monotonic()
         _wait_window(page)
         rate = (int(page.evaluate("state.updates")) - n0) / (time.monotonic() - t0)
         _wait_drawn(page)
@@ -336,11 +338,14 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
         # keeping up: ~30 pushes a second, each asked for by the page (at most two on
         # their way), and what it shows is the newest the control loop has
         assert 20 <= rate <= 32, rate
-        doc, updates, shown = page.evaluate("""() => fetch('/api/latest').then(r => r.json())
-            .then(doc => [doc, state.updates,
-                          Number(document.getElementById('latest-seq').textContent)])""")
-        assert 0 <= doc["server"]["pushed"] - updates <= view_server.IN_FLIGHT, (
-            doc["server"], updates)
+        doc, before, after, shown = page.evaluate("""() => { const before = state.updates;
+            return fetch('/api/latest').then(r => r.json()).then(doc => [doc, before,
+                state.updates, Number(document.getElementById('latest-seq').textContent)]);
+            }""")
+        # the page took, when the server answered, between `before` and `after` pushes
+        pushed = doc["server"]["pushed"]
+        assert pushed >= before and pushed - after <= view_server.IN_FLIGHT, (
+            doc["server"], before, after)
         assert max(client.received) - shown <= 0.5 * RATE, (max(client.received), shown)
         assert doc["server"]["pages"] == 1
         assert doc["missed"] == 0 and doc["samples"] > 9 * RATE
@@ -407,15 +412,13 @@ def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
         old = int(before.evaluate(newest))
         assert old >= 4 * RATE
         q.start()
-        restarted = time.monotonic()
-        after = browser.new_page(viewport={"width": 1024, "height": 700})  # opened after it
-        after.goto(url)
-        # the page open across the restart charts the new run: every row it holds is the
-        # new run's, and they come
+        # the page open across the restart charts the new run within 3 s: every row it
+        # holds is the new run's, and they come
         before.wait_for_function(f"""() => {{ const w = state.traces.world;
             return w && w.seq.length > 20 && Math.max(...w.seq) < {old}; }}""",
                                  timeout=3_000)
-        assert time.monotonic() - restarted < 3.0
+        after = browser.new_page(viewport={"width": 1024, "height": 700})  # opened after it
+        after.goto(url)
         after.wait_for_function("Number(document.body.dataset.updates || 0) > 3",
                                 timeout=10_000)
         latest = int(after.text_content("#latest-seq"))
