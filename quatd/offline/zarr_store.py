@@ -169,9 +169,10 @@ def bounds(path: Path, root: Any, recording_format: str) -> Bounds:
                              f"{_value(arr.fill_value)})")
     for name, gone in out.absent.items():
         fill = _value(arrays[name][0].fill_value)
-        log.warning("%s: array %r: chunk(s) %s not stored, read as %s (an older writer "
-                    "leaves out a chunk that is all %s; a lost one cannot be told from it)",
-                    path, name, _ranges(gone), fill, fill)
+        log.warning("%s: array %r: chunk(s) %s not stored, read as %s (Zarr leaves out a "
+                    "chunk that is all %s unless told to store every chunk, as recordings of "
+                    "format version %d on do; a lost one cannot be told from it)",
+                    path, name, _ranges(gone), fill, fill, EVERY_CHUNK_FROM)
     if out.cut:
         log.warning("%s: the arrays' shapes say %s rows; read the %d rows the recording "
                     "committed", path, "/".join(str(v) for v in sorted(set(lengths.values()))),
@@ -180,8 +181,8 @@ def bounds(path: Path, root: Any, recording_format: str) -> Bounds:
 
 
 def _value(v: Any) -> str:
-    """A fill value as the user reads it (``nan``, ``0``)."""
-    return str(v.item() if hasattr(v, "item") else v)
+    """A fill value as the user reads it (``nan``, ``0``; none said: zeros)."""
+    return "0" if v is None else str(v.item() if hasattr(v, "item") else v)
 
 
 def _ranges(ix: list[int]) -> str:
