@@ -134,7 +134,7 @@ def parser() -> argparse.ArgumentParser:
         p.add_argument("--control-s", type=float, default=40.0,
                        help="seconds of control after system identification (default 40)")
         p.add_argument("--level", type=float, default=None,
-                       help="reference ASD below the knee, g²/Hz (default 0.02)")
+                       help="reference ASD below the knee, g²/Hz (default 0.03)")
         p.add_argument("--timeout", type=float, default=600.0,
                        help="watchdog: end everything after this many seconds")
         p.add_argument("--tail-s", type=float, default=20.0,

@@ -60,8 +60,8 @@ def closed_loop_pseudoinverse():
             with np.errstate(divide="ignore", invalid="ignore"):
                 ratio = np.where((want > 0) & (got > 0), want / got, 1.0)
             asd = _autospectra(target) * ratio ** gain
-            # never more than 10 dB away from the specification (a bad estimate)
-            asd = np.clip(asd, want * 0.1, want * 10.0)
+            # never more than 20 dB away from the specification (a bad estimate)
+            asd = np.clip(asd, want * 0.01, want * 100.0)
             target = _with_autospectra(spec, asd)
         pinv = np.linalg.pinv(np.asarray(frf))
         output = pinv @ target @ np.conj(np.transpose(pinv, (0, 2, 1)))

@@ -56,13 +56,13 @@ class RandomSettings:
     band_hz: tuple[float, float] = (1.0, 20.0)
     #: reference ASD, g²/Hz, per controlled direction (flat to ``knee_hz``, then -12 dB/oct
     #: in acceleration, as seismic and transport specifications fall)
-    level_g2hz: tuple[float, float, float] = (0.02, 0.02, 0.02)
+    level_g2hz: tuple[float, float, float] = (0.03, 0.03, 0.03)
     knee_hz: float = 8.0
     frames_in_cpsd: int = 10
     cpsd_overlap: float = 0.5
     ramp_s: float = 1.0
     sysid_noise_averages: int = 4
-    sysid_averages: int = 12
+    sysid_averages: int = 24
     sysid_level_v: float = 0.3
     control_s: float = 40.0
     control_law: str = ""                #: "file.py:function" ("" = the integration's own)

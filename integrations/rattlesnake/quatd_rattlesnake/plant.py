@@ -71,7 +71,7 @@ class TableSpec:
     #: modal damping, per mode in ascending frequency (rocking ×2, bounce, yaw, the two
     #: horizontal): the rocking modes lightly damped, the bounce as a servo-hydraulic
     #: table's vertical loop damps it
-    damping_ratio: tuple[float, ...] = (0.03, 0.03, 0.10, 0.20, 0.20, 0.20)
+    damping_ratio: tuple[float, ...] = (0.02, 0.02, 0.20, 0.20, 0.20, 0.20)
     force_gain: float = 1.4e6             #: N per volt of drive, horizontal actuators
     actuator_hz: float = 10.0             #: Hz, each actuator's force loop bandwidth
     #: N per volt, vertical actuators: the table is soft vertically, so a smaller gain

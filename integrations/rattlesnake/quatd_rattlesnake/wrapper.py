@@ -64,6 +64,7 @@ class Correction:
         self.status_row = (find_rows([config.status], channels)[0][0]
                            if config.status is not None else None)
         self.order = t.order
+        self.signs_order = parse_order(t.order)
         self.mount = t.mount_quaternions()
         self.gravity = float(t.gravity)
         self.units = t.units
@@ -72,7 +73,17 @@ class Correction:
                           - np.asarray(config.rigid.reference, dtype=float)
                           if t.position else None)
         self.dt = 1.0 / float(t.sample_rate_hz)
-        self.limit = config.rigid.residual_limit
+        self.limit = (qrigid.default_limit(t.units) if config.rigid.residual_limit is None
+                      else float(config.rigid.residual_limit))
+        if self.lever:
+            # the geometry's pseudo-inverse and leave-one-out fits, made once (as the
+            # daemon's stage makes them)
+            self.geo = qrigid.make_geometry(self.positions, t.units)
+            self.mm = qrigid.mount_matrices(self.mount, self.k)
+            self.held = np.zeros(self.k, dtype=np.int64)
+            self.flags = np.zeros(self.k, dtype=np.int64)
+            self.y = np.empty(3 * self.k)
+            self.x = np.empty(6)
         self.flagged = 0
         self.frames = 0
         self._log_at = 1
@@ -92,6 +103,10 @@ class Correction:
         self.q = np.empty((n, 4))
         self.omega = np.empty((n, 3))
         self.gap = np.zeros(n, dtype=np.bool_)
+        self.dof = np.empty((n, 6))
+        self.omega_w = np.empty((n, 3))
+        self.residual = np.empty((n, self.k))
+        self.inconsistent = np.zeros(n, dtype=np.uint64)
 
     def apply(self, frame: np.ndarray) -> np.ndarray:
         """``frame`` (channels × N) with its accelerometer rows world-frame, in place."""
@@ -142,16 +157,19 @@ class Correction:
         Path(tmp).replace(self.record_path)
 
     def _lever(self, n: int) -> None:
+        # quatd.rigid_body's steps, its geometry made once and the ω history and the
+        # flagged sensors' hold carried from frame to frame
         valid = np.isfinite(self.angles).all(axis=1)
-        qrigid.attitude_quats(self.angles, *parse_order(self.order), self.q, n)
+        qrigid.attitude_quats(self.angles, *self.signs_order, self.q, n)
         qrigid.body_rates(self.q, valid, self.gap, self.dt, self.state, self.omega)
-        res = quatd.rigid_body(self.vec, self.angles, self.positions, order=self.order,
-                               omega=self.omega, gravity=self.gravity, units=self.units,
-                               mount=self.mount, residual_limit=self.limit)
-        self.world[:] = res.lever
-        bad_in = ~np.isfinite(res.lever).all(axis=(1, 2))
+        g = self.geo
+        qrigid.rigid_rows(self.q, self.vec, self.mm, self.omega, g.positions, g.pinv, g.loo,
+                          g.loo_ok, 1.0 / g.scale, self.gravity, self.limit, 0, self.held,
+                          self.dof, self.omega_w, self.world, self.residual,
+                          self.inconsistent, self.y, self.x, self.flags)
+        bad_in = ~np.isfinite(self.world).all(axis=(1, 2))
         self.status[bad_in] |= np.uint16(quatd.Status.INVALID_INPUT)
-        self.status[res.inconsistent != 0] |= np.uint16(quatd.Status.SENSOR_INCONSISTENT)
+        self.status[self.inconsistent != 0] |= np.uint16(quatd.Status.SENSOR_INCONSISTENT)
 
 
 def wrap(backend: type, config: WayConfig, record: str | None = None) -> type:

@@ -34,15 +34,21 @@ def plant_frames(seconds: float = 8.0, rate: int = 256, frame: int = 128, seed: 
         fb = ch.feedback_device is not None
         rows.append(channel_signal(ch, d if fb else None))
         d += fb
+    from scipy import signal
+
     rng = np.random.default_rng(seed)
     tmat = np.linalg.pinv(Channels.drive_transformation())
     frames, truths, sens = [], [], []
-    for i in range(int(seconds * rate / frame)):
-        t = (i * frame + np.arange(frame)) / rate
-        v = rng.normal(0.0, level, (frame, 3))
-        v[:, 0] += rock * np.sin(2 * np.pi * 2.0 * t)
-        v[:, 1] += rock * np.cos(2 * np.pi * 2.0 * t)
-        u = v @ tmat.T
+    n = int(seconds * rate / frame) * frame
+    t = np.arange(n) / rate
+    # random drives in the controller's band (a MIMO random drive is band-limited), and
+    # the rocking
+    b, a = signal.butter(4, 20.0 / (rate / 2))
+    v = signal.lfilter(b, a, rng.normal(0.0, level, (n, 3)), axis=0)
+    v[:, 0] += rock * np.sin(2 * np.pi * 2.0 * t)
+    v[:, 1] += rock * np.cos(2 * np.pi * 2.0 * t)
+    for i in range(n // frame):
+        u = v[i * frame:(i + 1) * frame] @ tmat.T
         truth, s = table.step(u)
         out = np.zeros((len(rows), frame))
         for i, (kind, idx, axis, sign) in enumerate(rows):
