@@ -165,6 +165,7 @@ def pty_pair(tmp_path):
     proc.wait(5)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("fields", [False, True], ids=["presets", "fields"])
 def test_rtu_end_to_end_over_a_socat_pty_pair(pty_pair, fields):
     """The rings as presets, and the same rings written out field by field (pymodbus frames
@@ -317,6 +318,7 @@ def test_independent_client_reads_what_quatd_serves_and_writes_what_it_reads(ord
 # --- fault: the controller dies and comes back -------------------------------------
 
 
+@pytest.mark.process
 def test_server_killed_and_restarted_mid_stream(tmp_path):
     port = free_port(socket.SOCK_STREAM)
     epoch = time.time() + 1.0
@@ -594,6 +596,7 @@ print({k: v - before[k] for k, v in signatures().items() if v != before[k]})
 """
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_no_poll_or_block_waits_for_numba_after_open(dtype):
     """Building the Modbus source and sink loads every compiled call they make (codec,

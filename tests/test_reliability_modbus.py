@@ -404,6 +404,7 @@ def _wrong(plc: Plc, seq: np.ndarray, status: np.ndarray, world: np.ndarray) -> 
 
 # --- finding 1 (and 2): a torn read is never published --------------------------------
 
+@pytest.mark.process
 @pytest.mark.parametrize(("counter_table", "faults", "land_after"), [
     ("holding", True, ("discrete", FAULT)),
     ("input", False, ("holding", ANG)),
@@ -437,6 +438,7 @@ def test_a_torn_sample_is_never_published_with_status_0(tmp_path, counter_table,
         assert (status & Status.INVALID_INPUT).any()
 
 
+@pytest.mark.process
 def test_with_a_writing_field_a_plc_with_any_timing_is_never_torn(tmp_path):
     """A PLC that breaks the quiet-time promise (its next sample's values written any time
     after the counter, and raced in right after a poll read a new counter on every fourth
@@ -458,6 +460,7 @@ def test_with_a_writing_field_a_plc_with_any_timing_is_never_torn(tmp_path):
     assert good >= written // 10, (good, written)
 
 
+@pytest.mark.process
 def test_without_a_writing_field_a_plc_that_breaks_its_quiet_time_can_tear(tmp_path):
     """The documented limit, shown: the same hostile PLC without a ``writing`` field.
     Nothing in the registers tells a value of the next sample from one of this sample's
@@ -494,6 +497,7 @@ fields = {_toml_fields(sink_fields)}
 """
 
 
+@pytest.mark.process
 def test_a_saturated_or_invalid_result_is_never_read_by_the_plc_with_status_0(tmp_path):
     """The PLC's results are int16 of 0.5 mg (±16.38 g): a sample with 20 g on a sensor
     is clipped (to 16.38 g), one the PLC marked bad is NaN, written as 0.  What the PLC
@@ -544,6 +548,7 @@ def test_a_saturated_or_invalid_result_is_never_read_by_the_plc_with_status_0(tm
     assert sink.get("invalid_written", 0) == counts[1]
 
 
+@pytest.mark.process
 def test_check_config_refuses_a_sink_map_that_cannot_tell_the_plc_a_value_is_bad(
         tmp_path):
     """Without a status field the PLC would take every value as good (a flagged, clipped
@@ -570,6 +575,7 @@ def test_check_config_refuses_a_sink_map_that_cannot_tell_the_plc_a_value_is_bad
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+@pytest.mark.process  # python-can's import runs ldconfig (ctypes.util.find_library)
 def test_the_can_sink_flags_a_clipped_signal_in_the_status_frame_of_its_sample():
     """``config/can_classic.toml``: world vectors as int16 of 0.1 mg (±3.28 g) in a frame
     per sensor, the status in a frame of its own.  A sample with 4 g on sensor 0 (clipped)
@@ -627,6 +633,7 @@ def test_the_can_sink_flags_a_clipped_signal_in_the_status_frame_of_its_sample()
 
 # --- finding 10 (Modbus): the request that failed is the one named ---------------------
 
+@pytest.mark.process
 def test_an_exception_response_names_the_request_that_failed(tmp_path):
     """The PLC refuses the read of the accelerations (input registers 200..211, exception
     2): the log names that request, its table and addresses and its place in the poll,
