@@ -82,7 +82,10 @@ class Received(threading.Thread):
 
     def run(self) -> None:
         while not self.halt.is_set():
-            m = self.sub.recv(timeout=0.2)
+            try:
+                m = self.sub.recv(timeout=0.2)
+            except (OSError, ValueError):  # the subscriber closed under us (a test failed)
+                return
             if m is not None:
                 self.seq.append(m.seq.copy())
                 self.status.append(m.status.copy())

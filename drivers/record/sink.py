@@ -134,6 +134,7 @@ class RecordSink(Sink):
         self.expect: int | None = None
         #: what the current writer said of its failure (``E``), if it did
         self.failure = ""
+        self._inbox = bytearray(1 << 16)  # what the writer says is read into it
         self._until_acks = ACK_EVERY
         for key in ("blocks", "samples", "recorded", "dropped", "lost", "writer_exits",
                     "start_errors"):
@@ -214,26 +215,27 @@ class RecordSink(Sink):
         """Read what the writer said (never waits unless ``sock`` has a timeout): its
         commits into ``recorded``, its failure into ``failure``.  False at its end of
         file or once it said ``D`` (done)."""
+        inbox = self._inbox
         while True:
-            try:
-                said = sock.recv(1 << 16)
+            try:  # into a buffer made once: most looks find nothing
+                got = sock.recv_into(inbox)
             except (BlockingIOError, TimeoutError):
                 return True
             except OSError:
                 return False
-            if not said:
+            if not got:
                 return False
-            kind = said[:1]
-            if kind == b"E":
-                self.failure = said[1:].decode(errors="replace")
-            elif kind in (b"R", b"D") and len(said) == 9:
-                rows = struct.unpack("<q", said[1:])[0]
+            kind = inbox[0]
+            if kind == ord("E"):
+                self.failure = bytes(inbox[1:got]).decode(errors="replace")
+            elif kind in (ord("R"), ord("D")) and got == 9:
+                rows = struct.unpack_from("<q", inbox, 1)[0]
                 if rows > self.acked:
                     if not self.acked and self.helper is not None:
                         self.helper.succeeded()  # it commits: restarts are quick again
                     self.counters["recorded"] += rows - self.acked
                     self.acked = rows
-                if kind == b"D":
+                if kind == ord("D"):
                     return False
 
     def _lost_writer(self, why: str) -> None:

@@ -151,6 +151,8 @@ class ConventionCheck(Stage):
         self.sock: socket.socket | None = None
         self.proc: HelperProcess | None = None
         self.helper: Relauncher | None = None
+        self._inbox = bytearray(1 << 16)  # the worker's answers are read into it
+        self._inview = memoryview(self._inbox)
         #: when the last answer came, and whether this worker has answered yet
         self._answer_at = 0.0
         self._answered = False
@@ -203,12 +205,13 @@ class ConventionCheck(Stage):
 
     def process(self, block: Block) -> None:
         n = block.n
-        if self.flag:
+        flag = self.flag  # the verdict of the block's start, for all of it (an answer
+        if flag:  # read at a message sent mid-block applies from the next block)
             self._counters["suspect_samples"] += n
         r = 0
         while True:  # a message filled within the block: sent before the next one is made
             r = decimate(block.accel, block.angles, block.status, r, n, self.step, self.sums,
-                         self.state, self.message, self.flag, _UNUSABLE, self.least)
+                         self.state, self.message, flag, _UNUSABLE, self.least)
             if not r:
                 return
             self._send()
@@ -231,17 +234,17 @@ class ConventionCheck(Stage):
             self._lost(exc.strerror or str(exc))
             return
         while self.sock is not None:
-            try:
-                said = self.sock.recv(1 << 16)
+            try:  # into a buffer made once: most sends find no answer waiting
+                got = self.sock.recv_into(self._inbox)
             except BlockingIOError:
                 break
             except OSError as exc:
                 self._lost(exc.strerror or str(exc))
                 break
-            if not said:
+            if not got:
                 self._lost("it closed its socket")
                 break
-            self._answer(said)
+            self._answer(bytes(self._inview[:got]))
 
     def _answer(self, said: bytes) -> None:
         """An answer: its first byte is the verdict (``1``: suspect), its second whether
