@@ -95,8 +95,8 @@ def _run(config: Path, out: Path, seconds: float, kill: bool) -> dict:
         while time.monotonic() < end:  # ready, and both helpers at work
             with contextlib.suppress(OSError, StopIteration, KeyError):
                 snap = query(ctl)
-                if next(s for s in snap["sinks"] if s["driver"] == "RecordSink")[
-                        "recorded"] > 4096 and helpers(proc.pid, WORKER):
+                sink = next(s for s in snap["sinks"] if s["driver"] == "RecordSink")
+                if sink.get("recorded", sink["samples"]) > 4096 and helpers(proc.pid, WORKER):
                     break
             time.sleep(0.2)
         load0 = os.getloadavg()
@@ -119,7 +119,7 @@ def _run(config: Path, out: Path, seconds: float, kill: bool) -> dict:
         check = next(s for s in snap["stages"] if s["driver"] == "ConventionCheck")
         sink = next(s for s in snap["sinks"] if s["driver"] == "RecordSink")
         return {"kills": kills, "worker_exits": check["worker_exits"],
-                "writer_exits": sink["writer_exits"], "start_errors": sink["start_errors"],
+                "writer_exits": sink["writer_exits"], "start_errors": sink.get("start_errors", 0),
                 "block_time_us": snap["block_time_us"], "latency_us": snap["latency_us"],
                 "blocks": snap["counters"]["blocks"], "load_before": load0,
                 "load_after": os.getloadavg()}

@@ -216,6 +216,7 @@ def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = Non
     SIGXFSZ are back to their defaults and no signal is blocked, as ``subprocess`` would
     leave them."""
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    proc: HelperProcess | None = None
     try:
         if buffer_bytes:
             for s, opt, force in ((ours, socket.SO_SNDBUF, "SO_SNDBUFFORCE"),
@@ -243,7 +244,9 @@ def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = Non
             os.setpriority(os.PRIO_PROCESS, pid, HELPER_NICE)
         ours.sendall(head if isinstance(head, bytes) else json.dumps(head, default=str).encode())
     except BaseException:
-        ours.close()
+        ours.close()  # a helper already started sees its end of file and exits
+        if proc is not None:
+            proc.reap(5.0)
         raise
     finally:
         theirs.close()
