@@ -81,6 +81,28 @@ def errors(f: np.ndarray, got: np.ndarray, ref: np.ndarray) -> dict:
             "third_octave_max_abs_db": np.abs(third).max(0).tolist()}
 
 
+def control_channels(r: dict, idx: np.ndarray) -> np.ndarray:
+    """(len(idx), 3) X, Y, Z as Rattlesnake's control channels had them (its 0.25-weight
+    mean of the four triaxials' rows): the raw sensors for the body-frame way, the rows the
+    way delivered otherwise (by frame for in-process, by sample number for the daemon)."""
+    tr = r["truth"]
+    path = r["folder"] / "delivered.npz"
+    if r["run"]["way"] == "body" or not path.exists():
+        return tr["sensors"][idx].mean(axis=1)
+    dl = np.load(path)
+    rows = dl["rows"].reshape(-1, 4, 3).mean(axis=1)
+    if "seq" in dl.files and dl["seq"].size:
+        pos = np.searchsorted(dl["seq"], tr["seq"][idx])
+        pos = np.clip(pos, 0, len(dl["seq"]) - 1)
+        if not np.array_equal(dl["seq"][pos], tr["seq"][idx]):
+            raise ValueError(f"{path}: the delivered samples do not cover the control tail")
+        return rows[pos]
+    if rows.shape[0] != tr["seq"].shape[0]:
+        raise ValueError(f"{path}: {rows.shape[0]} delivered samples for "
+                         f"{tr['seq'].shape[0]} read")
+    return rows[idx]
+
+
 def analyse(folder: Path, tail_s: float = 20.0) -> dict:
     """The metrics of one run (the module doc)."""
     r = load_run(folder)
@@ -107,6 +129,11 @@ def analyse(folder: Path, tail_s: float = 20.0) -> dict:
     _, pp = asd(rot.apply(body) - [0.0, 0.0, 1.0], rate, nper)
     out["body_channels"] = errors(f, pb, ref)
     out["predicted_world"] = errors(f, pp, ref)
+    # what Rattlesnake's control channels said against what the table did, in time
+    chan = control_channels(r, idx)
+    d = (chan - chan.mean(0)) - (tr["accel"][idx] - tr["accel"][idx].mean(0))
+    out["channels_vs_truth_pct"] = (100 * np.sqrt((d ** 2).mean(0))
+                                    / np.sqrt((tr["accel"][idx] ** 2).mean(0))).tolist()
     out["_asd"] = {"f": f, "world": world, "ref": ref, "body": pb}
     out["_angles"] = tr["angles"][idx]
     return out
@@ -116,8 +143,9 @@ def table(results: list[dict]) -> str:
     """A Markdown table of the runs, side by side."""
     rows = ["| way | world error, level X / Y / Z (dB) | world error, 1/3-octave worst "
             "X / Y / Z (dB) | world error per line, RMS X / Y / Z (dB) | Rattlesnake's own "
-            "RMS error X / Y / Z (dB) | roll / pitch RMS, peak (°) |",
-            "| --- | --- | --- | --- | --- | --- |"]
+            "RMS error X / Y / Z (dB) | its channels vs the world, RMS X / Y / Z (%) | "
+            "roll / pitch RMS, peak (°) |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
 
     def fmt(v: list[float] | None, p: int = 2) -> str:
         return " / ".join(f"{x:+.{p}f}" for x in v) if v else "n/a"
@@ -127,6 +155,7 @@ def table(results: list[dict]) -> str:
         rows.append(
             f"| {r['way']} | {fmt(w['level_db'])} | {fmt(w['third_octave_max_abs_db'])} | "
             f"{fmt(w['rms_db'])} | {fmt(r['rattlesnake_rms_db_error'])} | "
+            f"{' / '.join(f'{x:.2f}' for x in r['channels_vs_truth_pct'])} | "
             f"{r['roll_pitch_rms_deg'][0]:.2f} / {r['roll_pitch_rms_deg'][1]:.2f}, "
             f"{r['roll_pitch_peak_deg'][0]:.1f} / {r['roll_pitch_peak_deg'][1]:.1f} |")
     return "\n".join(rows)

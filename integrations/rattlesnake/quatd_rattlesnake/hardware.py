@@ -200,8 +200,10 @@ class PlantAcquisition(HardwareAcquisition):
                                      len(self.table.positions), self.config.block_size)
 
     def start(self) -> None:
+        # the table goes on from where it was (no reset: its attitude and motion stay
+        # continuous through Rattlesnake's stops and starts, as a real table's do, and the
+        # sample counter goes on); only the drives queued are dropped
         assert self.table is not None
-        self.table.reset()
         self.drive_buffer = np.zeros((0, self.n_drives))
         self.segment += 1
         self.next_time = time.monotonic()
