@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench bench-quick clean
+.PHONY: demo test test-quick lint bench bench-quick clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,8 +15,16 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(VENV)/bin/quatd demo --out benchmarks/results
 
+# every test, in parallel (pytest-xdist): most of the suite waits on daemons, servers and
+# browsers rather than computing, so more workers than cores keep both cores busy
+JOBS ?= 4
 test: $(STAMP)
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(JOBS)
+
+# the inner loop: the in-process unit tests (no daemon, server or fresh interpreter, no
+# sweep that computes for long)
+test-quick: $(STAMP)
+	$(PY) -m pytest -n 2 -m "not process and not slow"
 
 # import-linter reads the package from the file system: mirror the installed layout
 # (drivers/ is quatd.drivers, config/ is quatd.examples) as symlinks under build/, and check

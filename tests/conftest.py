@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import _posixsubprocess
+import os
 import subprocess
 
 import numpy as np
@@ -49,3 +51,49 @@ def multicast_on_loopback():
     yield
     if added:
         subprocess.run(["ip", "route", "del", *route], capture_output=True)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "process: starts a process (a daemon, a server, a fresh interpreter) or "
+        "waits in real time; make test-quick leaves these out")
+    config.addinivalue_line(
+        "markers", "slow: in-process but computes for many seconds (a sweep over every "
+        "convention); make test-quick leaves these out")
+
+
+#: what starts a process: subprocess and multiprocessing both end in fork_exec
+_SPAWNERS = [(_posixsubprocess, "fork_exec"), (subprocess, "_fork_exec"), (os, "fork"),
+             (os, "posix_spawn"), (os, "posix_spawnp")]
+
+
+@pytest.fixture(autouse=True)
+def _processes_are_marked(request, monkeypatch):
+    """A test that starts a process must say so (``@pytest.mark.process``): the quick run
+    (``make test-quick``: ``-m "not process"``) is then truly in-process, and a test that
+    starts one unmarked fails here, naming what it started."""
+    if request.node.get_closest_marker("process") is not None:
+        yield
+        return
+    started: list[str] = []
+    for module, name in _SPAWNERS:
+        real = getattr(module, name)
+
+        def noted(*args, _real=real, _name=name, **kwargs):
+            started.append(f"{_name}{_describe(args)}")
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, noted)
+    yield
+    if started:
+        pytest.fail(f"this test starts processes ({'; '.join(started[:3])}) but is not marked "
+                    "@pytest.mark.process", pytrace=False)
+
+
+def _describe(args: tuple) -> str:
+    """The program a fork_exec / posix_spawn call runs, briefly."""
+    for a in args[:2]:
+        if isinstance(a, (list, tuple)) and a and isinstance(a[0], (bytes, str)):
+            words = [w.decode() if isinstance(w, bytes) else w for w in a[:4]]
+            return f" {' '.join(words)}"
+    return ""

@@ -10,6 +10,9 @@ import pytest
 
 from quatd.bench.hil import Settings, hil
 
+#: every test here starts a process (make test-quick leaves them out)
+pytestmark = pytest.mark.process
+
 
 @pytest.mark.parametrize(("transport", "rate", "tol", "wake_per_frame"),
                          [("udp", 2048, 1e-9, False), ("can", 2048, 1e-5, False),

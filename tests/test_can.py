@@ -248,6 +248,7 @@ def test_config_errors_name_the_signal(tmp_path):
 # --- two processes over udp_multicast -----------------------------------------------
 
 
+@pytest.mark.process
 def test_can_fd_between_processes_over_udp_multicast(tmp_path, multicast_on_loopback):
     port = 42000 + os.getpid() % 1000
     group = "239.74.163.9"
@@ -506,6 +507,7 @@ def _paced_can_run(coalesce: bool, port: int, n: int = 256, rate: float = 1024.0
 
 @pytest.mark.skipif(not mmsg.BatchReceiver.available,
                     reason="no recvmmsg")
+@pytest.mark.process
 def test_batch_reads_take_a_block_in_two_wakes_and_lose_nothing(multicast_on_loopback):
     """With coalescing, all but a block's last frame arrive in one kernel wait
     (``read_batch``) and the last one in the same step's ``select``: one step per block
@@ -759,6 +761,7 @@ print(late)
 """
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_no_sample_waits_for_numba_after_open(dtype):
     """Opening the pipeline loads every compiled call the CAN data path makes for its types

@@ -28,6 +28,9 @@ from pathlib import Path
 import pytest
 from quatd.drivers.peer import free_port
 
+#: every test here starts a process (make test-quick leaves them out)
+pytestmark = pytest.mark.process
+
 ROOT = Path(__file__).resolve().parent.parent
 QUATD = str(Path(sys.executable).with_name("quatd"))
 #: how a quatd command starts (the installed entry point, or a quatd module run by Python)
@@ -213,6 +216,13 @@ def _run(sc: Scenario, argv: list[str], command: str) -> None:
         assert '"samples_out": 0,' not in r.stdout, (command, r.stdout)
 
 
+def _compile(sc: Scenario, argv: list[str], command: str) -> None:
+    r = sc.run_once(argv)
+    assert r.returncode == 0, (command, r.stdout, r.stderr)
+    assert re.search(r"^(compiled \d+ kernel signatures|nothing to compile) for ", r.stdout,
+                     flags=re.M), (command, r.stdout, r.stderr)
+
+
 def _status(sc: Scenario, argv: list[str], command: str) -> None:
     if "--config" in argv:
         sc.daemon(argv[argv.index("--config") + 1])
@@ -312,7 +322,8 @@ def _view(sc: Scenario, argv: list[str], command: str) -> None:
     assert r.returncode == 0 and "view on http://127.0.0.1:" in r.stdout, (command, r.stderr)
 
 
-RUNNERS = {"check-config": _check_config, "run": _run, "status": _status,
+RUNNERS = {"check-config": _check_config, "run": _run, "compile": _compile,
+           "status": _status,
            "bench hil": _bench, "demo": _demo, "quatd.client": _client,
            "quatd.drivers.modbus.controller": _modbus_controller, "record": _record,
            "replay": _replay, "correct": _correct, "view": _view, "doctor": _doctor}

@@ -164,13 +164,16 @@ def _judge(res: ident.Identification, truth: str) -> str:
     return "first" if truth in res.best.names else "wrong"
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("order", ORDERS)
 @pytest.mark.parametrize("rigid", [False, True], ids=["dc-gravity", "ac-positions"])
-def test_all_192_conventions_are_found_or_honestly_ambiguous(rigid: bool) -> None:
-    """6 orders × 8 sign patterns × 2 units × 2 directions written by the simulator: never a
-    wrong answer without "ambiguous"; with positions, always first.  Shorter records than
-    the issue's (20 s at 512 Hz); ``benchmarks/commissioning.py`` runs its 60 s at 4096 Hz."""
+def test_all_192_conventions_are_found_or_honestly_ambiguous(rigid: bool, order: str) -> None:
+    """6 orders (one test each, so that they run in parallel) × 8 sign patterns × 2 units × 2
+    directions written by the simulator: never a wrong answer without "ambiguous"; with
+    positions, always first.  Shorter records than the issue's (20 s at 512 Hz);
+    ``benchmarks/commissioning.py`` runs its 60 s at 4096 Hz."""
     results = {"first": 0, "ambiguous": 0, "wrong": 0}
-    for order, inverse in itertools.product(ORDERS, (False, True)):
+    for inverse in (False, True):
         body, _, src = _record(order, (1, 1, 1), "rad", inverse, rigid=rigid)
         rpy = src.truth(np.arange(body.shape[0]))["angles"]
         for signs, units in itertools.product(SIGNS, ("rad", "deg")):
@@ -188,9 +191,9 @@ def test_all_192_conventions_are_found_or_honestly_ambiguous(rigid: bool) -> Non
             if rigid:
                 assert verdict == "first", (truth, res.reason)
                 assert res.confidence > 0.5
-    assert sum(results.values()) == 192
+    assert sum(results.values()) == 192 // len(ORDERS)
     if not rigid:  # gravity tells units, signs of the tilt, which column is which
-        assert results["first"] + results["ambiguous"] == 192
+        assert results["first"] + results["ambiguous"] == 192 // len(ORDERS)
 
 
 def test_sent_is_what_a_sim_of_that_case_sends() -> None:
@@ -321,6 +324,7 @@ def _table_lines(report: list[str]) -> list[str]:
     return report[i + 1:i + 5]
 
 
+@pytest.mark.process
 def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
         tmp_path: Path) -> None:
     import json
@@ -357,6 +361,7 @@ def test_the_doctor_finds_what_the_controller_sends_and_the_fixed_config_agrees(
     assert np.sqrt(np.mean(err ** 2)) < 1e-3 and np.abs(err).max() < 5e-3
 
 
+@pytest.mark.process
 def test_the_doctor_reads_a_can_log_through_the_configured_layouts(
         tmp_path: Path, multicast_on_loopback) -> None:
     """A python-can log of a controller that sends roll with the wrong sign: found through
@@ -402,6 +407,7 @@ def test_the_doctor_reads_a_can_log_through_the_configured_layouts(
     assert tomllib.loads(config.read_text()) == data  # the file is left as it was
 
 
+@pytest.mark.process
 def test_the_doctor_live_records_the_configured_source_and_publishes_nothing(
         tmp_path: Path) -> None:
     import socket
@@ -431,6 +437,7 @@ def test_the_doctor_live_records_the_configured_source_and_publishes_nothing(
         control_loop.close()
 
 
+@pytest.mark.process
 def test_the_doctor_says_what_is_wrong_with_its_input(tmp_path: Path, capsys) -> None:
     from quatd.cli import main
 
@@ -619,6 +626,7 @@ def test_the_convention_check_refuses_a_time_join_naming_the_key() -> None:
                   "source": [{"driver": "sim"}], "sink": [{"driver": "memory"}]})
 
 
+@pytest.mark.process
 def test_a_record_with_a_gap_is_scored_on_its_longest_stretch_and_says_so(
         tmp_path: Path, capsys) -> None:
     import tomllib

@@ -129,6 +129,7 @@ def no_real_time(monkeypatch):
         monkeypatch.setattr(daemon_mod.rt, name, lambda *a: True)
 
 
+@pytest.mark.process
 def test_check_config_and_run_agree_on_generated_files(bases, tmp_path, caplog):
     rng = random.Random(2024)
     accepted = refused = 0

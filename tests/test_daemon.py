@@ -19,6 +19,9 @@ import pytest
 from quatd.client import Subscriber
 from quatd.service.control import query
 
+#: every test here starts a process (make test-quick leaves them out)
+pytestmark = pytest.mark.process
+
 ROOT = Path(__file__).resolve().parent.parent
 QUATD = [sys.executable, "-m", "quatd.cli"]
 

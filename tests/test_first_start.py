@@ -16,7 +16,12 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from tests.faults import ROOT, sim_config
+
+#: every test here starts a process (make test-quick leaves them out)
+pytestmark = pytest.mark.process
 
 COMPILING = "compiling quatd's kernels for"
 

@@ -30,6 +30,9 @@ from quatd.wire.schema import Encoder
 from tests.faults import QuatdProcess, sim_config
 from tests.helpers import can_fd_config, modbus_controller
 
+#: every test here starts a process (make test-quick leaves them out)
+pytestmark = pytest.mark.process
+
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config"
 
@@ -508,6 +511,7 @@ def test_late_can_frame_and_restart_over_can(tmp_path, multicast_on_loopback):
 
 _IDLE_CLIENTS = r"""
 import resource, socket, sys, time
+
 resource.setrlimit(resource.RLIMIT_NOFILE, (4096, resource.getrlimit(resource.RLIMIT_NOFILE)[1]))
 port, n, hold = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
 socks, refused = [], 0

@@ -14,8 +14,9 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 UNITS = ["quatd.service", "quatd@.service"]
 ANALYZE = shutil.which("systemd-analyze")
-pytestmark = pytest.mark.skipif(ANALYZE is None and "CI" not in __import__("os").environ,
-                                reason="systemd-analyze not installed (CI installs it)")
+pytestmark = [pytest.mark.process,
+              pytest.mark.skipif(ANALYZE is None and "CI" not in __import__("os").environ,
+                                 reason="systemd-analyze not installed (CI installs it)")]
 
 
 def staged(tmp_path: Path, unit: str) -> Path:

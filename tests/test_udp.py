@@ -313,6 +313,7 @@ print(late)
 """
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_no_udp_block_waits_for_numba_after_open(dtype):
     """Opening a UDP in → UDP out pipeline loads every compiled call its data path makes
