@@ -37,10 +37,10 @@ from quatd.view.feed import LATE_LIMIT, Feed
 from tests.faults import ROOT, QuatdProcess
 
 CHROMIUM = "/usr/bin/chromium"
-#: where the first browser test also saves its screenshot, when set (the README's:
-#: QUATD_VIEW_SCREENSHOT=docs/view.png pytest tests/test_view.py -k charts_what); it saves
-#: it in its own folder always (a test writes nothing into the checkout unless asked)
-SCREENSHOT = os.environ.get("QUATD_VIEW_SCREENSHOT")
+#: the first browser test's screenshot (issue 23), replaced whole (a test beside it may be
+#: reading it); and, when QUATD_VIEW_SCREENSHOT names a file, there too (the README's:
+#: QUATD_VIEW_SCREENSHOT=docs/view.png pytest tests/test_view.py -k charts_what)
+SCREENSHOT = ROOT / "benchmarks" / "results" / "view.png"
 RATE = 1024
 BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                 "--disable-background-networking", "--disable-component-update",
@@ -285,11 +285,13 @@ class _Client(threading.Thread):
 
 
 def _open_page(browser, url: str, width: int = 1400) -> tuple[object, list[str]]:
+    """A page at ``width`` px that has taken a few pushes and shown their numbers."""
     page = browser.new_page(viewport={"width": width, "height": 900})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(url)
-    page.wait_for_function("Number(document.body.dataset.updates || 0) > 3", timeout=30_000)
+    page.wait_for_function("Number(document.body.dataset.updates || 0) > 3 && "
+                           "Number(document.body.dataset.shown || 0) > 0", timeout=30_000)
     return page, errors
 
 
@@ -364,9 +366,12 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
         shot = tmp_path / "view.png"
         page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 20_000
-    if SCREENSHOT:
-        dest = Path(SCREENSHOT) if Path(SCREENSHOT).is_absolute() else ROOT / SCREENSHOT
-        dest.write_bytes(shot.read_bytes())
+    also = os.environ.get("QUATD_VIEW_SCREENSHOT")
+    for dest in [SCREENSHOT, *([ROOT / also] if also else [])]:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        part = dest.with_name(f".{dest.name}.{os.getpid()}")
+        part.write_bytes(shot.read_bytes())
+        part.replace(dest)
 
 
 def test_the_stage_channels_are_charted(tmp_path: Path, multicast_on_loopback) -> None:
@@ -403,8 +408,7 @@ def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
     newest = "() => { const w = state.traces.world; return w ? Math.max(...w.seq) : -1; }"
     with QuatdProcess(tmp_path, _config(ports, sensors=1, body=False)) as q, \
             _viewing(q.config) as (_, url), _browser() as browser:
-        before = browser.new_page(viewport={"width": 1024, "height": 700})
-        before.goto(url)
+        before, _ = _open_page(browser, url, width=1024)
         # 4 s of the first run on the page
         before.wait_for_function("Number(document.getElementById('latest-seq').textContent)"
                                  f" >= {4 * RATE}", timeout=30_000)
@@ -417,10 +421,7 @@ def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
         before.wait_for_function(f"""() => {{ const w = state.traces.world;
             return w && w.seq.length > 20 && Math.max(...w.seq) < {old}; }}""",
                                  timeout=3_000)
-        after = browser.new_page(viewport={"width": 1024, "height": 700})  # opened after it
-        after.goto(url)
-        after.wait_for_function("Number(document.body.dataset.updates || 0) > 3",
-                                timeout=10_000)
+        after, _ = _open_page(browser, url, width=1024)  # a page opened after it
         latest = int(after.text_content("#latest-seq"))
         assert int(after.evaluate(newest)) < old
         assert latest - int(after.evaluate(newest)) < 0.2 * RATE
@@ -430,7 +431,8 @@ def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
         x0, _, x1, _ = px["plot"]
         run_s = int(before.text_content("#latest-seq")) / RATE
         assert (px["last"] - px["first"]) / (x1 - x0) <= (run_s + 0.5) / 10.0, (px, run_s)
-        assert "started over 1 time" in before.text_content("#state")
+        before.wait_for_function("document.getElementById('state').textContent"
+                                 ".includes('started over 1 time')", timeout=2_000)
         doc = _get(url + "api/latest")
         assert doc["streams"]["restarts"] == 1 and doc["streams"]["late"] == 0, doc["streams"]
 

@@ -14,8 +14,10 @@ const COLORS = ["#d62728", "#2ca02c", "#1f77b4", "#9467bd", "#8c564b", "#e377c2"
 const AXES = ["x", "y", "z"];
 const ANGLES = ["roll", "pitch", "yaw"];
 const PAD = { left: 54, right: 14, top: 6, band: 7 };   // CSS px around the plot
+const FRAME_MS = 40;                       // the charts are drawn 25 times a second at most
+const NUMBERS_MS = 100;                    // the numbers 10 times a second
 const state = { traces: {}, flags: null, about: null, charts: {}, updates: 0, draws: 0,
-               drawing: false };
+               drawing: false, nextDraw: 0, numbering: false, numbersAt: 0, shown: 0 };
 
 function setHTML(id, html) {   // the DOM is touched only when the text changes
   const el = document.getElementById(id);
@@ -252,23 +254,9 @@ function histogram(bins, lat) {
   }
 }
 
-function show(doc) {
-  const began = performance.now();
-  const a = doc.about, L = doc.latest;
-  if (!state.about) {
-    state.about = a;
-    document.getElementById("table").textContent = a.table;
-    document.getElementById("about").textContent =
-      `${a.sensors} sensors at ${a.rate_hz} Hz, order ${a.order}, units ${a.units}, ` +
-      `angles ${a.angle_units}, gravity removed ${a.gravity}, mounts ` +
-      `${a.mount.length ? JSON.stringify(a.mount) : "none"}; reading ` +
-      a.sinks.map(s => `${s.address} (${s.publish})`).join(", ");
-    document.getElementById("decimation").textContent = a.decimation;
-    document.getElementById("slot").textContent = (1000 / a.points_per_s).toFixed(0);
-  }
-  for (const [name, tr] of Object.entries(doc.traces))
-    state.traces[name] = keep(state.traces[name], tr, tr.now_t);
-  state.flags = keep(state.flags, doc.flags, doc.flags.now_t);
+function numbers(doc) {
+  // the latest sample, the status counts, the daemon's status, the stream's state
+  const a = state.about, L = doc.latest;
   const S = doc.streams, when = S.last_restart ? new Date(S.last_restart * 1000).toLocaleTimeString() : "";
   const age = doc.traces.world ? doc.traces.world.age_s : null;
   document.getElementById("state").textContent =
@@ -319,19 +307,55 @@ function show(doc) {
     state.histogramAt = c.uptime_s;
     histogram(bins, lat);
   }
-  if (!state.drawing) {   // the charts are drawn once a frame, whatever the pushes
-    state.drawing = true;
-    requestAnimationFrame(() => {
-      const began = performance.now();
-      state.drawing = false; charts(); state.draws++;
-      state.drawMs = performance.now() - began;
-      document.body.dataset.draws = String(state.draws);
-    });
-  }
   document.getElementById("samples").textContent = doc.samples;
   document.getElementById("blocks").textContent = doc.blocks;
   document.getElementById("missed").textContent = doc.missed;
   document.getElementById("skipped").textContent = doc.server.skipped;
+  state.shown = state.updates;
+  document.body.dataset.shown = String(state.shown);
+}
+
+function show(doc) {
+  const began = performance.now();
+  const a = doc.about;
+  if (!state.about) {
+    state.about = a;
+    document.getElementById("table").textContent = a.table;
+    document.getElementById("about").textContent =
+      `${a.sensors} sensors at ${a.rate_hz} Hz, order ${a.order}, units ${a.units}, ` +
+      `angles ${a.angle_units}, gravity removed ${a.gravity}, mounts ` +
+      `${a.mount.length ? JSON.stringify(a.mount) : "none"}; reading ` +
+      a.sinks.map(s => `${s.address} (${s.publish})`).join(", ");
+    document.getElementById("decimation").textContent = a.decimation;
+    document.getElementById("slot").textContent = (1000 / a.points_per_s).toFixed(0);
+  }
+  for (const [name, tr] of Object.entries(doc.traces))
+    state.traces[name] = keep(state.traces[name], tr, tr.now_t);
+  state.flags = keep(state.flags, doc.flags, doc.flags.now_t);
+  if (!state.drawing) {
+    // the charts are drawn in a frame of their own, at most one every FRAME_MS and with as
+    // long again idle as the last one took: on a slow or busy host the pushes (the data)
+    // keep coming at their rate, the charts move in fewer, larger steps
+    state.drawing = true;
+    const wait = Math.max(0, state.nextDraw - performance.now());
+    setTimeout(() => requestAnimationFrame(() => {
+      const began = performance.now();
+      state.drawing = false; charts(); state.draws++;
+      const end = performance.now();
+      state.drawMs = end - began;
+      state.nextDraw = Math.max(began + FRAME_MS, end + state.drawMs);
+      document.body.dataset.draws = String(state.draws);
+    }), wait);
+  }
+  state.doc = doc;
+  if (!state.numbering) {
+    // the numbers at most every NUMBERS_MS (the latest push's): text a reader can follow,
+    // and a page relaid out 10 times a second, not 30
+    state.numbering = true;
+    setTimeout(() => { state.numbering = false; state.numbersAt = performance.now();
+                       numbers(state.doc); },
+               Math.max(0, state.numbersAt + NUMBERS_MS - performance.now()));
+  }
   state.updates++;
   state.showMs = performance.now() - began;  // what a push costs the page, drawing aside
   document.body.dataset.updates = String(state.updates);
