@@ -304,6 +304,7 @@ def _wait_window(page) -> float:
     return time.monotonic() - t0
 
 
+@pytest.mark.process
 def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_loopback
                                                    ) -> None:
     """World, body and attitude charted across the panel (1 400 and 1 024 px wide) on a
@@ -374,6 +375,7 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
         part.replace(dest)
 
 
+@pytest.mark.process
 def test_the_stage_channels_are_charted(tmp_path: Path, multicast_on_loopback) -> None:
     """The rigid-body stage's dof (translation and rotation apart) and residual charted
     across the panel with the numbers the client gets; the attitude, which no sink
@@ -400,6 +402,7 @@ def test_the_stage_channels_are_charted(tmp_path: Path, multicast_on_loopback) -
         assert not errors, errors
 
 
+@pytest.mark.process
 def test_a_new_run_of_the_daemon_starts_the_charts_again(tmp_path: Path,
                                                           multicast_on_loopback) -> None:
     """A page open across a restart drops the old run's rows and charts the new run; one
@@ -473,6 +476,7 @@ def _all_closed(socks: list[socket.socket], within: float) -> list[socket.socket
     return list(open_.values())
 
 
+@pytest.mark.process
 def test_idle_connections_cannot_lock_the_page_out(tmp_path: Path,
                                                     multicast_on_loopback) -> None:
     """1 100 connections that never finish their request (the view at the usual 1 024
@@ -627,6 +631,7 @@ def test_the_feed_follows_new_runs_late_datagrams_and_time_going_back(tmp_path: 
         feed.close()
 
 
+@pytest.mark.process
 def test_bad_starts_say_what_is_wrong(tmp_path: Path) -> None:
     ports = _ports(2)
     cfg = tmp_path / "down.toml"
@@ -642,6 +647,7 @@ def test_bad_starts_say_what_is_wrong(tmp_path: Path) -> None:
     assert r.returncode == 2 and "has no udp sink" in r.stderr, r.stderr
 
 
+@pytest.mark.process
 def test_a_port_in_use_is_said(tmp_path: Path, multicast_on_loopback) -> None:
     with QuatdProcess(tmp_path, _config(_ports(2))) as q, socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
