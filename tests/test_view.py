@@ -327,10 +327,12 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
         _wait_drawn(page)
         ids = [f"{kind}-{k}" for k in range(sensors) for kind in ("world", "body")]
         charts = _check_charts(page, [*ids, "angles"])
-        # the attitude stops at stop_s: the band is red from there on, not before
+        # the attitude stops at stop_s: the band is red from there on (from the left edge
+        # when the view came later), not before
         px = charts["world-0"]
         x0, _, x1, _ = px["plot"]
-        start = x0 + (stop_s - (px["now"] - 10.0)) / 10.0 * (x1 - x0)
+        left = px["now"] - 10.0
+        start = x0 + (max(stop_s, left) - left) / 10.0 * (x1 - x0)
         assert px["red"], "no flagged sample in the band"
         assert abs(px["red"][0] - start) <= 0.25 / 10.0 * (x1 - x0), (px["red"][0], start)
         assert len(px["red"]) >= 0.95 * (px["red"][-1] - px["red"][0] + 1)
