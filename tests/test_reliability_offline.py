@@ -14,8 +14,10 @@ import sys
 import time
 from pathlib import Path
 
+import h5py  # at collection: its import runs `uname -p` once (a process, not the test's)
 import numpy as np
 import pytest
+import scipy.io
 import xarray as xr
 
 from tests.helpers import run_config
@@ -253,8 +255,6 @@ def test_a_csv_status_that_is_no_16_bit_word_is_refused(tmp_path, capsys, value,
 
 
 def _h5(path: Path, accel: np.ndarray, units: object = None) -> Path:
-    import h5py
-
     with h5py.File(path, "w") as f:
         f["accel"] = accel
         f["angles"] = _rows()[1]
@@ -265,8 +265,6 @@ def _h5(path: Path, accel: np.ndarray, units: object = None) -> Path:
 
 def _mat73(path: Path, build) -> Path:
     """A MATLAB v7.3 file (HDF5 behind a 512-byte MATLAB header) made by ``build(f)``."""
-    import h5py
-
     with h5py.File(path, "w", userblock_size=512) as f:
         f["angles"] = _rows()[1].T
         build(f)
@@ -287,8 +285,6 @@ def _complex73(f) -> None:
 
 
 def _mat(path: Path, accel: object) -> Path:
-    import scipy.io
-
     scipy.io.savemat(path, {"accel": accel, "angles": _rows()[1]})
     return path
 

@@ -9,8 +9,9 @@ list of chunk files only (never the shape's worth of anything) and says, before 
 touched:
 
 * the rows to read: a quatd recording's committed ``rows`` attribute (what every channel
-  held when the writer last committed; ``quatd.offline.recording``); any other store's
-  common length along ``time``;
+  held when the writer last committed; ``quatd.offline.recording``), or fewer when an
+  array holds fewer (a store written again from a recording keeps its attributes; said);
+  any other store's common length along ``time``;
 * that every chunk those rows need is stored, or which one is not (``InputError`` naming
   the array, the chunk, its rows and the file).
 
@@ -128,11 +129,13 @@ def bounds(path: Path, root: Any, recording_format: str) -> Bounds:
         if isinstance(rows, bool) or not isinstance(rows, int) or rows < 0:
             raise StoreError(f"{path}: the recording's rows attribute is {rows!r}, not a "
                              "row count")
-        short = {n: v for n, v in lengths.items() if v < rows}
-        if short:
-            name, have = next(iter(short.items()))
-            raise StoreError(f"{path}: array {name!r} has {have} rows, the recording's "
-                             f"committed rows attribute says {rows}")
+        least = min(lengths.values(), default=rows)
+        if least < rows:  # never more than every array holds (a store written again from a
+            # recording keeps its attributes): fewer rows, said, never invented ones
+            log.warning("%s: the recording's rows attribute says %d, but %s holds %d: read "
+                        "%d", path, rows, next(n for n, v in lengths.items() if v == least),
+                        least, least)
+            rows = least
     elif recording:  # a recording of a layout without the commit: the rows all hold
         rows = min(lengths.values(), default=0)
     else:
