@@ -166,10 +166,16 @@ def bounds(path: Path, root: Any, recording_format: str) -> Bounds:
             i, key = missing
             step = (arr.shards or arr.chunks)[0]
             last = min(rows, (i + 1) * step) - 1
+            hint = ("" if name not in MAY_BE_ABSENT else
+                    f"; a recording of format version {EVERY_CHUNK_FROM} stores every chunk, "
+                    "so this one was lost, unless the store was written again by other "
+                    "software (xarray's to_zarr leaves out a chunk that is all fill value: "
+                    "write it with write_empty_chunks=True, or set its format_version "
+                    "attribute to 1 to have such chunks read as 0)")
             raise StoreError(f"{path}: array {name!r} chunk {i} (rows {i * step}..{last}) is "
                              f"missing: no file {name}/{key} in the store (its metadata "
                              f"says {lengths[name]} rows; it would be read as "
-                             f"{_value(arr.fill_value)})")
+                             f"{_value(arr.fill_value)}){hint}")
     for name, gone in out.absent.items():
         fill = _value(arrays[name][0].fill_value)
         log.warning("%s: array %r: chunk(s) %s not stored, read as %s (Zarr leaves out a "
