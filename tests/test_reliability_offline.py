@@ -573,3 +573,20 @@ def test_the_residual_limit_follows_the_stated_noise_and_still_flags_a_bad_senso
     assert seen.mean() > 0.8
     assert (inc[seen] == 1 << 2).all()
     assert ((ds["status"].values[seen] & (1 << 8)) != 0).all()
+
+
+@pytest.mark.process
+def test_what_correct_writes_of_a_recording_reads_back(recording, tmp_path):
+    """``correct``'s output keeps the recording's attributes (format version 2: every chunk
+    stored), so it stores every chunk too: read back (replayed) it equals the recording's
+    correction, its all-zero status chunks there and not taken for lost ones."""
+    out = tmp_path / "all.zarr"
+    r, _ = quatd("correct", str(recording["rec"]), "-o", str(out), "--keep", "all",
+                 "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert not xr.open_zarr(out)["status"].values.any()  # every status chunk all zero
+    r, _ = quatd("replay", str(out), "--config", str(recording["config"]), "--speed", "0",
+                 "--record", str(tmp_path / "again.zarr"))
+    assert r.returncode == 0, r.stderr
+    again = xr.open_zarr(tmp_path / "again.zarr")
+    assert np.array_equal(again["world"].values, recording["ref"]["world"].values)

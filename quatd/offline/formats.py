@@ -509,8 +509,11 @@ def write_output(ds: xr.Dataset, path: Path, kind: str,
         # has no specification for consolidation yet: said here, not at every run)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="Consolidated metadata")
+            # every chunk stored, also one all fill value (a stretch of status 0): an
+            # output keeps a recording's attributes, format version 2 included, which
+            # says an absent chunk is a lost one (``quatd.offline.zarr_store``)
             delayed = ds.to_zarr(path, mode="w", compute=False, consolidated=True,
-                                 zarr_format=3)
+                                 zarr_format=3, write_empty_chunks=True)
             compute([delayed])
         return
     names = [n for n in ds.data_vars if ds[n].dims and ds[n].dims[0] == "time"]
