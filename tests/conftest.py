@@ -5,6 +5,7 @@ from __future__ import annotations
 import _posixsubprocess
 import os
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -80,7 +81,9 @@ def _processes_are_marked(request, monkeypatch):
         real = getattr(module, name)
 
         def noted(*args, _real=real, _name=name, **kwargs):
-            started.append(f"{_name}{_describe(args)}")
+            argv = _argv(args)
+            if not argv or Path(argv[0]).name not in _LOOKUPS:
+                started.append(f"{_name} {' '.join(argv[:4])}".rstrip())
             return _real(*args, **kwargs)
 
         monkeypatch.setattr(module, name, noted)
@@ -90,10 +93,14 @@ def _processes_are_marked(request, monkeypatch):
                     "@pytest.mark.process", pytrace=False)
 
 
-def _describe(args: tuple) -> str:
-    """The program a fork_exec / posix_spawn call runs, briefly."""
+#: what ctypes.util.find_library runs to find a shared library (python-can's first import
+#: does): a lookup that ends at once, not a process the test starts
+_LOOKUPS = {"ldconfig", "gcc", "cc", "ld", "objdump"}
+
+
+def _argv(args: tuple) -> list[str]:
+    """The command line a fork_exec / posix_spawn call runs ([] when not told)."""
     for a in args[:2]:
         if isinstance(a, (list, tuple)) and a and isinstance(a[0], (bytes, str)):
-            words = [w.decode() if isinstance(w, bytes) else w for w in a[:4]]
-            return f" {' '.join(words)}"
-    return ""
+            return [w.decode() if isinstance(w, bytes) else w for w in a]
+    return []
