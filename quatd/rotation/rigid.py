@@ -56,7 +56,7 @@ more than ``ANGULAR_NOISE_SHARE`` (2 %) of the table's peak angular acceleration
 noise (a long run reaches ~5× the rms: a tenth of the motion).  A healthy sensor's residual
 is its noise through its 3 × 3 block of (I − G P), so |e|² ≤ weight · σ² · χ²₃;
 ``residual_need`` is the limit it passes once in 10¹² samples (7.7 σ √weight), and the
-stage's default limit is the larger of 0.02 g and that (``residual_limit``).
+stage's default limit is the larger of 0.02 g and that (``stage_limit``).
 """
 
 from __future__ import annotations
@@ -509,7 +509,7 @@ def default_limit(units: str) -> float:
     return 0.02 if units == "g" else 0.02 * G0
 
 
-def residual_limit(geo: Geometry, units: str, limit: float | None,
+def stage_limit(geo: Geometry, units: str, limit: float | None,
                    noise: float | None) -> float:
     """The limit the stage uses: ``limit`` when given, else 0.02 g or, for noisier sensors,
     ``residual_need`` at their ``noise`` (so a healthy sensor is not flagged)."""
@@ -532,7 +532,8 @@ class RigidBody:
 def rigid_body(vectors: object, angles: object, positions: object, order: str = "body",
                rate_hz: float | None = None, omega: object | None = None,
                gravity: float = 0.0, units: str = "m/s^2", mount: object | None = None,
-               residual_limit: float | None = None, hold_samples: int = 0) -> RigidBody:
+               residual_limit: float | None = None, hold_samples: int = 0,
+               noise: float | None = None) -> RigidBody:
     """The table's 6-DOF motion from K triaxials at known positions (the module doc).
 
     Parameters
@@ -546,8 +547,11 @@ def rigid_body(vectors: object, angles: object, positions: object, order: str = 
     gravity : subtracted from the z of ``dof`` and ``lever`` (as ``[table] gravity``)
     units : ``"m/s^2"`` or ``"g"`` (then the lever-arm terms are divided by 9.80665)
     mount : (K, 4) scalar-first sensor → table quaternions, optional
-    residual_limit : beyond it a sensor is inconsistent (default 0.02 g)
+    residual_limit : beyond it a sensor is inconsistent (default 0.02 g, or more for
+        sensors noisier than it holds: ``stage_limit``)
     hold_samples : a sensor found inconsistent stays flagged this many samples after
+    noise : the sensors' noise, rms per axis, in ``units`` (default 1 mg), for the default
+        residual limit (as ``[rigid_body] noise``)
     """
     from quatd.rotation.conventions import normalize_mount, parse_order
 
@@ -579,7 +583,7 @@ def rigid_body(vectors: object, angles: object, positions: object, order: str = 
         if wb.shape != (n, 3):
             raise ValueError(f"omega: expected shape ({n}, 3), got {wb.shape}")
     mm = mount_matrices(None if mount is None else normalize_mount(mount, k), k)
-    limit = default_limit(units) if residual_limit is None else float(residual_limit)
+    limit = stage_limit(geo, units, residual_limit, noise)
     res = RigidBody(np.empty((n, 6)), np.empty((n, 3)), np.empty((n, k, 3)), np.empty((n, k)),
                     np.zeros(n, dtype=np.uint64))
     rigid_rows(q, np.ascontiguousarray(v), mm, wb, geo.positions, geo.pinv, geo.loo,

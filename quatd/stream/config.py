@@ -531,7 +531,7 @@ def _rigid_figures(cfg: Config) -> tuple[Any, float, float]:
     geo = rigid.make_geometry(np.asarray(cfg.table.position) - np.asarray(rb.reference),
                               units)
     noise = rigid.noise_of(rb.noise, units)
-    return geo, noise, rigid.residual_limit(geo, units, rb.residual_limit, rb.noise)
+    return geo, noise, rigid.stage_limit(geo, units, rb.residual_limit, rb.noise)
 
 
 def config_notes(cfg: Config) -> list[str]:

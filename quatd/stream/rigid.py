@@ -8,7 +8,7 @@ world frame; the math, its conventions and what it can and cannot tell apart are
 ``quatd.rotation.rigid``, its block path in ``quatd.rotation.rigid_kernel``.  A sample
 with a sensor flagged gets ``SENSOR_INCONSISTENT``.  Its residual limit is
 ``[rigid_body] residual_limit``, else 0.02 g or, for sensors noisier than it holds, what
-their ``[rigid_body] noise`` needs (``quatd.rotation.rigid.residual_limit``); check-config
+their ``[rigid_body] noise`` needs (``quatd.rotation.rigid.stage_limit``); check-config
 refuses a geometry whose angular outputs that noise would drown.
 
 Counted (``quatd status``, Prometheus): ``inconsistent`` (samples with a sensor flagged),
@@ -68,7 +68,7 @@ class RigidBodyStage(Stage):
         self.signs = parse_order(table.order)
         self.dt = 1.0 / table.sample_rate_hz
         # the residual limit: as configured, else 0.02 g or what the sensors' noise needs
-        self.limit = rigid.residual_limit(self.geo, table.units, options.residual_limit,
+        self.limit = rigid.stage_limit(self.geo, table.units, options.residual_limit,
                                           options.noise)
         self.hold = round(options.hold_s * table.sample_rate_hz)
         self.plans = {use_quat: rigid_kernel.make_plan(
