@@ -35,13 +35,58 @@ def load_run(folder: Path) -> dict:
     return {"folder": folder, "run": run, "truth": truth, "report": report}
 
 
+def _settings(run: dict):
+    from quatd_rattlesnake.headless import RandomSettings, TransientSettings
+
+    kind = TransientSettings if run.get("environment") == "Transient" else RandomSettings
+    return kind(**{k: (tuple(v) if isinstance(v, list) else v)
+                   for k, v in run["settings"].items()})
+
+
 def reference(settings: dict) -> tuple[np.ndarray, np.ndarray]:
     """(frequencies, (lines, 3) reference ASD g²/Hz, 0 out of band) from the settings."""
     from quatd_rattlesnake.headless import RandomSettings
 
     s = RandomSettings(**{k: (tuple(v) if isinstance(v, list) else v)
-                          for k, v in settings.items()})
+                          for k, v in settings.items() if k in RandomSettings.__dataclass_fields__})
     return s.frequencies(), np.real(np.einsum("fii->fi", s.spectrum()))
+
+
+def align_period(x: np.ndarray, ref: np.ndarray) -> tuple[np.ndarray, int]:
+    """``x`` (N, 3), one period of a periodic response, circularly shifted to best match
+    ``ref`` (3, N) (summed cross-correlation over the axes, by FFT); and the shift."""
+    xc = sum(np.fft.irfft(np.fft.rfft(x[:, a]) * np.conj(np.fft.rfft(ref[a])), ref.shape[1])
+             for a in range(3))
+    shift = int(np.argmax(xc))
+    return np.roll(x, -shift, axis=0), shift
+
+
+def transient_errors(r: dict, s) -> dict:
+    """Time-domain errors of the last whole repetition before control stopped: the world
+    truth (and Rattlesnake's control channels) against the reference, RMS and peak, % of
+    the reference's RMS, per axis."""
+    tr = r["truth"]
+    ref = s.reference()
+    n = ref.shape[1]
+    seg = np.flatnonzero(tr["segment"] == tr["segment"].max())
+    # the last start of control: the last stretch of drives after zeros; its second
+    # repetition (the first holds the level ramp, the shutdown ramp comes after)
+    on = np.abs(tr["drives"][seg]).max(axis=1) > 1e-9
+    starts = np.flatnonzero(on & ~np.concatenate(([False], on[:-1])))
+    first = int(starts[-1]) if starts.size else 0
+    idx = seg[first + n:first + 2 * n]
+    if idx.size < n:
+        raise ValueError("the last start of control holds no whole second repetition")
+    world, shift = align_period(tr["accel"][idx], ref)
+    chan = np.roll(control_channels(r, idx), -shift, axis=0)
+    chan = chan - chan.mean(0) + world.mean(0)    # the body channels' 1 g (DC) aside
+    rms = np.sqrt((ref ** 2).mean(1))
+    e = world - ref.T
+    c = chan - ref.T
+    return {"world_rms_error_pct": (100 * np.sqrt((e ** 2).mean(0)) / rms).tolist(),
+            "world_peak_error_pct": (100 * np.abs(e).max(0) / np.abs(ref).max(1)).tolist(),
+            "channels_rms_error_pct": (100 * np.sqrt((c ** 2).mean(0)) / rms).tolist(),
+            "_world": world, "_ref": ref, "_idx": idx}
 
 
 def control_tail(truth: dict, rate: float, tail_s: float) -> np.ndarray:
@@ -106,6 +151,8 @@ def control_channels(r: dict, idx: np.ndarray) -> np.ndarray:
 def analyse(folder: Path, tail_s: float = 20.0) -> dict:
     """The metrics of one run (the module doc)."""
     r = load_run(folder)
+    if r["run"].get("environment") == "Transient":
+        return analyse_transient(r)
     s = r["run"]["settings"]
     rate, nper = float(s["sample_rate"]), int(s["samples_per_frame"])
     fref, ref = reference(s)
@@ -139,8 +186,52 @@ def analyse(folder: Path, tail_s: float = 20.0) -> dict:
     return out
 
 
+def analyse_transient(r: dict) -> dict:
+    s = _settings(r["run"])
+    te = transient_errors(r, s)
+    tr = r["truth"]
+    idx = te.pop("_idx")
+    ang = np.degrees(tr["angles"][idx])
+    out = {"way": r["run"]["way"], "environment": "Transient", "seconds": idx.size / s.sample_rate,
+           **{k: v for k, v in te.items() if not k.startswith("_")},
+           "roll_pitch_rms_deg": np.sqrt((ang[:, :2] ** 2).mean(0)).tolist(),
+           "roll_pitch_peak_deg": np.abs(ang[:, :2]).max(0).tolist(),
+           "rattlesnake_trac": r["run"].get("rattlesnake_trac"),
+           "repetitions": r["run"].get("repetitions_found"),
+           "elapsed_s": r["run"].get("elapsed_s"),
+           "_world": te["_world"], "_ref": te["_ref"], "_angles": tr["angles"][idx],
+           "_rate": s.sample_rate}
+    world = tr["accel"][idx] - tr["accel"][idx].mean(0)
+    chan = control_channels(r, idx)
+    diff = (chan - chan.mean(0)) - world
+    out["channels_vs_truth_pct"] = (100 * np.sqrt((diff ** 2).mean(0))
+                                    / np.sqrt((world ** 2).mean(0))).tolist()
+    return out
+
+
+def transient_table(results: list[dict]) -> str:
+    rows = ["| way | world RMS error X / Y / Z (% of the reference's RMS) | world peak error "
+            "X / Y / Z (%) | Rattlesnake's channels against the reference, RMS X / Y / Z (%) | "
+            "Rattlesnake's own TRAC X / Y / Z | its channels vs the world, RMS X / Y / Z (%) "
+            "| roll / pitch RMS, peak (°) |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+
+    def f(v: list[float] | None, p: int = 1) -> str:
+        return " / ".join(f"{x:.{p}f}" for x in v) if v else "n/a"
+
+    for r in results:
+        rows.append(f"| {r['way']} | {f(r['world_rms_error_pct'])} | "
+                    f"{f(r['world_peak_error_pct'])} | {f(r['channels_rms_error_pct'])} | "
+                    f"{f(r['rattlesnake_trac'], 3)} | {f(r['channels_vs_truth_pct'], 2)} | "
+                    f"{r['roll_pitch_rms_deg'][0]:.2f} / {r['roll_pitch_rms_deg'][1]:.2f}, "
+                    f"{r['roll_pitch_peak_deg'][0]:.1f} / {r['roll_pitch_peak_deg'][1]:.1f} |")
+    return "\n".join(rows)
+
+
 def table(results: list[dict]) -> str:
     """A Markdown table of the runs, side by side."""
+    if results and results[0].get("environment") == "Transient":
+        return transient_table(results)
     rows = ["| way | world error, level X / Y / Z (dB) | world error, 1/3-octave worst "
             "X / Y / Z (dB) | world error per line, RMS X / Y / Z (dB) | Rattlesnake's own "
             "RMS error X / Y / Z (dB) | its channels vs the world, RMS X / Y / Z (%) | "
@@ -169,6 +260,8 @@ def figure(results: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    if results and results[0].get("environment") == "Transient":
+        return transient_figure(results, path, plt)
     fig, axes = plt.subplots(2, 2, figsize=(12, 8))
     styles = {"body": ("tab:red", "without quatd (body-frame channels)"),
               "in-process": ("tab:blue", "with quatd, in process"),
@@ -205,6 +298,38 @@ def figure(results: list[dict], path: Path) -> None:
                  "with and without quatd")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def transient_figure(results: list[dict], path: Path, plt) -> None:
+    """Reference vs achieved world X, Y, Z over one repetition, with and without quatd,
+    and the table's pitch."""
+    styles = {"body": ("tab:red", "without quatd (body-frame channels)"),
+              "in-process": ("tab:blue", "with quatd, in process"),
+              "daemon": ("tab:green", "with quatd, through quatd run")}
+    fig, axes = plt.subplots(4, 1, figsize=(12, 11), sharex=True)
+    ref = results[0]["_ref"]
+    t = np.arange(ref.shape[1]) / results[0]["_rate"]
+    for a in range(3):
+        ax = axes[a]
+        ax.plot(t, ref[a], "k", lw=2.0, alpha=0.35, label="reference")
+        for r in results:
+            c, lab = styles.get(r["way"], ("k", r["way"]))
+            ax.plot(t, r["_world"][:, a], color=c, lw=0.9,
+                    label=f"{lab}: RMS error {r['world_rms_error_pct'][a]:.1f} %")
+        ax.set_ylabel(f"world {AXES[a]}, g")
+        ax.legend(fontsize=8, loc="upper right")
+        ax.grid(True, alpha=0.3)
+    for r in results:
+        c, lab = styles.get(r["way"], ("k", r["way"]))
+        axes[3].plot(t, np.degrees(r["_angles"][:, 1]), color=c, lw=0.9, label=lab)
+    axes[3].set_ylabel("pitch, °")
+    axes[3].set_xlabel("s (the last whole repetition, aligned to the reference)")
+    axes[3].grid(True, alpha=0.3)
+    axes[0].set_title("Rattlesnake 3.0.2 MIMO transient on the rocking table: the world "
+                      "motion at the reference point (truth) with and without quatd")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 

@@ -24,14 +24,19 @@ from quatd_rattlesnake import RATTLESNAKE_VERSION, __version__
 
 
 def _settings(args: argparse.Namespace):
-    from quatd_rattlesnake.headless import RandomSettings
+    from quatd_rattlesnake.headless import RandomSettings, TransientSettings
 
-    s = RandomSettings(control_s=args.control_s)
+    kind = TransientSettings if args.environment == "transient" else RandomSettings
+    s = kind(control_s=args.control_s)
     if args.level is not None:
         s.level_g2hz = (args.level, args.level, args.level)
     if args.control_law:
         s.control_law = args.control_law
         s.control_law_type = args.control_law_type
+    if getattr(args, "gain", None) is not None:
+        s.control_parameters = str(args.gain)
+    if getattr(args, "iterations", None) is not None and hasattr(s, "iterations"):
+        s.iterations = args.iterations
     return s
 
 
@@ -76,7 +81,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         folder = out / way
         cmd = [sys.executable, "-m", "quatd_rattlesnake.cli", "run", "--way", way,
                "--out", str(folder), "--control-s", str(args.control_s),
-               "--timeout", str(args.timeout)]
+               "--timeout", str(args.timeout), "--environment", args.environment]
         if args.level is not None:
             cmd += ["--level", str(args.level)]
         t0 = time.monotonic()
@@ -131,6 +136,9 @@ def parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
 
     def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--environment", choices=("random", "transient"), default="random",
+                       help="Rattlesnake's MIMO random vibration (default) or MIMO transient "
+                            "(the reference time history played repeatedly)")
         p.add_argument("--control-s", type=float, default=40.0,
                        help="seconds of control after system identification (default 40)")
         p.add_argument("--level", type=float, default=None,
@@ -148,6 +156,11 @@ def parser() -> argparse.ArgumentParser:
                         "integration's closed-loop pseudo-inverse)")
     p.add_argument("--control-law-type", type=int, default=0,
                    help="with --control-law: 0 function, 1 generator, 2 class")
+    p.add_argument("--gain", type=float, default=None,
+                   help="the control law's correction gain (transient default 0.7, "
+                        "random 0.5)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="transient: starts of control, the loop closing between (4)")
     common(p)
     p.set_defaults(fn=cmd_run)
     p = sub.add_parser("bench", help="the three ways, one after the other, same plant")

@@ -33,7 +33,13 @@ from pathlib import Path
 
 import numpy as np
 
-from quatd_rattlesnake.headless import Channels, HeadlessRandom, RandomSettings
+from quatd_rattlesnake.headless import (
+    Channels,
+    HeadlessRandom,
+    HeadlessTransient,
+    RandomSettings,
+    TransientSettings,
+)
 from quatd_rattlesnake.plant import TableSpec
 
 WAYS = ("body", "in-process", "daemon")
@@ -191,9 +197,11 @@ def run_way(way: str, out: Path, settings: RandomSettings) -> dict:
         qproc = start_quatd(files["quatd"], out)
         acq = daemon.wrap(acq, WayConfig.load(files["way"]), str(files["delivered"]))
     hooks.install(5, acq, hardware.PlantOutput)
-    h = HeadlessRandom(out, files["plant"], settings, Channels())
+    kind = HeadlessTransient if isinstance(settings, TransientSettings) else HeadlessRandom
+    h = kind(out, files["plant"], settings, Channels())
     t0 = time.monotonic()
-    summary: dict = {"way": way, "settings": asdict(settings), "ok": False}
+    summary: dict = {"way": way, "environment": kind.env, "settings": asdict(settings),
+                     "ok": False}
     try:
         h.start()
         h.run()
@@ -211,6 +219,8 @@ def run_way(way: str, out: Path, settings: RandomSettings) -> dict:
         summary["rattlesnake_rms_db_error"] = (r.rms_db_error[-1].tolist()
                                                if r.rms_db_error else None)
         summary["control_updates"] = r.control_updates
+        summary["rattlesnake_trac"] = r.trac[-1].tolist() if r.trac else None
+        summary["repetitions_found"] = len(r.trac)
         summary["errors"] = r.errors
         np.savez(out / "report.npz",
                  rms_db_error=np.array(r.rms_db_error) if r.rms_db_error else np.zeros((0, 3)),

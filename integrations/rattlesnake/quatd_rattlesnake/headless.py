@@ -153,6 +153,8 @@ class Report:
     sysid_frf: np.ndarray | None = None
     errors: list[str] = field(default_factory=list)
     timeline: list[tuple[float, str]] = field(default_factory=list)
+    trac: list[np.ndarray] = field(default_factory=list)  #: transient, per repetition
+    iterations: int = 0
 
 
 def _log_writer(q: Any, path: Path, stop: threading.Event) -> None:
@@ -178,6 +180,7 @@ class HeadlessRandom:
     """One Rattlesnake MIMO random controller, its processes, and the GUI's part."""
 
     env = "Random"
+    control_type = "RANDOM"
 
     def __init__(self, workdir: Path, hardware_file: Path, settings: RandomSettings,
                  channels: Channels | None = None) -> None:
@@ -221,10 +224,11 @@ class HeadlessRandom:
             streaming_process,
         )
 
-        envs = [[ControlTypes.RANDOM, self.env]]
+        ctype = ControlTypes[self.control_type]
+        envs = [[ctype, self.env]]
         qc = self.qc
         env_proc = mp.Process(
-            target=all_environment_processes[ControlTypes.RANDOM], name="rs-random",
+            target=all_environment_processes[ctype], name=f"rs-{self.env.lower()}",
             args=(self.env, qc.environment_command_queues[self.env], qc.gui_update_queue,
                   qc.controller_communication_queue, qc.log_file_queue,
                   qc.environment_data_in_queues[self.env],
@@ -307,6 +311,8 @@ class HeadlessRandom:
                 r.last_response_cpsd = np.asarray(payload[5])
             elif what == "sysid_update":
                 r.sysid_frf = np.asarray(payload[3])
+            elif what == "control_response_error_list":   # transient: TRAC per channel
+                r.trac.append(np.asarray(payload, dtype=float))
 
     def _mark(self, text: str) -> None:
         self.report.timeline.append((time.monotonic() - self.t0, text))
@@ -348,7 +354,14 @@ class HeadlessRandom:
             from quatd_rattlesnake import control_law
 
             script, function = control_law.__file__, "closed_loop_pseudoinverse"
-        md = RandomVibrationMetadata(
+        md = self.metadata(RandomVibrationMetadata, channels, spec, nan, script, function)
+        self.sysid_settings(md)
+        return daq, md
+
+    def metadata(self, cls: Any, channels: list, spec: np.ndarray, nan: np.ndarray,
+                 script: str, function: str) -> Any:
+        s, ch = self.s, self.ch
+        return cls(
             number_of_channels=len(channels), sample_rate=s.sample_rate,
             samples_per_frame=s.samples_per_frame, test_level_ramp_time=s.ramp_s,
             cola_window="Hann", cola_overlap=0.5, cola_window_exponent=0.5,
@@ -364,6 +377,9 @@ class HeadlessRandom:
             response_transformation_matrix=ch.response_transformation(),
             output_transformation_matrix=(ch.drive_transformation() if s.virtual_drives
                                           else None))
+
+    def sysid_settings(self, md: Any) -> None:
+        s = self.s
         md.sysid_frame_size = s.samples_per_frame
         md.sysid_averaging_type = "Linear"
         md.sysid_noise_averages = s.sysid_noise_averages
@@ -378,13 +394,36 @@ class HeadlessRandom:
         md.sysid_burst_on = 0.5
         md.sysid_pretrigger = 0.05
         md.sysid_burst_ramp_fraction = 0.05
-        return daq, md
 
-    def run(self) -> Report:
-        from rattlesnake.components.abstract_sysid_environment import SystemIdCommands
+    def control_commands(self) -> tuple[tuple, tuple]:
+        """The GUI's start (0 dB) and stop messages of this environment."""
         from rattlesnake.components.random_vibration_sys_id_environment import (
             RandomVibrationCommands,
         )
+
+        return ((RandomVibrationCommands.START_CONTROL, 1.0),
+                (RandomVibrationCommands.STOP_CONTROL, None))
+
+    def control_phase(self) -> None:
+        """Start control at 0 dB, control for ``control_s``, stop (the GUI's buttons)."""
+        from rattlesnake.components.utilities import GlobalCommands as G
+
+        env_q = self.qc.environment_command_queues[self.env]
+        start, stop = self.control_commands()
+        self._mark("start control at 0 dB")
+        self.events["control_enabled"].clear()
+        self.qc.controller_communication_queue.put("UI", (G.START_ENVIRONMENT, self.env))
+        env_q.put("UI", start)
+        end = time.monotonic() + self.s.control_s
+        while time.monotonic() < end:
+            time.sleep(0.2)
+            self._check()
+        self._mark("stop control")
+        env_q.put("UI", stop)
+        self._wait("control_enabled", 60, "the end of control")
+
+    def run(self) -> Report:
+        from rattlesnake.components.abstract_sysid_environment import SystemIdCommands
         from rattlesnake.components.utilities import GlobalCommands as G
 
         qc, s = self.qc, self.s
@@ -402,17 +441,9 @@ class HeadlessRandom:
         sysid_s = (s.sysid_noise_averages + s.sysid_averages + 6) * frame_s + 4 * s.ramp_s
         self._wait("sysid_complete", 30 + 2 * sysid_s, "system identification")
         self._wait("sysid_enabled", 30, "the end of system identification")
-        self._mark("arm and start control at 0 dB")
+        self._mark("arm")
         qc.controller_communication_queue.put("UI", (G.RUN_HARDWARE, None))
-        qc.controller_communication_queue.put("UI", (G.START_ENVIRONMENT, self.env))
-        env_q.put("UI", (RandomVibrationCommands.START_CONTROL, 1.0))
-        end = time.monotonic() + s.control_s
-        while time.monotonic() < end:
-            time.sleep(0.2)
-            self._check()
-        self._mark("stop control and disarm")
-        env_q.put("UI", (RandomVibrationCommands.STOP_CONTROL, None))
-        self._wait("control_enabled", 30, "the end of control")
+        self.control_phase()
         qc.controller_communication_queue.put("UI", (G.STOP_HARDWARE, None))
         end = time.monotonic() + 20
         while self.acquisition_active.value and time.monotonic() < end:
@@ -440,3 +471,106 @@ class HeadlessRandom:
         time.sleep(0.3)
         self._stop_log.set()
         self._log_thread.join(2)
+
+
+@dataclass
+class TransientSettings(RandomSettings):
+    """MIMO transient: a reference time history played repeatedly (Rattlesnake's
+    "repeat"), each repetition corrected from the last by the control law."""
+
+    period_s: float = 8.0                    #: the reference's length, seconds
+    #: RMS of the reference per controlled direction, g
+    rms_g: tuple[float, float, float] = (0.25, 0.25, 0.15)
+    #: the reference's band: a seismic-like record, its energy at the table's rocking
+    ref_band_hz: tuple[float, float] = (0.75, 6.0)
+    seed: int = 7
+    control_s: float = 60.0
+    control_parameters: str = "0.7"          #: the control law's correction gain
+    control_law_type: int = 0
+    iterations: int = 4                      #: starts of control (the loop closes between)
+    repetitions: int = 2                     #: the reference played this often per start
+
+    def reference(self) -> np.ndarray:
+        """(3, N) the reference accelerations, g: periodic random, its spectrum flat in
+        ``ref_band_hz`` with raised-cosine edges and 40 dB down elsewhere, zero mean."""
+        n = round(self.period_s * self.sample_rate)
+        f = np.fft.rfftfreq(n, 1.0 / self.sample_rate)
+        lo, hi = self.ref_band_hz
+        shape = np.clip((f - lo * 0.7) / (0.3 * lo), 0, 1) * np.clip((hi * 1.3 - f)
+                                                                     / (0.3 * hi), 0, 1)
+        # a recorded motion is never exactly band-limited: a floor 40 dB down on every
+        # line but DC (Rattlesnake 3.0.2's alignment divides by each line played)
+        shape = np.maximum(np.sin(0.5 * np.pi * shape) ** 2, 1e-2)
+        shape[0] = 0.0
+        rng = np.random.default_rng(self.seed)
+        out = np.empty((3, n))
+        for a in range(3):
+            x = np.fft.irfft(shape * np.exp(2j * np.pi * rng.random(f.size)), n)
+            out[a] = x / np.sqrt(np.mean(x * x)) * self.rms_g[a]
+        return out
+
+
+class HeadlessTransient(HeadlessRandom):
+    """Rattlesnake 3.0.2's MIMO transient, headless.
+
+    In 3.0.2 the transient environment computes its next drive (the control law, from the
+    last repetition it found in the data) while it plays, but plays the drive it started
+    with until it is stopped; the next start plays the new one.  So the loop closes from
+    run to run: ``iterations`` starts, each playing the reference ``repetitions`` times,
+    then stopping, as a user of its GUI iterates."""
+
+    env = "Transient"
+    control_type = "TRANSIENT"
+
+    def control_phase(self) -> None:
+        from rattlesnake.components.utilities import GlobalCommands as G
+
+        s = self.s
+        assert isinstance(s, TransientSettings)
+        env_q = self.qc.environment_command_queues[self.env]
+        start, stop = self.control_commands()
+        play_s = s.period_s * s.repetitions + 2 * s.ramp_s + 1.0
+        for i in range(s.iterations):
+            self._mark(f"iteration {i + 1}: start control at 0 dB")
+            self.events["control_enabled"].clear()
+            self.qc.controller_communication_queue.put("UI",
+                                                       (G.START_ENVIRONMENT, self.env))
+            env_q.put("UI", start)
+            end = time.monotonic() + play_s
+            while time.monotonic() < end:
+                time.sleep(0.2)
+                self._check()
+            self._mark(f"iteration {i + 1}: stop control")
+            env_q.put("UI", stop)
+            self._wait("control_enabled", 60, f"the end of iteration {i + 1}")
+            self.report.iterations = i + 1
+
+    def control_commands(self) -> tuple[tuple, tuple]:
+        from rattlesnake.components.transient_sys_id_environment import TransientCommands
+
+        return ((TransientCommands.START_CONTROL, (1.0, True)),
+                (TransientCommands.STOP_CONTROL, None))
+
+    def parameters(self) -> tuple[Any, Any]:
+        from rattlesnake.components.transient_sys_id_environment import TransientMetadata
+        from rattlesnake.components.utilities import DataAcquisitionParameters
+
+        s, ch = self.s, self.ch
+        assert isinstance(s, TransientSettings)
+        channels = ch.table()
+        read = round(s.sample_rate * s.read_s)
+        daq = DataAcquisitionParameters(channels, s.sample_rate, read, read, 5,
+                                        str(self.hardware_file), [self.env],
+                                        np.ones((len(channels), 1), dtype=bool), 1, 1)
+        script, _, function = (s.control_law or "").rpartition(":")
+        if not s.control_law:
+            from quatd_rattlesnake import transient_law
+
+            script, function = transient_law.__file__, "closed_loop_transient"
+        md = TransientMetadata(
+            len(channels), s.sample_rate, s.reference(), s.ramp_s, script, function,
+            s.control_law_type, s.control_parameters, ch.control_indices, ch.drive_indices,
+            ch.response_transformation(),
+            ch.drive_transformation() if s.virtual_drives else None)
+        self.sysid_settings(md)
+        return daq, md

@@ -1,0 +1,65 @@
+"""The MIMO transient control law the headless run uses (Rattlesnake 3.0.2's interface).
+
+A function (``control_python_function_type = 0``) that Rattlesnake calls once after the
+system identification and then after every repetition of the reference it found in the
+acquired data: it returns the next drive time history (virtual drives × samples).  Ours,
+written to that interface (the wheel ships no control law):
+
+* first call: the drives whose response through the identified transfer functions is the
+  reference, per frequency line of the reference, ``D = H⁺ R`` (H interpolated from the
+  system identification's lines to the reference's, H⁺ the pseudo-inverse, 60 dB less
+  outside the identified band);
+* then, with the last drive ``d`` and the response it gave ``y`` (both aligned by
+  Rattlesnake): ``d + g · H⁺ (R − Y)``, the error driven out repetition by repetition
+  (``extra_parameters``: the gain g, default 0.7).
+
+The reference is played repeatedly, so every signal is periodic and the line-by-line
+inverse is exact for a linear system.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _inverse(frf: np.ndarray, df: float, n: int, rate: float) -> np.ndarray:
+    """(lines of an n-sample signal, drives, responses): H⁺ on the signal's lines."""
+    f_sig = np.fft.rfftfreq(n, 1.0 / rate)
+    f_id = np.arange(frf.shape[0]) * df
+    h = np.empty((f_sig.size, frf.shape[1], frf.shape[2]), dtype=complex)
+    for i in range(frf.shape[1]):
+        for j in range(frf.shape[2]):
+            h[:, i, j] = (np.interp(f_sig, f_id, frf[:, i, j].real)
+                          + 1j * np.interp(f_sig, f_id, frf[:, i, j].imag))
+    inv = np.linalg.pinv(h, rcond=1e-6)
+    # 60 dB less below the first identified line and above 80 % of the identified band
+    # (not nothing: Rattlesnake 3.0.2 aligns each repetition by the ratio of the measured
+    # drive's spectrum to the played one, line by line, and a line played at exactly
+    # zero makes that ratio, and the alignment, NaN)
+    inv[(f_sig < df) | (f_sig > 0.8 * f_id[-1])] *= 1e-3
+    inv[0] = 0.0
+    return inv
+
+
+def closed_loop_transient(sample_rate, control_signal, frequency_spacing, frf,
+                          noise_response_cpsd, noise_reference_cpsd, sysid_response_cpsd,
+                          sysid_reference_cpsd, coherence, frames, total_frames,
+                          output_oversample, extra_parameters, last_excitation,
+                          last_response):
+    """Rattlesnake 3.0.2's transient control-law function (the module doc)."""
+    ref = np.asarray(control_signal, dtype=float)
+    n = ref.shape[-1]
+    inv = _inverse(np.asarray(frf), float(frequency_spacing), n, float(sample_rate))
+    try:
+        gain = float(extra_parameters) if extra_parameters not in (None, "") else 0.7
+    except ValueError:
+        gain = 0.7
+    if last_excitation is None or last_response is None:
+        err, base, g = ref, 0.0, 1.0
+    else:
+        err, base, g = ref - np.asarray(last_response), np.asarray(last_excitation), gain
+    step = np.fft.irfft(np.einsum("fij,jf->if", inv, np.fft.rfft(err, axis=-1)), n)
+    drive = base + g * step
+    if output_oversample > 1:
+        drive = np.repeat(drive, output_oversample, axis=-1)
+    return drive
