@@ -316,7 +316,7 @@ def test_the_page_charts_what_the_client_receives(tmp_path: Path, multicast_on_l
             _Client(f"{_group(ports[0])}:{ports[0]}") as client, \
             _viewing(q.config) as (_, url), _browser() as browser:
         page, errors = _open_page(browser, url)
-        for _ in range(3):  # the latest numbers on the page against the client's
+        for _ in range(5):  # the latest numbers on the page against the client's
             _latest_matches(page, client.received, sensors)
             page.wait_for_function(f"state.updates > {page.evaluate('state.updates')}")
         # the pushes a second from here (the page's first second, its first whole document
