@@ -36,25 +36,42 @@ def scipy_apply(order: str, angles: np.ndarray, vectors: np.ndarray,
     return np.stack([r.apply(v[:, m], inverse=inverse) for m in range(v.shape[1])], axis=1)
 
 
-@pytest.fixture(scope="session")
-def multicast_on_loopback():
-    """Route 239.0.0.0/8 to lo for the test (CAN over udp_multicast must stay on this host),
-    and remove it if we added it."""
-    route = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
+_ROUTE = ["239.0.0.0/8", "dev", "lo", "src", "127.0.0.1"]
+
+
+def _multicast_routed() -> bool:
     have = subprocess.run(["ip", "route", "get", "239.74.163.9"], capture_output=True,
                           text=True)
-    added = False
-    if " dev lo " not in have.stdout:
-        r = subprocess.run(["ip", "route", "add", *route], capture_output=True, text=True)
-        if r.returncode != 0:
-            pytest.skip(f"cannot route multicast to loopback: {r.stderr.strip()}")
-        added = True
-    yield
-    if added:
-        subprocess.run(["ip", "route", "del", *route], capture_output=True)
+    return " dev lo " in have.stdout
+
+
+def _route_multicast(config) -> None:
+    """Once per run, in the process that runs the session (pytest-xdist's controller, not a
+    worker): route 239.0.0.0/8 to lo if it is not, and take it away at the end.  Done in
+    each worker, the first worker to finish would take it from the others."""
+    config._quatd_route = None
+    if hasattr(config, "workerinput") or _multicast_routed():
+        return
+    r = subprocess.run(["ip", "route", "add", *_ROUTE], capture_output=True, text=True)
+    config._quatd_route = True if r.returncode == 0 else r.stderr.strip()
+
+
+def pytest_unconfigure(config):
+    if getattr(config, "_quatd_route", None) is True:
+        subprocess.run(["ip", "route", "del", *_ROUTE], capture_output=True)
+
+
+@pytest.fixture(scope="session")
+def multicast_on_loopback():
+    """CAN over udp_multicast must stay on this host: 239.0.0.0/8 routed to lo (by the
+    session, ``_route_multicast``), else the test is skipped saying why."""
+    if not _multicast_routed():
+        pytest.skip("cannot route multicast to loopback (ip route add 239.0.0.0/8 dev lo "
+                    "src 127.0.0.1 needs root)")
 
 
 def pytest_configure(config):
+    _route_multicast(config)
     config.addinivalue_line(
         "markers", "process: starts a process (a daemon, a server, a fresh interpreter) or "
         "waits in real time; make test-quick leaves these out")
