@@ -4,12 +4,15 @@ An output frame's signals carry world vectors (``world.0.x``), the counter (``se
 status bits (``status``), the sample time (``timestamp``) and any element of a channel a
 stage adds (``dof.rx``).  A block's frames of one message are encoded in one compiled call;
 on udp_multicast they are sent as python-can's packed datagrams straight from the encoder's
-buffer (``drivers.can.mcast``).
+buffer (``drivers.can.mcast``), all of a block's frames in one ``sendmmsg`` where the system
+has it (``quatd.wire.mmsg.BatchSender``: what a ``sendto`` per frame would send and count).
 """
 
 from __future__ import annotations
 
+import errno
 import logging
+import os
 
 import can
 import numpy as np
@@ -30,6 +33,7 @@ from quatd.stream.block import Block
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Sink
 from quatd.stream.status import Status
+from quatd.wire import mmsg
 
 log = logging.getLogger("quatd.can")
 
@@ -114,6 +118,14 @@ class CanSink(Sink):
         #: path's writer (None: ``bus.send``), its packed datagrams (None: not packed), its
         #: frames' payload views and its reusable Messages
         self._tx: list[_Tx] = []
+        #: send a block's packed frames in one ``sendmmsg`` (udp_multicast, fast path, every
+        #: layout packed); False: a ``sendto`` per frame (the reference the batch is tested
+        #: against)
+        self.batched = mmsg.BatchSender.available
+        #: for the bus ``_tx_bus``: the batch sender over every layout's packed datagrams in
+        #: send order, and where each layout's first frame is in it (None: no batch)
+        self._batch: mmsg.BatchSender | None = None
+        self._batch_at: list[int] = []
         #: per block slot: (the block, its world vectors as (N, 3K), per layout the
         #: ``encode_block`` gathers of its other channels), made once per block
         self._views: list[tuple[Block, np.ndarray, list[list]] | None] = []
@@ -129,6 +141,19 @@ class CanSink(Sink):
                 tx.append((lay, fast, packed, self.views[lay.name], msgs))
             self._tx = tx
             self._tx_bus = bus
+            self._batch, self._batch_at = None, []
+            if self.batched and tx and all(t[2] is not None for t in tx) and len(
+                    {(id(t[1].sock), t[1].destination) for t in tx}) == 1:
+                datagrams, at = [], []
+                for t in tx:
+                    at.append(len(datagrams))
+                    datagrams.extend(t[2])
+                try:
+                    self._batch = mmsg.BatchSender(tx[0][1].sock, datagrams,
+                                                   tx[0][1].destination)
+                    self._batch_at = at
+                except (OSError, ValueError) as exc:
+                    log.info("can: batched send off (%s): a sendto per frame", exc)
         return self._tx
 
     def warm(self, block: Block) -> None:
@@ -192,6 +217,9 @@ class CanSink(Sink):
                                       gathers[i])
         if self.encoder.clipped != before:  # rare: some value did not fit
             self._flag(n)
+        if self._batch is not None:
+            self._send_batch(writers, n)
+            return
         for lay, fast, packed, views, msgs in writers:
             nframes = -(-n // lay.samples)
             for f in range(nframes):
@@ -215,6 +243,46 @@ class CanSink(Sink):
                 else:
                     self.send_errors = 0
                     sent += 1
+        self.count("frames", sent)
+
+    def _send_batch(self, writers: list[_Tx], n: int) -> None:
+        """The block's packed frames in as few ``sendmmsg`` calls as the kernel takes: one
+        for a full block (every layout's frames are contiguous in the batch), one per
+        layout for a short one.  Counted as the ``sendto`` loop counts: a refused frame is
+        ``dropped`` and the next one tried; ``FAILS_BEFORE_REOPEN`` refusals in a row fail
+        the bus."""
+        batch, at = self._batch, self._batch_at
+        runs = []
+        full = True
+        for i, tx in enumerate(writers):
+            lay = tx[0]
+            nframes = -(-n // lay.samples)
+            full = full and nframes == len(tx[2])
+            runs.append((at[i], nframes))
+        if full:
+            runs = [(0, batch.count)]
+        sent = 0
+        for first, count in runs:
+            i, end = first, first + count
+            while i < end:
+                got, err = batch.send(i, end - i)
+                if got:
+                    sent += got
+                    i += got
+                    self.send_errors = 0
+                if not err:
+                    continue
+                if err == errno.EINTR:
+                    continue  # nothing sent: a signal; try the same frame again
+                i += 1  # refused (a full buffer, a failed socket): as sendto, go on
+                self.count("dropped")
+                self.send_errors += 1
+                if self.send_errors >= self.FAILS_BEFORE_REOPEN:
+                    self.send_errors = 0
+                    self.handle.failed(can.CanOperationError(
+                        f"udp_multicast send failed: [Errno {err}] {os.strerror(err)}"))
+                    self.count("frames", sent)
+                    return
         self.count("frames", sent)
 
     def _flag(self, n: int) -> None:

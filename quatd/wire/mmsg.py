@@ -1,4 +1,5 @@
-"""Batch datagram receive: Linux ``recvmmsg(2)`` through ctypes (Python's socket has none).
+"""Batch datagram receive and send: Linux ``recvmmsg(2)`` / ``sendmmsg(2)`` through ctypes
+(Python's socket has neither).
 
 ``BatchReceiver.recv(n, gap_s)`` blocks *in the kernel* until ``n`` datagrams have arrived,
 or none has for ``gap_s`` seconds (``SO_RCVTIMEO``), and returns them with their ancillary
@@ -13,6 +14,12 @@ Every buffer is allocated once (``capacity`` datagrams of ``max_datagram`` bytes
 ``control`` bytes of ancillary data each); per call only the lengths are reset.  A signal
 interrupts the wait (the call returns what it has).  Off Linux, or without ``recvmmsg``
 in the C library, ``BatchReceiver.available`` is False and callers use their normal path.
+
+``BatchSender`` sends datagrams that live in fixed buffers (a CAN sink's packed frames, a
+relay's block) in one ``sendmmsg`` per run of them: the message headers, their iovecs and
+the destination's address are made once, per call only the first message and the count
+are chosen.  It never blocks (``MSG_DONTWAIT``) and reports each datagram the kernel
+refused, so a caller counts exactly what a ``sendto`` per datagram would have counted.
 """
 
 from __future__ import annotations
@@ -59,6 +66,116 @@ def _libc_recvmmsg():
 
 
 _RECVMMSG = _libc_recvmmsg()
+
+
+def _libc_sendmmsg():
+    if os.uname().sysname != "Linux":
+        return None
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        fn = libc.sendmmsg
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_void_p, ctypes.c_uint, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_SENDMMSG = _libc_sendmmsg()
+_MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
+_SENDMMSG_MAX = 1024  # UIO_MAXIOV: the kernel sends at most this many per call
+
+
+def sockaddr(family: int, address: tuple) -> ctypes.Array:
+    """``address`` (as ``socket.sendto`` takes it) as the C ``struct sockaddr_in`` /
+    ``sockaddr_in6`` a message header names; ``ValueError`` for another family."""
+    if family == socket.AF_INET:
+        host, port = address[0], address[1]
+        raw = struct.pack("=H", socket.AF_INET) + struct.pack("!H", port) + socket.inet_pton(
+            socket.AF_INET, socket.gethostbyname(host) if host else "0.0.0.0") + bytes(8)
+    elif family == socket.AF_INET6:
+        host, port = address[0], address[1]
+        flow = address[2] if len(address) > 2 else 0
+        scope = address[3] if len(address) > 3 else 0
+        raw = (struct.pack("=H", socket.AF_INET6) + struct.pack("!HI", port, flow)
+               + socket.inet_pton(socket.AF_INET6, host or "::") + struct.pack("=I", scope))
+    else:
+        raise ValueError(f"sendmmsg: no address layout for family {family}")
+    buf = (ctypes.c_char * len(raw)).from_buffer_copy(raw)
+    return buf
+
+
+class BatchSender:
+    """Send fixed datagrams of a non-blocking-sent socket in one ``sendmmsg`` per run.
+
+    ``datagrams`` are buffers that stay where they are (bytearrays, writable memoryviews
+    of one, ctypes arrays): their bytes may change between calls, never their place or
+    length.  ``destination`` (a ``sendto`` address) is where each goes; None for a
+    connected socket.  The sender keeps references to the buffers.
+    """
+
+    available = _SENDMMSG is not None
+
+    def __init__(self, sock: socket.socket, datagrams: list, destination: tuple | None = None
+                 ) -> None:
+        if not self.available:
+            raise OSError("sendmmsg is not available on this system")
+        self.sock = sock
+        n = len(datagrams)
+        self.count = n
+        self._keep = []  # what the iovecs point into
+        self._iov = (_IOVec * max(1, n))()
+        self._msgs = (_MMsgHdr * max(1, n))()
+        self._name = (sockaddr(sock.family, destination) if destination is not None
+                      else None)
+        name = ctypes.addressof(self._name) if self._name is not None else None
+        for i, d in enumerate(datagrams):
+            mv = memoryview(d).cast("B")
+            if mv.readonly:
+                raise ValueError("sendmmsg: a datagram's buffer must be writable (fixed)")
+            arr = (ctypes.c_char * len(mv)).from_buffer(mv)
+            self._keep.append(arr)
+            self._iov[i].base = ctypes.addressof(arr)
+            self._iov[i].len = len(mv)
+            h = self._msgs[i].hdr
+            h.name = name
+            h.namelen = ctypes.sizeof(self._name) if self._name is not None else 0
+            h.iov = ctypes.pointer(self._iov[i])
+            h.iovlen = 1
+        self._base = ctypes.addressof(self._msgs)
+        self._size = ctypes.sizeof(_MMsgHdr)
+
+    def send(self, first: int, n: int) -> tuple[int, int]:
+        """Send datagrams ``first`` .. ``first + n - 1`` (in order, without blocking) until
+        the kernel refuses one: ``(sent, errno)``, ``errno`` 0 when all were sent, else
+        the refusal of datagram ``first + sent`` (EAGAIN: the buffer is full), which was
+        not sent.  The caller decides whether to go on after it (``send_all``)."""
+        got = _SENDMMSG(self.sock.fileno(), self._base + first * self._size,
+                        min(n, _SENDMMSG_MAX), _MSG_DONTWAIT)
+        if got < 0:
+            return 0, ctypes.get_errno() or errno.EIO
+        if got == 0 and n > 0:  # never seen: treated as a refusal, so no caller loops on it
+            return 0, errno.EAGAIN
+        return got, 0
+
+    def send_all(self, first: int, n: int) -> tuple[int, list[int]]:
+        """Send datagrams ``first`` .. ``first + n - 1`` as a ``sendto`` loop over them
+        would: a refused datagram is skipped (and reported), the rest still tried.  Returns
+        ``(sent, errnos)``, one errno per datagram refused (in order)."""
+        sent = 0
+        errs: list[int] = []
+        end = first + n
+        i = first
+        while i < end:
+            got, err = self.send(i, end - i)
+            sent += got
+            i += got
+            if err == errno.EINTR:  # a signal before anything was sent: try it again
+                continue
+            if err:
+                errs.append(err)
+                i += 1  # that one was refused: as a sendto loop, go on with the next
+        return sent, errs
 
 
 class BatchReceiver:
