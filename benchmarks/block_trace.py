@@ -132,7 +132,8 @@ def instrument(tr: Tracer) -> None:
               "copy_rows": "join: compiled", "correct_block": "corrector: compiled",
               "rigid_block_packed": "rigid: compiled",
               "stage_and_encode": "encode: compiled", "gather": "encode: compiled",
-              "write_block": "encode: compiled", "read_body_block": "decode: compiled"}
+              "write_block": "encode: compiled", "read_body_block": "decode: compiled",
+              "take_batch": "recv→rows: compiled", "take_one": "recv→rows: compiled"}
     real_bind = compiled.bind
 
     def bind(fn: Any, *args: Any) -> Any:
@@ -194,8 +195,14 @@ def _instrument_can(tr: Tracer) -> None:
     for name in ("send_block", "send_many"):
         tr.patch(mcast.FastWriter, name, "send: python")
     for name in ("read", "read_batch", "_read_one", "_take", "_classify", "_store", "_finish",
-                 "_push_bulk", "_push", "_begin", "_receiver", "fileno", "read_fast"):
+                 "_push_bulk", "_push", "_begin", "_receiver", "fileno", "read_fast",
+                 "_read_batch_fast", "_read_one_fast", "_in_sequence"):
         tr.patch(can_source.CanSource, name, "source: python")
+    from quatd.wire import mmsg
+
+    for name in ("recv_raw", "datagram"):
+        tr.patch(mmsg.BatchReceiver, name, "recv: python")
+    tr.patch(mmsg.BatchSender, "send", "send: python")
     for name in ("send", "_writers", "_bind", "_flag", "send_fast", "_send_batch"):
         tr.patch(can_sink.CanSink, name, "sink: python")
     tr.patch(layout.FrameEncoder, "encode_block", "encode: python")
@@ -282,7 +289,8 @@ def child(config: Path, out: Path) -> int:
     p.close()
     fast = snap["counters"].get("fast_blocks")
     out.write_text(json.dumps({"overhead_ns": overhead, "blocks": tr.blocks,
-                               "counters": snap["counters"], "fast_blocks": fast}))
+                               "counters": snap["counters"], "fast_blocks": fast,
+                               "sources": snap["sources"], "sinks": snap["sinks"]}))
     return 0
 
 
@@ -310,7 +318,8 @@ def summarise(raw: dict) -> dict:
             "work_median_us": float(np.median(totals)) if totals else float("nan"),
             "work_mean_us": float(np.mean(totals)) if totals else float("nan"),
             "tracer_us": float(np.median(tracer)) if tracer else float("nan"),
-            "counters": raw.get("counters", {})}
+            "counters": raw.get("counters", {}), "sources": raw.get("sources", []),
+            "sinks": raw.get("sinks", [])}
 
 
 def main(argv: list[str] | None = None) -> dict | int:
@@ -380,6 +389,8 @@ def main(argv: list[str] | None = None) -> dict | int:
     print(f"{'work (all but waits)':28} {summary['work_median_us']:10.2f} "
           f"{summary['work_mean_us']:9.2f}")
     print(f"{'tracer (taken out)':28} {summary['tracer_us']:10.2f}")
+    for s in summary["sources"]:
+        print("source counters:", {k: v for k, v in s.items() if k != "driver"})
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2))

@@ -9,6 +9,10 @@ block's last row in one compiled call (``cc.decode_sample``); anything else goes
 the assembler.  Sample time: the frame's counter divided by the sample rate
 (``time_source = "counter"``), a timestamp signal (``"signal"``), or the interface's receive
 timestamp (``"receive"``).
+
+On udp_multicast with ``recvmmsg``, in the in-order case, no Python runs per frame: what one
+wake receives is recognised, decoded and sequenced in one compiled call and handed over in
+one (``drivers.can.fastpath``); a wake with anything else goes the general path whole.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from typing import Any
 import can
 import numpy as np
 from quatd.drivers.can import codec as cc
+from quatd.drivers.can import fastpath
 from quatd.drivers.can import mcast as can_mcast
 from quatd.drivers.can.bus import BusHandle
 from quatd.drivers.can.config import CanConfig, bus_endpoint
@@ -30,8 +35,14 @@ from quatd.stream.block import Block
 from quatd.stream.config import TableConfig
 from quatd.stream.plugins import Readings, Source
 from quatd.stream.support import SeqUnwrapper, throttled
+from quatd.wire import mmsg
 
 log = logging.getLogger("quatd.can")
+
+
+def mmsg_available() -> bool:
+    """``recvmmsg`` is there (the compiled path reads the receiver's buffers)."""
+    return mmsg.BatchReceiver.available
 
 
 class CanSource(Source):
@@ -85,6 +96,17 @@ class CanSource(Source):
         self._decode_sample: dict[str, Any] = {}
         self.bulk_seq = np.zeros(most, dtype=np.int64)
         self.bulk_t = np.zeros(most)
+        lay0 = self.layouts[0]
+        #: the compiled in-order path's state (``drivers.can.fastpath``), for a source that
+        #: reads one message of whole samples, one a frame, with counter and attitude, its
+        #: time from the counter; None: the general path only
+        self._inorder = (fastpath.InOrder(lay0, min(can_mcast.BATCH, options.burst))
+                         if options.fast_path and len(self.layouts) == 1 and lay0.whole
+                         and lay0.samples == 1 and lay0.attitude and lay0.has_seq
+                         and len(lay0.sensors) == self.k and options.time_source == "counter"
+                         and mmsg_available() else None)
+        self._take_batch: Any = fastpath.take_batch
+        self._take_one: Any = fastpath.take_one
 
     def _receiver(self, bus: can.BusABC) -> Any:
         """``recv(timeout) -> Frame | None`` for ``bus``: the udp_multicast fast path, or
@@ -113,6 +135,23 @@ class CanSource(Source):
                 self.col_seq, -1.0, 1.0, 0, b.accel, b.angles)
             ds(lay.payloads, lay.length, lay.sigs, self.bits, lay.values, self.col_seq, -1.0,
                1.0, 0, b.accel, b.angles)  # an impossible counter: decodes, writes nothing
+        ino = self._inorder
+        if ino is not None:
+            lay = ino.lay
+            # the receiver's buffers have these types (uint8, C order, writable)
+            data = np.zeros((1, can_mcast.MAX_DATAGRAM), dtype=np.uint8)
+            headers = np.zeros((1, mmsg.HEADER_SIZE), dtype=np.uint8)
+            at = mmsg.BatchReceiver.LENGTH_AT
+            tmpl = np.zeros(1, dtype=np.uint8)
+            args = (data, headers, at, 0, tmpl, tmpl, 0, lay.payloads, lay.length, lay.sigs,
+                    self.bits, lay.values, self.col_seq, self.unwrap.mod, 0, 0, self.period,
+                    ino.seq, ino.t)
+            self._take_batch = tb = compiled.bind(fastpath.take_batch, *args)
+            tb(*args)  # no datagrams: loads it, changes nothing
+            args1 = (data, headers, at, tmpl, tmpl, 0, lay.payloads, lay.length, lay.sigs,
+                     self.bits, lay.values, self.col_seq, -1.0, 1.0, 0, b.accel, b.angles)
+            self._take_one = to = compiled.bind(fastpath.take_one, *args1)
+            to(*args1)  # a header of length 0 matches no template: writes nothing
 
     def open(self) -> None:
         self.handle.open()
@@ -147,6 +186,10 @@ class CanSource(Source):
         if self.whole_per_frame:
             most = min(most, -(-into.wanted() // self.whole_per_frame))
             if most == 1 and self.whole_per_frame == 1:
+                ino = self._inorder
+                if ino is not None and ino.tmpl is not None and timeout <= 0 and (
+                        self._fast is not None and self._fast._batch is not None):
+                    return self._read_one_fast(into)
                 return self._read_one(recv, timeout, into)
         self._begin()
         frames = 0
@@ -175,6 +218,9 @@ class CanSource(Source):
         self._receiver(bus)
         if self._fast is None:
             return None
+        ino = self._inorder
+        if ino is not None and ino.tmpl is not None and self._fast._batch is not None:
+            return self._read_batch_fast(into, frames, gap_s)
         try:
             got = self._fast.recv_many(min(frames, self.options.burst), gap_s)
         except can.CanError as exc:
@@ -187,6 +233,91 @@ class CanSource(Source):
             self._take(msg)
         self._finish(into)
         return len(got)
+
+    def _in_sequence(self, into: Readings) -> tuple[int, Block] | None:
+        """``into.in_order()`` when the counter unwrapper would map the next raw counter to
+        that sample (it does, in order): the compiled path may write it."""
+        direct = into.in_order()
+        u = self.unwrap
+        if direct is not None and u.last is not None and u.base + u.last + 1 == direct[0]:
+            return direct
+        return None
+
+    def _read_batch_fast(self, into: Readings, frames: int, gap_s: float) -> int:
+        """``read_batch`` on the compiled path (``drivers.can.fastpath``): the datagrams stay
+        in the receiver's buffers, one compiled call decodes and sequences them, one call
+        hands them over; anything else and the batch goes the general path."""
+        rx = self._fast._batch
+        try:
+            got = rx.recv_raw(min(frames, self.options.burst, rx.capacity), gap_s,
+                              control=False)
+        except OSError as exc:
+            self.handle.failed(can.CanOperationError(f"udp_multicast receive failed: {exc}"))
+            return 0
+        if not got:
+            return 0
+        direct = self._in_sequence(into)
+        if direct is not None:
+            ino, u = self._inorder, self.unwrap
+            lay = ino.lay
+            if self._take_batch(rx.data, rx.headers, rx.LENGTH_AT, got, ino.tmpl, ino.mask,
+                                ino.payload_at, lay.payloads, lay.length, lay.sigs, self.bits,
+                                lay.values, self.col_seq, u.mod, u.last, direct[0],
+                                self.period, ino.seq, ino.t) == got:
+                u((u.last + got) % u.mod)
+                c = self.counters
+                c["frames"] = c.get("frames", 0) + got
+                c["fast_frames"] = c.get("fast_frames", 0) + got
+                k, k3 = self.k, 3 * self.k
+                rows = lay.values[:got]
+                into.samples(ino.seq[:got], ino.t[:got], rows[:, :k3].reshape(got, k, 3),
+                             rows[:, k3:k3 + 3], time.monotonic_ns())
+                return got
+        self.count("fallback_reads")
+        self._begin()
+        for i in range(got):
+            frame = self._fast._parse(*rx.datagram(i))
+            if frame is not None:
+                self._take(frame)
+        self._finish(into)
+        return got
+
+    def _read_one_fast(self, into: Readings) -> int:
+        """The frame that completes the block, on the compiled path: the next sample in
+        sequence is written into the block's last row by one compiled call straight from
+        the receiver's buffer; anything else goes the general path."""
+        rx = self._fast._batch
+        try:
+            got = rx.recv_raw(1, 0.0, wait=False, control=False)
+        except OSError as exc:
+            self.handle.failed(can.CanOperationError(f"udp_multicast receive failed: {exc}"))
+            return 0
+        if not got:
+            return 0
+        direct = self._in_sequence(into)
+        if direct is not None:
+            seq, block = direct
+            ino, u = self._inorder, self.unwrap
+            lay = ino.lay
+            raw = seq % u.mod
+            if self._take_one(rx.data, rx.headers, rx.LENGTH_AT, ino.tmpl, ino.mask,
+                              ino.payload_at, lay.payloads, lay.length, lay.sigs, self.bits,
+                              lay.values, self.col_seq, float(raw), self.angle_scale, block.n,
+                              block.accel, block.angles):
+                c = self.counters
+                c["frames"] = c.get("frames", 0) + 1
+                c["fast_frames"] = c.get("fast_frames", 0) + 1
+                into.commit_in_order(seq, seq * self.period, time.monotonic_ns())
+                u(raw)
+                return 1
+        self.count("fallback_reads")
+        frame = self._fast._parse(*rx.datagram(0))
+        lay = None if frame is None else self._classify(frame)
+        if lay is not None:
+            self._begin()
+            self._store(lay, frame)
+            self._finish(into)
+        return 1
 
     def _read_one(self, recv: Any, timeout: float, into: Readings) -> int:
         """The frame that completes the block.  The usual case — the next sample in
@@ -253,6 +384,9 @@ class CanSource(Source):
                 self._decode.get(lay.name, cc.decode)(lay.payloads, fill[lay.name],
                                                       lay.length, lay.sigs, self.bits,
                                                       lay.values)
+        ino = self._inorder
+        if ino is not None and ino.tmpl is None and self._fast is not None:
+            ino.arm(self._fast._templates)  # a frame of it was parsed: the compiled path
         rn = time.monotonic_ns()
         if len(arrived) > 1 and fill[arrived[0][0].name] == len(arrived) and (
                 arrived[0][0].whole):

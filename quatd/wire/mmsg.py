@@ -47,6 +47,9 @@ class _MMsgHdr(ctypes.Structure):
     _fields_ = [("hdr", _MsgHdr), ("len", ctypes.c_uint)]
 
 
+#: bytes of one ``struct mmsghdr`` (a row of ``BatchReceiver.headers``)
+HEADER_SIZE = ctypes.sizeof(_MMsgHdr)
+
 _CMSG_HEADER = struct.Struct("@Nii")  # struct cmsghdr: cmsg_len, cmsg_level, cmsg_type
 _ALIGN = ctypes.sizeof(ctypes.c_size_t)
 
@@ -207,6 +210,10 @@ class BatchReceiver:
         self._view = memoryview(self._data).cast("B")
         self._anc_view = memoryview(self._anc).cast("B")
         self._gap: float | None = None
+        self._np_data = None
+        self._np_headers = None
+        #: every header's control length is 0 (``recv_raw(control=False)``)
+        self._no_control = False
 
     def _set_gap(self, gap_s: float) -> None:
         if gap_s != self._gap:  # a zero timeval would mean "wait forever": at least 1 µs
@@ -215,6 +222,62 @@ class BatchReceiver:
                                  struct.pack("@ll", sec, usec))
             self._gap = gap_s
 
+    def recv_raw(self, n: int, gap_s: float, wait: bool = True, control: bool = True) -> int:
+        """Like ``recv``, but the datagrams stay in the receiver's buffers: returns how many
+        arrived (0: none, timed out, interrupted).  Datagram ``i`` is then
+        ``data[i, :length(i)]`` (``data``, ``headers`` for compiled readers; ``datagram``
+        for Python).  ``wait=False``: take what is queued, never block (``MSG_DONTWAIT``).
+        ``control=False``: no ancillary data (none is asked for, so the headers need no
+        reset per call: no Python per datagram).  ``OSError`` for a failing socket."""
+        n = min(n, self.capacity)
+        if wait:
+            self._set_gap(gap_s)
+        msgs = self._msgs
+        if control and self.control:
+            for i in range(n):  # the kernel wrote back what the last call used
+                msgs[i].hdr.controllen = self.control
+            self._no_control = False
+        elif not self._no_control:
+            for i in range(self.capacity):
+                msgs[i].hdr.controllen = 0
+            self._no_control = True
+        got = _RECVMMSG(self.sock.fileno(), msgs, n, 0 if wait else _MSG_DONTWAIT, None)
+        if got < 0:
+            err = ctypes.get_errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                return 0
+            raise OSError(err, os.strerror(err))
+        return got
+
+    @property
+    def data(self):
+        """(capacity, max_datagram) uint8 array over the datagram buffers (made once)."""
+        if self._np_data is None:
+            import numpy as np
+
+            self._np_data = np.frombuffer(self._data, dtype=np.uint8).reshape(
+                self.capacity, self.max_datagram)
+            self._np_headers = np.frombuffer(self._msgs, dtype=np.uint8).reshape(
+                self.capacity, ctypes.sizeof(_MMsgHdr))
+        return self._np_data
+
+    @property
+    def headers(self):
+        """(capacity, sizeof(struct mmsghdr)) uint8 array over the message headers: datagram
+        ``i``'s length is the native uint32 at ``LENGTH_AT`` of row ``i``."""
+        self.data  # noqa: B018 - makes both views
+        return self._np_headers
+
+    #: where ``struct mmsghdr``'s ``msg_len`` is in a header row
+    LENGTH_AT = _MMsgHdr.len.offset
+
+    def datagram(self, i: int) -> tuple[bytes, list[tuple[int, int, bytes]]]:
+        """Datagram ``i`` of the last ``recv_raw`` as ``recv`` gives it."""
+        length = self._msgs[i].len
+        start = i * self.max_datagram
+        data = bytes(self._view[start:start + min(length, self.max_datagram)])
+        return data, self._ancillary(i, self._msgs[i].hdr.controllen)
+
     def recv(self, n: int, gap_s: float) -> list[tuple[bytes, list[tuple[int, int, bytes]]]]:
         """Up to ``n`` datagrams (``n <= capacity``) as ``(data, ancillary)`` pairs.
 
@@ -222,25 +285,8 @@ class BatchReceiver:
         ones before; possibly none).  ``OSError`` for a failing socket; an empty list when
         the wait timed out, was interrupted, or the socket is non-blocking and empty.
         """
-        n = min(n, self.capacity)
-        self._set_gap(gap_s)
-        for i in range(n):
-            h = self._msgs[i].hdr
-            h.controllen = self.control
-            h.flags = 0
-        got = _RECVMMSG(self.sock.fileno(), self._msgs, n, 0, None)
-        if got < 0:
-            err = ctypes.get_errno()
-            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
-                return []
-            raise OSError(err, os.strerror(err))
-        out = []
-        for i in range(got):
-            length = self._msgs[i].len
-            start = i * self.max_datagram
-            data = bytes(self._view[start:start + min(length, self.max_datagram)])
-            out.append((data, self._ancillary(i, self._msgs[i].hdr.controllen)))
-        return out
+        got = self.recv_raw(n, gap_s)
+        return [self.datagram(i) for i in range(got)]
 
     def _ancillary(self, i: int, length: int) -> list[tuple[int, int, bytes]]:
         """The control messages of datagram ``i``, as ``socket.recvmsg`` lists them."""
