@@ -8,7 +8,8 @@ written to that interface (the wheel ships no control law):
 * first call: the drives whose response through the identified transfer functions is the
   reference, per frequency line of the reference, ``D = H⁺ R`` (H interpolated from the
   system identification's lines to the reference's, H⁺ the pseudo-inverse, 60 dB less
-  outside the identified band);
+  outside the identified band; the identification's first line replaced by its second
+  scaled by f², because a DC-coupled channel's 1 g leaks into it through the Hann window);
 * then, with the last drive ``d`` and the response it gave ``y`` (both aligned by
   Rattlesnake): ``d + g · H⁺ (R − Y)``, the error driven out repetition by repetition
   (``extra_parameters``: the gain g, default 0.7).
@@ -26,6 +27,14 @@ def _inverse(frf: np.ndarray, df: float, n: int, rate: float) -> np.ndarray:
     """(lines of an n-sample signal, drives, responses): H⁺ on the signal's lines."""
     f_sig = np.fft.rfftfreq(n, 1.0 / rate)
     f_id = np.arange(frf.shape[0]) * df
+    frf = np.array(frf, dtype=complex)
+    # the first line is not trusted: a DC-coupled control channel's constant (a body-frame
+    # accelerometer's 1 g) leaks through the identification's Hann window into line 1 and
+    # swamps the little the table responds there (Rattlesnake's H1 at 0.5 Hz read 4 g/V
+    # for 0.09).  Below 2 df the table's acceleration per drive falls as f² (below its
+    # first mode the actuators' springs hold it), so line 1 is line 2 scaled by (1/2)².
+    if frf.shape[0] > 2:
+        frf[1] = frf[2] * 0.25
     h = np.empty((f_sig.size, frf.shape[1], frf.shape[2]), dtype=complex)
     for i in range(frf.shape[1]):
         for j in range(frf.shape[2]):

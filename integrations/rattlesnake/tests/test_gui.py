@@ -140,3 +140,17 @@ def test_the_guis_acquisition_process_gets_the_wrapper(tmp_path, way_file):
     assert rec["rows"].shape[1] == 12 and rec["rows"].shape[0] >= 3 * 128
     np.testing.assert_allclose(rec["rows"][:, z_rows], 0.0, atol=1e-3)
     assert not rec["status"].any()
+
+
+def test_the_readmes_gui_command_refuses_a_missing_checkout(tmp_path, way_file):
+    """The README's gui command, as written (its checkout is not on this machine): a
+    clear refusal, exit 2."""
+    import re
+    import shlex
+
+    text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    line = next(x for x in re.findall(r"^quatd-rattlesnake gui .*$", text, re.M))
+    argv = shlex.split(line)
+    argv[argv.index("--config") + 1] = str(way_file["way"])
+    r = run([str(EXE), *argv[1:]], tmp_path)
+    assert r.returncode == 2 and "no such folder" in r.stderr, (r.stdout, r.stderr)
