@@ -133,7 +133,8 @@ def instrument(tr: Tracer) -> None:
               "rigid_block_packed": "rigid: compiled",
               "stage_and_encode": "encode: compiled", "gather": "encode: compiled",
               "write_block": "encode: compiled", "read_body_block": "decode: compiled",
-              "take_batch": "recv→rows: compiled", "take_one": "recv→rows: compiled"}
+              "take_batch": "recv→rows: compiled", "take_one": "recv→rows: compiled",
+              "read_block_into": "recv→rows: compiled"}
     real_bind = compiled.bind
 
     def bind(fn: Any, *args: Any) -> Any:
@@ -161,7 +162,8 @@ def instrument(tr: Tracer) -> None:
     for name in ("batch_frames", "sleep_s", "sleeping", "published"):
         tr.patch(wakeup.WakeUps, name, "loop: python")
     for name in ("samples", "sample", "commit_in_order", "in_order", "_record_in_order",
-                 "wanted", "ready", "accel_all", "attitude", "accel", "_drain", "_emit"):
+                 "wanted", "ready", "accel_all", "attitude", "accel", "_drain", "_emit",
+                 "commit_rows_in_order"):
         tr.patch(seq_join.SeqAssembler, name, "join: python")
     for name in ("process", "__call__"):
         tr.patch(Corrector, name, "corrector: python")
@@ -218,7 +220,8 @@ def _instrument_udp(tr: Tracer) -> None:
         tr.patch(udp_source.UdpSource, name, "source: python")
     tr.patch(udp_sink.UdpSink, "send", "sink: python")
     tr.patch(udp_sink.UdpSink, "send_fast", "sink: python")
-    tr.patch(reader.BodyBlockReader, "read", "decode: python")
+    for name in ("read", "read_into", "staged"):
+        tr.patch(reader.BodyBlockReader, name, "decode: python")
     tr.patch(schema.Encoder, "encode_into", "encode: python")
 
     real_open_src = udp_source.UdpSource.open

@@ -4,7 +4,11 @@ A sender publishes ``frame = "body"`` blocks with ``angles`` (another quatd's ``
 with ``publish = "body"``, ``include_angles = true``, or a controller speaking the schema
 of ``quatd.wire.schema``).  Each datagram is read into one preallocated buffer and, in the
 usual case, straight into staging arrays in one compiled pass (``quatd.wire.reader``);
-whatever that pass does not take goes to ``wire.decode``, which names what is wrong.
+whatever that pass does not take goes to ``wire.decode``, which names what is wrong.  When
+the datagram's samples are the next in sequence (``Readings.in_order``) the same compiled
+call writes them into the block's rows (``reader.read_block_into``) and one call records
+them (``commit_rows_in_order``): ``fast_datagrams``; a datagram read but not in sequence
+goes to the assembler whole (``fallback_reads``).
 
 Receive buffers: Linux's default (``net.core.rmem_default``, ~208 KiB) drops bursts.  The
 source and ``quatd.client`` ask for ``rcvbuf`` bytes (4 MiB by default) with
@@ -20,6 +24,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 
 import numpy as np
 from quatd.drivers.udp.config import UdpSourceConfig
@@ -61,6 +66,15 @@ class UdpSource(Source):
         self.sender = options.table
         if self.sender is not None:
             self.reader.expect_table(self.sender)
+        #: table units → radians, as the assembler scales angles
+        self.scale = table.angle_scale
+        #: the compiled in-order path is loaded (``warm``)
+        self._direct = False
+
+    def warm(self, block) -> None:
+        """Load the in-order path's compiled call for ``block``'s types (the pool's)."""
+        self.reader.bind_into(self._rx_u8, block)
+        self._direct = True
 
     def open(self) -> None:
         self.sock = bind_datagram(self.addr, self.options.rcvbuf, self.options.interface)
@@ -90,6 +104,25 @@ class UdpSource(Source):
                 break
             frames += 1
             self.count("datagrams")
+            direct = into.in_order() if self._direct else None
+            if direct is not None:  # the usual case: the next samples, in one compiled call
+                n = self.reader.read_into(self._rx_u8, size, direct[1], direct[0],
+                                          self.to_table_units, self.scale,
+                                          time.monotonic_ns())
+                if n > 0:
+                    into.commit_rows_in_order(n, float(self.reader.t[n - 1]),
+                                              self.reader.held)
+                    c = self.counters
+                    c["fast_datagrams"] = c.get("fast_datagrams", 0) + 1
+                elif n == 0:  # read, not the next in sequence: the assembler sorts it out
+                    self.count("fallback_reads")
+                    seq, t, data, angles = self.reader.staged()
+                    into.samples(seq, t, data, angles)
+                else:
+                    self._decode(into, size)
+                if into.ready():
+                    break
+                continue
             staged = read(self._rx_u8, size)  # the usual case, in one compiled pass
             if staged is not None:
                 seq, t, data, angles = staged

@@ -248,6 +248,52 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8, info, tabl
     return OK
 
 
+@nb.njit(cache=True, nogil=True)
+def read_block_into(buf, size, sensors, seq_b, t_b, angles_b, data4_b, data8_b, info, table,
+                    table_len, units, rate, seq, t, angles, data4, data8, to_units, scale,
+                    next_seq, row, b_seq, b_t, b_recv, b_accel, b_angles, recv_ns,
+                    held):  # pragma: no cover - compiled
+    """``read_body_block``, then, when its samples are the next in sequence (``next_seq``
+    on), all with finite times, and fit the block from ``row``, written into the block's
+    rows as ``copy_rows`` writes them (accelerations as they are in the block's dtype,
+    angles times ``to_units`` (unless 1) then ``scale``), and ``held`` set to the last
+    sample's angles in radians.  Returns the samples written; 0 when the datagram was read
+    but is not that case (the staged arrays hold it, angles already times ``to_units``:
+    the general path takes them), -1 when it was not read (``wire.decode``)."""
+    if read_body_block(buf, size, sensors, seq_b, t_b, angles_b, data4_b, data8_b, info,
+                       table, table_len, units, rate) != OK:
+        return -1
+    n = info[INFO_N]
+    if to_units != 1.0:
+        for i in range(n):
+            for a in range(3):
+                angles[i, a] = angles[i, a] * to_units
+    if n < 1 or row < 0 or row + n > b_seq.shape[0] or b_accel.shape[1] != sensors:
+        return 0
+    for i in range(n):
+        if seq[i] != next_seq + i or not np.isfinite(t[i]):
+            return 0
+    four = info[INFO_ITEMSIZE] == 4
+    for i in range(n):
+        d = row + i
+        b_seq[d] = seq[i]
+        b_t[d] = t[i]
+        b_recv[d] = recv_ns
+        if four:
+            for m in range(sensors):
+                for a in range(3):
+                    b_accel[d, m, a] = data4[i, m, a]
+        else:
+            for m in range(sensors):
+                for a in range(3):
+                    b_accel[d, m, a] = data8[i, m, a]
+        for a in range(3):
+            b_angles[d, a] = angles[i, a] * scale
+    for a in range(3):
+        held[a] = angles[n - 1, a] * scale
+    return n
+
+
 class BodyBlockReader:
     """Staging arrays for ``read_body_block`` and its call, for one table's sensor count,
     units and rate, and the sending table's id once known (``expect_table``).
@@ -283,6 +329,33 @@ class BodyBlockReader:
             return
         self.table[:len(raw)] = np.frombuffer(raw, dtype=np.uint8)
         self.table_len = len(raw)
+
+    def bind_into(self, buf: np.ndarray, block) -> None:
+        """Load ``read_into`` for ``block``'s types (every block of a pool has them)."""
+        #: the last sample's angles, radians, after a ``read_into`` that wrote
+        self.held = np.zeros(3)
+        args = (buf, 0, self.sensors, *self._bytes, self.info, self.table, self.table_len,
+                self.units, self.rate, self.seq, self.t, self.angles, self.data4, self.data8,
+                1.0, 1.0, 0, 0, block.seq, block.t, block.recv_ns, block.accel, block.angles,
+                0, self.held)
+        self._into = compiled.bind(read_block_into, *args)
+        self._into(*args)  # size 0: not read, nothing written
+
+    def read_into(self, buf: np.ndarray, size: int, block, next_seq: int, to_units: float,
+                  scale: float, recv_ns: int) -> int:
+        """``read_block_into`` for ``block`` from row ``block.n`` (after ``bind_into``):
+        the samples written, 0 (read: ``staged()`` has them) or -1 (not read)."""
+        return self._into(buf, size, self.sensors, *self._bytes, self.info, self.table,
+                          self.table_len, self.units, self.rate, self.seq, self.t,
+                          self.angles, self.data4, self.data8, to_units, scale, next_seq,
+                          block.n, block.seq, block.t, block.recv_ns, block.accel,
+                          block.angles, recv_ns, self.held)
+
+    def staged(self) -> tuple[np.ndarray, ...]:
+        """The last datagram read, as ``read`` returns it."""
+        n = int(self.info[INFO_N])
+        data = self.data4 if self.info[INFO_ITEMSIZE] == 4 else self.data8
+        return self.seq[:n], self.t[:n], data[:n], self.angles[:n]
 
     def read(self, buf: np.ndarray, size: int) -> tuple[np.ndarray, ...] | None:
         """``buf`` must be a writable, C-contiguous uint8 array (the bound type)."""

@@ -270,6 +270,32 @@ class SeqAssembler(Join):
         self._full()  # queued for the loop; its rows stay as they are until published
         self._record_in_order(seq, t, b.angles[r].tolist())
 
+    def commit_rows_in_order(self, n: int, t: float, held: np.ndarray) -> None:
+        """Samples ``seq .. seq + n - 1`` (``seq`` the one ``in_order`` named), all with
+        finite times, are in block rows ``block.n ..`` (written as ``samples`` writes them,
+        ``held`` the last one's angles in radians, ``t`` its time): record them as
+        ``samples`` does, publish a full block."""
+        b = self.block
+        s0 = self.next_seq
+        r = b.n
+        if self.pending_gap:
+            b.status[r] |= GAP
+            self.pending_gap = False
+        b.n = r + n
+        c = self.c
+        c.samples_in += n
+        c.samples_out += n
+        if b.n >= b.size:
+            self._full()
+        self.held = (float(held[0]), float(held[1]), float(held[2]))
+        self.held_t = t
+        self.next_seq = s0 + n
+        self.max_seq = s0 + n - 1
+        tag, done, mask = self.tag, self.done, self.rmask
+        for s in range(max(s0, s0 + n - self.ring), s0 + n):  # published (see samples)
+            tag[s & mask] = s
+            done[s & mask] = True
+
     def _record_in_order(self, seq: int, t: float, held: list[float]) -> None:
         """The assembler's state after in-order sample ``seq`` went into the block."""
         self.held = (held[0], held[1], held[2])
