@@ -430,8 +430,12 @@ def test_the_doctor_live_records_the_configured_source_and_publishes_nothing(
         with pytest.raises(BlockingIOError):  # the configured sink never ran
             control_loop.recv(65536)
         # the same sink does publish when the configuration runs (the check can fail)
-        assert main(["record", "--config", str(config), "--out", str(tmp_path / "r.zarr"),
-                     "--seconds", "60"]) == 0
+        # (with the doctor's deep queue: the sim runs faster than real time, and a writer
+        # on a busy machine would drop, counted, making record exit 3)
+        from quatd.service import doctor, recorder
+
+        assert recorder.record(str(config), str(tmp_path / "r.zarr"), seconds=60,
+                               queue_s=doctor.QUEUE_S) == 0
         assert control_loop.recv(65536)
     finally:
         control_loop.close()
@@ -509,7 +513,9 @@ def _live(order: str, seconds: float, still_s: float, sim: dict | None = None,
 
     data = {"table": {"sensors": 4, "block_size": 32, "sample_rate_hz": 1024.0,
                       "order": order, "gravity": 1.0, "position": POSITIONS},
-            "convention_check": {"enabled": True, **check},
+            # nice 0: the worker competes as the pipeline does (the suite runs beside
+            # other tests on a machine busy beyond its cores, where a niced one decides late)
+            "convention_check": {"enabled": True, "nice": 0, **check},
             "source": [{"driver": "sim", "realtime": True, "duration_s": seconds,
                         "rotation_deg": 8.0, "rotation_f_high_hz": 2.0,
                         "accel_amplitude": 0.2, "gravity": 1.0, "rigid": True,

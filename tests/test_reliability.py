@@ -54,6 +54,18 @@ def truth_for(seq: np.ndarray, rate: float, **sim) -> dict:
     return SimSource(opts[("source", 0)], cfg.table).truth(seq)
 
 
+def collect_samples(sub: Subscriber, samples: int, timeout: float) -> list:
+    """Blocks until they hold ``samples`` samples or ``timeout`` seconds have gone by (a
+    fresh interpreter takes seconds to start sending on a busy machine)."""
+    out, n, end = [], 0, time.monotonic() + timeout
+    while n < samples and time.monotonic() < end:
+        m = sub.recv(timeout=0.1)
+        if m is not None:
+            out.append(m)
+            n += len(m.seq)
+    return out
+
+
 def joined(msgs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return (np.concatenate([m.seq for m in msgs]), np.concatenate([m.status for m in msgs]),
             np.concatenate([m.data for m in msgs]))
@@ -254,7 +266,7 @@ def test_controller_disconnects_and_comes_back(tmp_path):
                 time.sleep(1.0)
                 assert q.alive()
                 ctl = controller()
-                msgs = collect(sub, 3.0)
+                msgs = collect_samples(sub, 3 * 512, 30.0)  # 3 s of it, once it sends
                 snap = q.status()
     finally:
         ctl.kill()

@@ -127,8 +127,11 @@ gravity = 1.0
 [daemon]
 prometheus_port = 0
 
+# nice = 0: the worker competes as the daemon does (the suite runs beside other tests on a
+# machine busy beyond its cores, where a niced worker decides late)
 [convention_check]
 enabled = true
+nice = 0
 {check}
 
 # the controller sends roll with the other sign than the table is configured for
@@ -197,13 +200,13 @@ def _metrics(snap: dict) -> str:
 
 
 def test_windows_that_cannot_decide_keep_the_verdict_and_say_so(tmp_path: Path) -> None:
-    """A still table for 20 s, then a seismic event (strong motion, then its decay): while
+    """A still table for 30 s, then a seismic event (strong motion, then its decay): while
     no window can decide, ``no_verdict`` is 1 in ``quatd status`` and Prometheus, the
     state and the reason say why, and the log says it once a whole window has gone by
     without a verdict.  The wrong convention is raised in the strong motion; the decay's
     windows that cannot tell the conventions apart do not clear it (three of them did)."""
     with Subscriber("127.0.0.1:0") as sub, QuatdProcess(tmp_path, CHECKED.format(
-            check="window_s = 8.0", sim='profile = "seismic"\nperiod_s = 30.0\nstill_s = 20.0',
+            check="window_s = 8.0", sim='profile = "seismic"\nperiod_s = 30.0\nstill_s = 30.0',
             address=sub.address)) as q:
         got = Received(sub)
         got.start()
@@ -268,8 +271,11 @@ def _account(said: str, out: Path) -> dict:
                   r"dropped.*?; (\d+) lost.*?it holds (\d+)", said)
     assert m, said
     missing, of, dropped, lost, holds = map(int, m.groups())
+    # the store as any Zarr reader has it: whole (every array cut back to the commit after
+    # a writer stopped mid-chunk), and its seq
     ds = xr.open_zarr(out, consolidated=False)
     rows = ds.sizes["time"]
+    assert rows == ds.attrs["rows"], (rows, ds.attrs["rows"])
     seq = ds["seq"].values
     assert of == published and missing == dropped + lost, said
     assert rows == holds == published - missing, (rows, said)

@@ -83,6 +83,9 @@ class RecordSink(Sink):
         restart_max_s: float = Field(60.0, gt=0, le=86400)
         #: seconds the writer may take to write what it holds when the daemon stops
         close_timeout_s: float = Field(30.0, gt=0, le=3600)
+        #: the writer's niceness (its work yields to the rest of the machine; a source
+        #: faster than real time on a busy machine then fills the queue: dropped, counted)
+        nice: int = Field(10, ge=0, le=19)
 
     @classmethod
     def endpoint(cls, options: Config) -> str | None:
@@ -134,6 +137,7 @@ class RecordSink(Sink):
         self.expect: int | None = None
         #: what the current writer said of its failure (``E``), if it did
         self.failure = ""
+        self.finished = True  # no writer yet: nothing to tidy at close
         self._inbox = bytearray(1 << 16)  # what the writer says is read into it
         self._until_acks = ACK_EVERY
         for key in ("blocks", "samples", "recorded", "dropped", "lost", "writer_exits",
@@ -179,7 +183,7 @@ class RecordSink(Sink):
         ``open``, or on the restart thread); raises with its reason when it cannot open the
         store."""
         proc, ours = spawn_helper("quatd.drivers.record.writer", self._heads[self.if_exists],
-                                  self.queue_bytes)
+                                  self.queue_bytes, self.options.nice)
         ours.settimeout(max(START_S, self.options.close_timeout_s))
         try:
             said = ours.recv(1 << 16)
@@ -210,6 +214,7 @@ class RecordSink(Sink):
         self.expect = None
         self.sent = self.acked = 0
         self.failure = ""
+        self.finished = False
 
     def _acks(self, sock: socket.socket) -> bool:
         """Read what the writer said (never waits unless ``sock`` has a timeout): its
@@ -236,6 +241,7 @@ class RecordSink(Sink):
                     self.counters["recorded"] += rows - self.acked
                     self.acked = rows
                 if kind == ord("D"):
+                    self.finished = True
                     return False
 
     def _lost_writer(self, why: str) -> None:
@@ -311,6 +317,8 @@ class RecordSink(Sink):
     def close(self) -> None:
         """Let the writer write what it holds and wait for its last acknowledgement
         (``close_timeout_s``); rows it never acknowledged are counted ``lost``."""
+        # no writer at the end (it died, none started since): the store may need tidying
+        gone = self.helper is not None and self.sock is None
         left = self.helper.close(self.options.close_timeout_s) if self.helper else None
         self.helper = None
         if left is not None:
@@ -336,6 +344,32 @@ class RecordSink(Sink):
             if self.proc is not None:
                 self.proc.reap(self.options.close_timeout_s)
             self.proc = None
+        if gone and not self.finished:
+            self._tidy()
+
+    def _tidy(self) -> None:
+        """The last writer died without finishing (killed mid-append, a full disk) and none
+        was started since: its store may hold arrays longer than its commit, which
+        quatd's readers cut back but other Zarr readers (``xarray.open_zarr``) refuse.  A
+        writer opened on the store cuts them back to the commit as it opens (and
+        consolidates as it closes); it is given no rows."""
+        try:
+            proc, sock, rows = self._start()
+        except (RuntimeError, OSError) as exc:
+            log.error("record %s: its arrays may hold rows past its commit (a writer "
+                      "stopped mid-chunk), which quatd's readers leave out: %s",
+                      self.options.path, exc)
+            return
+        with contextlib.suppress(OSError):
+            sock.shutdown(socket.SHUT_WR)
+            sock.settimeout(self.options.close_timeout_s)
+            while sock.recv(64):  # until its D, or its end
+                pass
+        sock.close()
+        proc.reap(self.options.close_timeout_s)
+        self.finished = True
+        log.info("record %s: the store cut back to its commit (%d rows) after its writer "
+                 "stopped", self.options.path, rows)
 
 
 def row_bytes(specs: list[ChannelSpec]) -> int:

@@ -305,6 +305,10 @@ class ConventionCheckConfig(Strict):
     #: consecutive failing checks that raise the bit, passing ones that clear it
     raise_after: int = Field(2, ge=1, le=100)
     clear_after: int = Field(3, ge=1, le=100)
+    #: the worker's niceness: its checks yield to the rest of the machine (on a machine
+    #: that is busy beyond its cores a niced worker decides late; its verdict is held
+    #: meanwhile). 0: it competes as the daemon does
+    nice: int = Field(10, ge=0, le=19)
 
 
 class DaemonConfig(Strict):

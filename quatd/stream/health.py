@@ -197,7 +197,8 @@ class ConventionCheck(Stage):
     def _spawn(self) -> tuple[HelperProcess, socket.socket]:
         """A worker, told the verdict held (the restart thread's, or ``open``'s)."""
         return spawn_helper("quatd.stream.health_worker",
-                            {**self.head, "suspect": bool(self.flag)}, self.queue_bytes)
+                            {**self.head, "suspect": bool(self.flag)}, self.queue_bytes,
+                            self.options.nice)
 
     def _start_failed(self, exc: Exception, delay: float) -> None:
         throttled(log, self._counters, "start_errors", "convention check: cannot start the "

@@ -200,7 +200,7 @@ class HelperProcess:
 
 
 def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = None,
-                 ) -> tuple[HelperProcess, socket.socket]:
+                 nice: int = HELPER_NICE) -> tuple[HelperProcess, socket.socket]:
     """``python -m module 3`` with descriptor 3 one end of a ``SOCK_SEQPACKET`` socket pair;
     ``head`` (a dict as JSON, or bytes as they are) is its first message.  Returns the
     process and our end, non-blocking.  ``buffer_bytes``: both ends' buffers (forced past
@@ -212,7 +212,8 @@ def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = Non
     released), never ``fork``: copying the page tables of a daemon of Numba and NumPy
     stalls every thread of it for ~10 ms.  The helper starts in ``SCHED_OTHER`` (never the
     daemon's real-time class), and is moved at once to the CPUs the daemon is not pinned
-    to, at niceness ``HELPER_NICE``: its work never takes the block path's CPU.  SIGPIPE and
+    to, at niceness ``nice`` (default ``HELPER_NICE``): its work never takes the block path's
+    CPU.  SIGPIPE and
     SIGXFSZ are back to their defaults and no signal is blocked, as ``subprocess`` would
     leave them."""
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -241,7 +242,7 @@ def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = Non
             with contextlib.suppress(OSError):
                 os.sched_setaffinity(pid, others)
         with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, pid, HELPER_NICE)
+            os.setpriority(os.PRIO_PROCESS, pid, nice)
         ours.sendall(head if isinstance(head, bytes) else json.dumps(head, default=str).encode())
     except BaseException:
         ours.close()  # a helper already started sees its end of file and exits
