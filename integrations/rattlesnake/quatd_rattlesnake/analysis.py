@@ -302,34 +302,43 @@ def figure(results: list[dict], path: Path) -> None:
 
 
 def transient_figure(results: list[dict], path: Path, plt) -> None:
-    """Reference vs achieved world X, Y, Z over one repetition, with and without quatd,
-    and the table's pitch."""
+    """Reference vs achieved world X, Y, Z over one repetition, with and without quatd
+    (left), the error achieved − reference (right, where the difference shows), and the
+    table's pitch and roll."""
     styles = {"body": ("tab:red", "without quatd (body-frame channels)"),
               "in-process": ("tab:blue", "with quatd, in process"),
               "daemon": ("tab:green", "with quatd, through quatd run")}
-    fig, axes = plt.subplots(4, 1, figsize=(12, 11), sharex=True)
+    fig, axes = plt.subplots(4, 2, figsize=(16, 11), sharex=True)
     ref = results[0]["_ref"]
     t = np.arange(ref.shape[1]) / results[0]["_rate"]
     for a in range(3):
-        ax = axes[a]
+        ax, ae = axes[a, 0], axes[a, 1]
         ax.plot(t, ref[a], "k", lw=2.0, alpha=0.35, label="reference")
+        rms = np.sqrt(np.mean(ref[a] ** 2))
+        ae.axhspan(-0.05 * rms, 0.05 * rms, color="0.9",
+                   label="±5 % of the reference's RMS")
         for r in results:
             c, lab = styles.get(r["way"], ("k", r["way"]))
-            ax.plot(t, r["_world"][:, a], color=c, lw=0.9,
-                    label=f"{lab}: RMS error {r['world_rms_error_pct'][a]:.1f} %")
+            ax.plot(t, r["_world"][:, a], color=c, lw=0.9, label=lab)
+            ae.plot(t, r["_world"][:, a] - ref[a], color=c, lw=0.8,
+                    label=f"{lab}: RMS {r['world_rms_error_pct'][a]:.1f} %")
         ax.set_ylabel(f"world {AXES[a]}, g")
-        ax.legend(fontsize=8, loc="upper right")
-        ax.grid(True, alpha=0.3)
-    for r in results:
-        c, lab = styles.get(r["way"], ("k", r["way"]))
-        axes[3].plot(t, np.degrees(r["_angles"][:, 1]), color=c, lw=0.9, label=lab)
-    axes[3].set_ylabel("pitch, °")
-    axes[3].set_xlabel("s (the last whole repetition, aligned to the reference)")
-    axes[3].grid(True, alpha=0.3)
-    axes[0].set_title("Rattlesnake 3.0.2 MIMO transient on the rocking table: the world "
-                      "motion at the reference point (truth) with and without quatd")
+        ae.set_ylabel(f"achieved − reference, {AXES[a]}, g")
+        for x in (ax, ae):
+            x.grid(True, alpha=0.3)
+        ae.legend(fontsize=8, loc="upper right")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    for col, (k, name) in enumerate(((1, "pitch"), (0, "roll"))):
+        for r in results:
+            c, lab = styles.get(r["way"], ("k", r["way"]))
+            axes[3, col].plot(t, np.degrees(r["_angles"][:, k]), color=c, lw=0.9, label=lab)
+        axes[3, col].set_ylabel(f"{name}, °")
+        axes[3, col].set_xlabel("s (the last whole repetition, aligned to the reference)")
+        axes[3, col].grid(True, alpha=0.3)
+    fig.suptitle("Rattlesnake 3.0.2 MIMO transient on the rocking table: the world motion at "
+                 "the reference point (truth), with and without quatd")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
 
 

@@ -155,6 +155,9 @@ class Report:
     timeline: list[tuple[float, str]] = field(default_factory=list)
     trac: list[np.ndarray] = field(default_factory=list)  #: transient, per repetition
     iterations: int = 0
+    #: transient: drives the control law computed (one per new repetition found, and one
+    #: after the system identification)
+    predictions: int = 0
 
 
 def _log_writer(q: Any, path: Path, stop: threading.Event) -> None:
@@ -313,6 +316,8 @@ class HeadlessRandom:
                 r.sysid_frf = np.asarray(payload[3])
             elif what == "control_response_error_list":   # transient: TRAC per channel
                 r.trac.append(np.asarray(payload, dtype=float))
+            elif what == "control_predictions":           # transient: a drive computed
+                r.predictions += 1
 
     def _mark(self, text: str) -> None:
         self.report.timeline.append((time.monotonic() - self.t0, text))
@@ -486,7 +491,7 @@ class TransientSettings(RandomSettings):
     seed: int = 7
     control_s: float = 60.0
     control_parameters: str = "0.7"          #: the control law's correction gain
-    control_law_type: int = 0
+    control_law_type: int = 1                #: the generator (its guard needs state)
     iterations: int = 4                      #: starts of control (the loop closes between)
     repetitions: int = 2                     #: the reference played this often per start
 
@@ -535,10 +540,14 @@ class HeadlessTransient(HeadlessRandom):
             self.events["control_enabled"].clear()
             self.qc.controller_communication_queue.put("UI",
                                                        (G.START_ENVIRONMENT, self.env))
+            done = self.report.predictions + s.repetitions
             env_q.put("UI", start)
+            # stopped as soon as the control law has seen every repetition (as a user
+            # stops when the last one has played), at the latest after play_s: the next
+            # repetition has barely begun, so the ramp down holds little of it
             end = time.monotonic() + play_s
-            while time.monotonic() < end:
-                time.sleep(0.2)
+            while time.monotonic() < end and self.report.predictions < done:
+                time.sleep(0.1)
                 self._check()
             self._mark(f"iteration {i + 1}: stop control")
             env_q.put("UI", stop)
@@ -566,7 +575,7 @@ class HeadlessTransient(HeadlessRandom):
         if not s.control_law:
             from quatd_rattlesnake import transient_law
 
-            script, function = transient_law.__file__, "closed_loop_transient"
+            script, function = transient_law.__file__, "closed_loop_transient_generator"
         md = TransientMetadata(
             len(channels), s.sample_rate, s.reference(), s.ramp_s, script, function,
             s.control_law_type, s.control_parameters, ch.control_indices, ch.drive_indices,

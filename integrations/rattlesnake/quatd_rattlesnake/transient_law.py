@@ -72,3 +72,37 @@ def closed_loop_transient(sample_rate, control_signal, frequency_spacing, frf,
     if output_oversample > 1:
         drive = np.repeat(drive, output_oversample, axis=-1)
     return drive
+
+
+#: a repetition whose measured drive is further than this (relative RMS) from every drive
+#: the law gave is not used: it was not played whole (a repetition cut by a stop and its
+#: ramp down, which 3.0.2 may still find in the acquired data and align)
+PLAYED_WHOLE = 0.05
+
+
+def closed_loop_transient_generator():
+    """Rattlesnake generator control law (type 1), the one the headless run uses: prime
+    with ``next``, then ``send`` the 15-tuple Rattlesnake 3.0.2 sends (the function's
+    arguments, in order); yields each next drive.  ``closed_loop_transient``, with one
+    guard: it corrects only from a repetition in which one of the drives it gave was
+    played whole (``PLAYED_WHOLE``); from any other it gives its last drive again.
+    Without it, a repetition found in the ramp down after a stop (a few seconds of the
+    drive, then zeros) was taken as the response to the whole drive, and the next start
+    played a drive 90-120 % RMS off the reference."""
+    given: list[np.ndarray] = []
+    drive = None
+    while True:
+        args = yield drive
+        (_rate, _ref, _df, _frf, *_rest, oversample, _extra, last_excitation,
+         _last_response) = args
+        if last_excitation is not None and given:
+            x = np.asarray(last_excitation, dtype=float)
+            step = max(int(oversample), 1)
+            off = min(np.sqrt(np.mean((x - d[:, ::step]) ** 2) / np.mean(d[:, ::step] ** 2))
+                      if d[:, ::step].shape == x.shape else np.inf for d in given)
+            if not off < PLAYED_WHOLE:
+                print(f"quatd-rattlesnake transient law: a repetition played {100 * off:.0f} "
+                      "% off every drive given (not whole): not used", flush=True)
+                continue
+        drive = closed_loop_transient(*args)
+        given = [*given[-3:], np.asarray(drive, dtype=float)]

@@ -52,6 +52,36 @@ def test_transient_law_reproduces_the_reference_and_corrects_itself():
     assert np.all(e2 < 0.7 * e1), (e1, e2)
 
 
+def test_transient_generator_corrects_only_from_repetitions_played_whole():
+    """The law Rattlesnake runs: a repetition found in a stop's ramp down (part of the
+    drive, then zeros; or the drive ramped down over its last second) is not used; one
+    played whole is."""
+    from quatd_rattlesnake.transient_law import (
+        closed_loop_transient,
+        closed_loop_transient_generator,
+    )
+
+    s = TransientSettings()
+    ref = s.reference()
+    df = s.sample_rate / s.samples_per_frame
+    frf = plant_frf(np.arange(s.samples_per_frame // 2 + 1) * df)
+    args = (s.sample_rate, ref, df, frf, None, None, None, None, None, 24, 24, 1, "0.7")
+    g = closed_loop_transient_generator()
+    next(g)
+    d1 = g.send((*args, None, None))
+    np.testing.assert_allclose(d1, closed_loop_transient(*args, None, None))
+    y1 = respond(d1)
+    cut = d1.copy()
+    cut[:, cut.shape[1] // 3:] = 0.0          # a third of it, then the stop
+    fade = d1 * np.clip((d1.shape[1] - np.arange(d1.shape[1])) / s.sample_rate, 0, 1)
+    for partial in (cut, fade):               # the stop's ramp down, from 1 s before the end
+        assert g.send((*args, partial, respond(partial))) is d1
+    d2 = g.send((*args, d1, y1))              # played whole: corrected
+    np.testing.assert_allclose(d2, closed_loop_transient(*args, d1, y1))
+    # a later repetition of the same start (d1 still playing after d2 was given): used
+    assert g.send((*args, d1, y1)) is not d2
+
+
 def test_random_law_gives_the_specification_through_its_model():
     from quatd_rattlesnake.control_law import closed_loop_pseudoinverse
 

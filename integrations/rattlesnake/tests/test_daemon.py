@@ -3,6 +3,11 @@ take quatd's world-frame stream by sample number; against the plant's truth."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import textwrap
 import time
 
 import numpy as np
@@ -116,3 +121,95 @@ def test_lost_samples_are_nan_flagged_and_counted(daemon, channels):
     assert np.abs(world[1:] - truth[1:, None]).max() < 2e-3 * plain
     reader.close()
     out.close()
+
+
+STOPPED = textwrap.dedent("""
+    import multiprocessing as mp, queue, sys, time
+    from pathlib import Path
+    import numpy as np
+    from quatd_rattlesnake import daemon, hardware, hooks
+    from quatd_rattlesnake.closedloop import start_quatd, stop_quatd, write_files
+    from quatd_rattlesnake.config import WayConfig
+    from quatd_rattlesnake.headless import Channels, RandomSettings
+    out = Path(sys.argv[1])
+    files = write_files("daemon", out, RandomSettings())
+    q = start_quatd(files["quatd"], out)
+    hooks.install(5, daemon.wrap(hardware.PlantAcquisition, WayConfig.load(files["way"])),
+                  hardware.PlantOutput)
+    from rattlesnake.components import acquisition_process, ControlTypes
+    from rattlesnake.components.utilities import (QueueContainer, VerboseMessageQueue,
+                                                  DataAcquisitionParameters,
+                                                  GlobalCommands as G)
+    log = mp.Queue()
+    v = lambda name: VerboseMessageQueue(log, name)
+    env = "Random"
+    qc = QueueContainer(v("c"), v("a"), v("o"), v("s"), log, mp.Queue(), mp.Queue(),
+                        mp.Queue(), {env: v("e")}, {env: mp.Queue()}, {env: mp.Queue()})
+    active = mp.Value("i", 0)
+    proc = mp.Process(target=acquisition_process,
+                      args=(qc, [[ControlTypes.RANDOM, env]], active))
+    proc.start()
+    chans = Channels().table()
+    daq = DataAcquisitionParameters(chans, 256, 128, 128, 5, str(files["plant"]), [env],
+                                    np.ones((len(chans), 1), dtype=bool), 1, 1)
+    qc.acquisition_command_queue.put("UI", (G.INITIALIZE_DATA_ACQUISITION,
+                                            (daq, {env: list(range(len(chans)))})))
+    qc.input_output_sync_queue.put((None, True))       # the output says it has started
+    qc.acquisition_command_queue.put("UI", (G.RUN_HARDWARE, None))
+    frames, error, stopped = 0, None, None
+    end = time.monotonic() + 40
+    while error is None and time.monotonic() < end:
+        try:
+            key, data = qc.gui_update_queue.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        if key == "monitor":
+            frames += 1
+            if frames == 3:            # the daemon stops in the middle of the run
+                stop_quatd(q)
+                stopped = time.monotonic()
+        elif key == "error":
+            error = data
+    print("FRAMES", frames)
+    print("AFTER", f"{time.monotonic() - stopped:.2f}" if stopped and error else "never")
+    print("DIALOG", repr(error))
+    qc.acquisition_command_queue.put("UI", (G.STOP_HARDWARE, None))
+    qc.acquisition_command_queue.put("UI", (G.QUIT, None))
+    proc.join(20)
+    print("EXIT", proc.exitcode)
+    lines = []
+    while True:
+        try:
+            lines.append(log.get(timeout=0.5))
+        except queue.Empty:
+            break
+    Path(out / "Rattlesnake.log").write_text("".join(lines))
+""")
+
+
+def test_a_stopped_daemon_is_an_error_in_rattlesnakes_log(tmp_path):
+    """In Rattlesnake's own acquisition process (forked as its GUI forks it): quatd run
+    stops mid-run; within timeout_s Rattlesnake logs the reader's error (and sends its
+    error dialog), and the process still ends on QUIT: no hang."""
+    script = tmp_path / "stopped.py"
+    script.write_text(STOPPED)
+    p = subprocess.Popen([sys.executable, str(script), str(tmp_path / "run")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True,
+                         env={**os.environ, "QT_QPA_PLATFORM": "offscreen"})
+    try:
+        out, err = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    assert p.returncode == 0, (out, err[-3000:])
+    got = dict(x.split(" ", 1) for x in out.splitlines() if x[:1].isupper() and " " in x)
+    cfg = WayConfig.load(tmp_path / "run" / "rattlesnake.toml")
+    assert int(got["FRAMES"]) >= 3 and got["EXIT"] == "0", out
+    # the frame under way when quatd stopped waits at most timeout_s (and one frame)
+    assert float(got["AFTER"]) < cfg.timeout_s + 1.5, out
+    assert "is `quatd run` running" in got["DIALOG"], out
+    log = (tmp_path / "run" / "Rattlesnake.log").read_text()
+    said = "DaemonError: quatd-rattlesnake: no data from quatd at 127.0.0.1:"
+    assert "ERROR" in log and said in log, log[-3000:]
