@@ -249,10 +249,9 @@ def read_body_block(buf, size, sensors, seq, t, angles, data4, data8, info, tabl
 
 
 @nb.njit(cache=True, nogil=True)
-def read_block_into(buf, size, sensors, seq_b, t_b, angles_b, data4_b, data8_b, info, table,
-                    table_len, units, rate, seq, t, angles, data4, data8, to_units, scale,
-                    next_seq, row, b_seq, b_t, b_recv, b_accel, b_angles, recv_ns,
-                    held):  # pragma: no cover - compiled
+def read_block_into(buf, size, sensors, info, table, table_len, units, rate, seq, t, angles,
+                    data4, data8, to_units, scale, next_seq, row, b_seq, b_t, b_recv, b_accel,
+                    b_angles, recv_ns, held):  # pragma: no cover - compiled
     """``read_body_block``, then, when its samples are the next in sequence (``next_seq``
     on), all with finite times, and fit the block from ``row``, written into the block's
     rows as ``copy_rows`` writes them (accelerations as they are in the block's dtype,
@@ -260,8 +259,11 @@ def read_block_into(buf, size, sensors, seq_b, t_b, angles_b, data4_b, data8_b, 
     sample's angles in radians.  Returns the samples written; 0 when the datagram was read
     but is not that case (the staged arrays hold it, angles already times ``to_units``:
     the general path takes them), -1 when it was not read (``wire.decode``)."""
-    if read_body_block(buf, size, sensors, seq_b, t_b, angles_b, data4_b, data8_b, info,
-                       table, table_len, units, rate) != OK:
+    # the staging arrays' bytes, viewed here: each array argument costs its unboxing
+    if read_body_block(buf, size, sensors, seq.view(np.uint8), t.view(np.uint8),
+                       angles.reshape(-1).view(np.uint8), data4.reshape(-1).view(np.uint8),
+                       data8.reshape(-1).view(np.uint8), info, table, table_len, units,
+                       rate) != OK:
         return -1
     n = info[INFO_N]
     if to_units != 1.0:
@@ -334,7 +336,7 @@ class BodyBlockReader:
         """Load ``read_into`` for ``block``'s types (every block of a pool has them)."""
         #: the last sample's angles, radians, after a ``read_into`` that wrote
         self.held = np.zeros(3)
-        args = (buf, 0, self.sensors, *self._bytes, self.info, self.table, self.table_len,
+        args = (buf, 0, self.sensors, self.info, self.table, self.table_len,
                 self.units, self.rate, self.seq, self.t, self.angles, self.data4, self.data8,
                 1.0, 1.0, 0, 0, block.seq, block.t, block.recv_ns, block.accel, block.angles,
                 0, self.held)
@@ -345,7 +347,7 @@ class BodyBlockReader:
                   scale: float, recv_ns: int) -> int:
         """``read_block_into`` for ``block`` from row ``block.n`` (after ``bind_into``):
         the samples written, 0 (read: ``staged()`` has them) or -1 (not read)."""
-        return self._into(buf, size, self.sensors, *self._bytes, self.info, self.table,
+        return self._into(buf, size, self.sensors, self.info, self.table,
                           self.table_len, self.units, self.rate, self.seq, self.t,
                           self.angles, self.data4, self.data8, to_units, scale, next_seq,
                           block.n, block.seq, block.t, block.recv_ns, block.accel,
