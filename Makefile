@@ -19,7 +19,7 @@ demo: $(STAMP)
 # browsers rather than computing, so more workers than cores keep both cores busy
 JOBS ?= 4
 test: $(STAMP)
-	$(PY) -m pytest -n $(JOBS)
+	$(PY) -m pytest -n $(JOBS) --durations=25
 
 # the inner loop: the in-process unit tests (no daemon, server or fresh interpreter, no
 # sweep that computes for long)
