@@ -204,7 +204,8 @@ def _instrument_can(tr: Tracer) -> None:
 
     for name in ("recv_raw", "datagram"):
         tr.patch(mmsg.BatchReceiver, name, "recv: python")
-    tr.patch(mmsg.BatchSender, "send", "send: python")
+    if hasattr(mmsg, "BatchSender"):  # absent before the batched sends
+        tr.patch(mmsg.BatchSender, "send", "send: python")
     for name in ("send", "_writers", "_bind", "_flag", "send_fast", "_send_batch"):
         tr.patch(can_sink.CanSink, name, "sink: python")
     tr.patch(layout.FrameEncoder, "encode_block", "encode: python")
