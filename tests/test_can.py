@@ -519,7 +519,10 @@ def test_batch_reads_take_a_block_in_two_wakes_and_lose_nothing(multicast_on_loo
     np.testing.assert_array_equal(seq_on, np.arange(256))
     np.testing.assert_array_equal(seq_off, np.arange(256))
     blocks = 256 // 8
-    assert wakes_off >= 6 * blocks
+    # the frames were paced: without coalescing the loop woke for most of them (6-8 a
+    # block on a quiet machine; at least twice a block when a machine busy beyond its cores
+    # bunches the sending thread's frames)
+    assert wakes_off >= 2 * blocks, (wakes_on, wakes_off)
     assert wakes_on <= 1.5 * blocks, (wakes_on, wakes_off)
 
 

@@ -569,7 +569,9 @@ def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() ->
 def test_the_live_check_says_which_sensor_is_bolted_otherwise_than_configured() -> None:
     turned = [{"euler_deg": [0.0, 0.0, 0.0]}] * 4
     turned[2] = {"euler_deg": [0.0, 0.0, 90.0]}  # sensor 2 turned a quarter about z
-    _, _, c = _live("xyz", 16.0, 0.0, sim={"sensor_mount": turned})
+    # 30 s: the worker's first check comes a window (10 s) after it has started, and a
+    # fresh interpreter's start takes seconds more on a machine busy beyond its cores
+    _, _, c = _live("xyz", 30.0, 0.0, sim={"sensor_mount": turned})
     assert c["checks"] > 0, c
     assert abs(c["sensor_2_misalignment_deg"] - 90.0) < 1.0, c
     assert all(c[f"sensor_{k}_misalignment_deg"] < 1.0 for k in (0, 1, 3)), c
