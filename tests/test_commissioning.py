@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -505,9 +506,10 @@ def test_the_scoring_kernel_is_the_checks_written_out_in_numpy() -> None:
 # -- the live convention check -----------------------------------------------------------
 
 def _live(order: str, seconds: float, still_s: float, sim: dict | None = None,
-          **check: object):
+          until=None, **check: object):
     """A real-time sim whose controller uses order xyz, corrected with ``order``, the
-    convention check on: the pipeline's published arrays and the check's counters."""
+    convention check on: the pipeline's published arrays and the check's counters.
+    ``until``: stop as soon as it holds for the check's counters (within ``seconds``)."""
     from quatd.stream.config import validate
     from quatd.stream.pipeline import Pipeline
 
@@ -527,7 +529,14 @@ def _live(order: str, seconds: float, still_s: float, sim: dict | None = None,
     p = Pipeline.from_config(cfg, opts)
     p.open()
     try:
-        p.run(max_seconds=seconds + 30)
+        if until is None:
+            p.run(max_seconds=seconds + 30)
+        else:
+            end = time.monotonic() + seconds
+            while not p.finished and time.monotonic() < end and not until(
+                    p.stages[1].counters):
+                p.step(0.05)
+            p.flush()
     finally:
         p.close()
     out = p.sinks[0].arrays()
@@ -569,9 +578,10 @@ def test_the_right_order_never_raises_it_and_a_still_table_gives_no_verdict() ->
 def test_the_live_check_says_which_sensor_is_bolted_otherwise_than_configured() -> None:
     turned = [{"euler_deg": [0.0, 0.0, 0.0]}] * 4
     turned[2] = {"euler_deg": [0.0, 0.0, 90.0]}  # sensor 2 turned a quarter about z
-    # 30 s: the worker's first check comes a window (10 s) after it has started, and a
-    # fresh interpreter's start takes seconds more on a machine busy beyond its cores
-    _, _, c = _live("xyz", 30.0, 0.0, sim={"sensor_mount": turned})
+    # until every sensor's mounting is found (every 4th check finds them; the first check
+    # comes a window after the worker started, later on a machine busy beyond its cores)
+    _, _, c = _live("xyz", 90.0, 0.0, sim={"sensor_mount": turned}, until=lambda c: all(
+        c.get(f"sensor_{k}_misalignment_deg", -1.0) >= 0 for k in range(4)))
     assert c["checks"] > 0, c
     assert abs(c["sensor_2_misalignment_deg"] - 90.0) < 1.0, c
     assert all(c[f"sensor_{k}_misalignment_deg"] < 1.0 for k in (0, 1, 3)), c

@@ -118,6 +118,11 @@ class Checker:
         except ValueError as exc:
             return self._no_verdict("no-check", str(exc))
         self.checks += 1
+        # the mountings every SENSORS_EVERY checks, with the configured convention, whatever
+        # the verdict (a sensor turned on the table can itself keep the window undecided):
+        # a bolt does not turn by itself often
+        if self.checks % SENSORS_EVERY == 1:
+            self.sensor_state = self.sensors(vectors, angles)
         mine = next(c for c in res.ranking if c.spelling == self.configured.spelling)
         agree = any(c.spelling == mine.spelling for c in res.tied)
         if agree and len(res.tied) > 1:  # not told apart from the others: not a pass
@@ -126,7 +131,7 @@ class Checker:
                 "undecided", f"{' + '.join(res.checks)} check: the configured "
                 f"{mine.spelling} is among {len(res.tied)} conventions the window cannot "
                 "tell apart", misfit=mine.score, convention_health=1.0 / mine.score,
-                separation=mine.separation, best=res.best.spelling)
+                separation=mine.separation, best=res.best.spelling, **self.sensor_state)
         if agree:
             self.passes, self.fails = self.passes + 1, 0
             if self.suspect and self.passes >= self.clear_after:
@@ -141,9 +146,6 @@ class Checker:
             reason = (f"{' + '.join(res.checks)} check: the configured {mine.spelling} "
                       f"misfits {mine.score:.3g} times {res.best.spelling} "
                       f"({mine.separation:.1f} standard errors)")
-        # the mountings every SENSORS_EVERY checks: a bolt does not turn by itself often
-        if self.checks % SENSORS_EVERY == 1:
-            self.sensor_state = self.sensors(vectors, angles)
         return self._answer("suspect" if self.suspect else "ok", reason, misfit=mine.score,
                             convention_health=1.0 / mine.score,
                             separation=mine.separation, best=res.best.spelling,
