@@ -66,14 +66,16 @@ def test_can_fd_block_path_keeps_nothing(multicast_on_loopback):
         for _ in range(6):
             p.step(0.0)
 
+    # 800 blocks: one Python float (24 bytes) kept a block would be 19 KiB, past SLACK (the
+    # sender's python-can frames under tracemalloc make every block cost ~40 ms here)
     try:
-        grown = _grown(step, 100, 2000)
-        assert p.sources[0].counters["fast_frames"] > 1900 * block
-        assert p.counters.blocks >= 2100
+        grown = _grown(step, 100, 800)
+        assert p.sources[0].counters["fast_frames"] > 750 * block
+        assert p.counters.blocks >= 900
     finally:
         p.close()
         tx.shutdown()
-    assert grown < SLACK, f"{grown} bytes kept over 2000 blocks"
+    assert grown < SLACK, f"{grown} bytes kept over 800 blocks"
 
 
 @pytest.mark.slow
