@@ -106,6 +106,19 @@ class QuatdProcess:
             self._logf.close()
 
 
+def helpers(pid: int, module: str) -> dict[int, int]:
+    """The daemon ``pid``'s children running ``python -m module``: {child pid: the thread
+    (task id) that started it} (the kernel keeps children per thread)."""
+    found = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(OSError):
+            for child in (task / "children").read_text().split():
+                cmd = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+                if module.encode() in cmd:
+                    found[int(child)] = int(task.name)
+    return found
+
+
 def sim_config(sink_address: str, rate: float = 1024, block: int = 16,
                assembler: str = "", **sim: object) -> str:
     """A table fed by the in-daemon simulator (real time), publishing over UDP."""

@@ -103,9 +103,10 @@ def test_status_bits_are_distinct():
 
 
 def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 1024.0):
-    """Send ``n`` one-sample datagrams (``pattern`` "paced" at ``rate``, or "burst": a
-    block's 8 at once) to an in-process UDP-source pipeline; returns (steps that had input
-    or slept, output seq, the pipeline's latency histogram, the steps that slept)."""
+    """Send ``n`` one-sample datagrams (``pattern`` "paced" at ``rate`` from a thread, or
+    "burst": a block's 8 at once, then the loop steps until they are out) to an in-process
+    UDP-source pipeline; returns (steps that had input or slept, output seq, the pipeline's
+    latency histogram, the steps that slept)."""
     import socket
     import threading
 
@@ -122,27 +123,42 @@ def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 102
     host, port = p.sources[0].bound.rsplit(":", 1)
     enc = wire.Encoder("t", rate, "xyz", "g", 1, "float64", frame="body", with_angles=True)
 
-    def send() -> None:
-        b = Block(1, 1)
-        b.n = 1
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-            t0 = time.perf_counter()
-            for s in range(n):
-                due = t0 + (s if pattern == "paced" else s - s % 8) / rate
-                while (wait := due - time.perf_counter()) > 0:
-                    time.sleep(wait)
-                b.seq[0] = s
-                b.accel[0, 0] = (0.0, 0.0, 1.0)
-                tx.sendto(enc.encode(b), (host, int(port)))
+    b = Block(1, 1)
+    b.n = 1
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
-    th = threading.Thread(target=send)
-    th.start()
+    def datagram(s: int) -> bytes:
+        b.seq[0] = s
+        b.accel[0, 0] = (0.0, 0.0, 1.0)
+        return enc.encode(b)
+
+    def send() -> None:
+        t0 = time.perf_counter()
+        for s in range(n):
+            while (wait := t0 + s / rate - time.perf_counter()) > 0:
+                time.sleep(wait)
+            tx.sendto(datagram(s), (host, int(port)))
+
     wakes = slept = 0
     deadline = time.monotonic() + 20
-    while p.counters.samples_out < n and time.monotonic() < deadline:
-        wakes += p.step(0.05) > 0 or p.wake.slept
-        slept += p.wake.slept
-    th.join()
+    if pattern == "burst":
+        # a block's 8 sent by this thread before the loop steps: the loop meets them all
+        # at once whatever the machine's load (a sending thread preempted mid-burst for
+        # half a block would make a burst look paced)
+        for first in range(0, n, 8):
+            for s in range(first, first + 8):
+                tx.sendto(datagram(s), (host, int(port)))
+            while p.counters.samples_out < first + 8 and time.monotonic() < deadline:
+                wakes += p.step(0.05) > 0 or p.wake.slept
+                slept += p.wake.slept
+    else:
+        th = threading.Thread(target=send)
+        th.start()
+        while p.counters.samples_out < n and time.monotonic() < deadline:
+            wakes += p.step(0.05) > 0 or p.wake.slept
+            slept += p.wake.slept
+        th.join()
+    tx.close()
     p.close()
     return wakes, p.sinks[0].arrays()["seq"], p.latency_hist, slept
 
@@ -164,9 +180,7 @@ def test_coalescing_never_sleeps_on_bursts():
     wakes, seq, _, slept = _paced_udp_run(True, "burst")
     np.testing.assert_array_equal(seq, np.arange(256))
     assert slept == 0
-    # a burst the sending thread is preempted in the middle of (a machine busy beyond its
-    # cores) takes a wake more, never a sleep
-    assert wakes <= 3 * (256 // 8), wakes
+    assert wakes <= 2 * (256 // 8), wakes
 
 
 def test_coalesce_schedule_rules(monkeypatch):

@@ -20,7 +20,7 @@ from quatd.cli import main
 from quatd.stream.config import validate
 from quatd.stream.pipeline import Pipeline
 from quatd.stream.status import Status
-from tests.faults import ROOT, QuatdProcess, sim_config
+from tests.faults import ROOT, QuatdProcess, helpers, sim_config
 from tests.helpers import run_config
 
 
@@ -201,6 +201,8 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
             time.sleep(0.1)
         snap = q.wait_for(lambda s: s["sinks"][1]["samples"] > 4000, timeout=60)
         sent = snap["sinks"][1]["samples"]
+        writers = set(helpers(proc.pid, "quatd.drivers.record.writer"))
+        assert writers, "no record writer under the daemon"
         if sig == signal.SIGTERM:
             os.killpg(proc.pid, sig)  # the whole group, as systemd stops a service
         else:
@@ -210,15 +212,12 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    end = time.monotonic() + 20  # the writer, after a SIGKILL of the daemon, finishes alone
-    while time.monotonic() < end:
-        try:
-            ds = xr.open_zarr(out, consolidated=False)
-            if ds.sizes["time"] >= sent:
-                break
-        except Exception:
-            pass
-        time.sleep(0.2)
+    # the writer, after a SIGKILL of the daemon, writes what its socket still holds and
+    # exits alone (at niceness 10 on a machine busy beyond its cores: tens of seconds)
+    end = time.monotonic() + 120
+    while any(Path(f"/proc/{w}").exists() for w in writers) and time.monotonic() < end:
+        time.sleep(0.1)
+    assert not any(Path(f"/proc/{w}").exists() for w in writers), "the writer never ended"
     ds = xr.open_zarr(out, consolidated=False)
     seq = ds["seq"].values
     assert ds.sizes["time"] >= sent > 4000

@@ -34,7 +34,7 @@ import xarray as xr
 
 from quatd.client import Subscriber
 from quatd.stream.status import Status
-from tests.faults import ROOT, QuatdProcess, sim_config
+from tests.faults import ROOT, QuatdProcess, helpers, sim_config
 
 pytestmark = pytest.mark.process
 
@@ -44,19 +44,6 @@ SUSPECT = int(Status.CONVENTION_SUSPECT)
 
 
 # -- helpers ------------------------------------------------------------------------------
-
-def helpers(pid: int, module: str) -> dict[int, int]:
-    """The daemon ``pid``'s children running ``python -m module``: {child pid: the thread
-    (task id) that started it} (the kernel keeps children per thread)."""
-    found = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        with contextlib.suppress(OSError):
-            for child in (task / "children").read_text().split():
-                cmd = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
-                if module.encode() in cmd:
-                    found[int(child)] = int(task.name)
-    return found
-
 
 def wait_helper(pid: int, module: str, other_than: set[int] = frozenset(),
                 timeout: float = 60.0) -> tuple[int, int]:
