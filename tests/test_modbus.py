@@ -582,6 +582,11 @@ cfg, opts = validate({"table": {"sensors": k, "sample_rate_hz": rate, "block_siz
 p = Pipeline.from_config(cfg, opts)
 p.open()
 before = signatures()
+# the first poll learns where the controller's writer is (what it held before is never
+# published): poll once before the controller writes, or every block waits for the next
+end = time.monotonic() + 5
+while not p.sources[0].counters.get("polls") and time.monotonic() < end:
+    p.step(0.005)
 for s0 in range(0, 96, 8):
     seq = np.arange(s0, s0 + 8)
     ctl.push(seq, np.full((8, k, 3), 0.1), np.zeros((8, 3)))
@@ -589,7 +594,7 @@ for s0 in range(0, 96, 8):
     while p.counters.samples_out < s0 + 8 and time.monotonic() < end:
         p.step(0.005)
     ctl.pull()
-assert p.counters.samples_out >= 80, p.counters
+assert p.counters.samples_out == 96, p.counters
 p.close()
 ctl.close()
 print({k: v - before[k] for k, v in signatures().items() if v != before[k]})
