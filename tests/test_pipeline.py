@@ -106,7 +106,8 @@ def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 102
     """Send ``n`` one-sample datagrams (``pattern`` "paced" at ``rate`` from a thread, or
     "burst": a block's 8 at once, then the loop steps until they are out) to an in-process
     UDP-source pipeline; returns (steps that had input or slept, output seq, the pipeline's
-    latency histogram, the steps that slept)."""
+    latency histogram, the steps that slept (burst: after a block the loop read at once),
+    burst: the blocks the loop read at once)."""
     import socket
     import threading
 
@@ -139,18 +140,25 @@ def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 102
                 time.sleep(wait)
             tx.sendto(datagram(s), (host, int(port)))
 
-    wakes = slept = 0
+    wakes = slept = read_at_once = 0
     deadline = time.monotonic() + 20
     if pattern == "burst":
-        # a block's 8 sent by this thread before the loop steps: the loop meets them all
-        # at once whatever the machine's load (a sending thread preempted mid-burst for
-        # half a block would make a burst look paced)
+        # a block's 8 sent by this thread before the loop steps.  The policy judges a block
+        # by when the loop read its readings: one it read at once (within half a block, as
+        # timed here) must not be slept after; the loop preempted for half a block while
+        # reading (a machine busy beyond its cores) makes a burst look paced, and a sleep
+        # after it is the policy's rule, not counted
+        half_ns = 0.5 * 7 * 1e9 / rate
+        at_once = True  # the block before was read at once (none before the first)
         for first in range(0, n, 8):
             for s in range(first, first + 8):
                 tx.sendto(datagram(s), (host, int(port)))
+            t0 = time.monotonic_ns()
             while p.counters.samples_out < first + 8 and time.monotonic() < deadline:
                 wakes += p.step(0.05) > 0 or p.wake.slept
-                slept += p.wake.slept
+                slept += p.wake.slept and at_once
+            at_once = time.monotonic_ns() - t0 < half_ns
+            read_at_once += at_once
     else:
         th = threading.Thread(target=send)
         th.start()
@@ -160,12 +168,12 @@ def _paced_udp_run(coalesce: bool, pattern: str, n: int = 256, rate: float = 102
         th.join()
     tx.close()
     p.close()
-    return wakes, p.sinks[0].arrays()["seq"], p.latency_hist, slept
+    return wakes, p.sinks[0].arrays()["seq"], p.latency_hist, slept, read_at_once
 
 
 def test_coalescing_wakes_about_twice_per_block_and_loses_nothing():
-    wakes_on, seq_on, _, _ = _paced_udp_run(True, "paced")
-    wakes_off, seq_off, _, _ = _paced_udp_run(False, "paced")
+    wakes_on, seq_on, *_ = _paced_udp_run(True, "paced")
+    wakes_off, seq_off, *_ = _paced_udp_run(False, "paced")
     np.testing.assert_array_equal(seq_on, np.arange(256))
     np.testing.assert_array_equal(seq_off, np.arange(256))
     blocks = 256 // 8
@@ -177,9 +185,10 @@ def test_coalescing_wakes_about_twice_per_block_and_loses_nothing():
 
 def test_coalescing_never_sleeps_on_bursts():
     """A block's readings arriving together are not paced: no sleep, one wake per block."""
-    wakes, seq, _, slept = _paced_udp_run(True, "burst")
+    wakes, seq, _, slept, at_once = _paced_udp_run(True, "burst")
     np.testing.assert_array_equal(seq, np.arange(256))
     assert slept == 0
+    assert at_once >= 256 // 8 // 2, at_once  # the claim was tried on most blocks
     assert wakes <= 2 * (256 // 8), wakes
 
 

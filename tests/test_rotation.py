@@ -426,8 +426,15 @@ def test_the_public_api_releases_the_gil_and_the_pipeline_kernel_keeps_it():
     try:
         gap, took = longest_pause(lambda: quatd.correct(v, ang, out=out))
         assert gap < 0.5 * took, (gap, took)
+        # the kernel's own time, alone: the worker's call also waits for the CPU and the
+        # GIL before the kernel starts, which a machine busy beyond its cores lengthens
+        alone = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            kernel.correct_block(ang, v, out, status, n, plan, scratch)
+            alone.append(time.perf_counter() - t0)
         gap, took = longest_pause(
             lambda: kernel.correct_block(ang, v, out, status, n, plan, scratch))
-        assert gap >= 0.8 * took, (gap, took)
+        assert gap >= 0.8 * min(alone), (gap, took, alone)
     finally:
         sys.setswitchinterval(interval)
