@@ -313,13 +313,18 @@ def test_slow_consumer_never_slows_the_pipeline(tmp_path):
         a = q.status()["counters"]["samples_out"]
         time.sleep(2.0)
         snap = q.status()
-        while stuck.recv(timeout=0) is not None:  # what fitted in its buffer
-            pass
+        drained = []  # what fitted in its buffer, and what came meanwhile
+        while len(drained) < 10_000 and (m := stuck.recv(timeout=0)) is not None:
+            drained.append(m)
         late = stuck.recv(timeout=2.0)
     rate = (snap["counters"]["samples_out"] - a) / 2.0
     assert rate > 1500  # keeps real time (2048 Hz) although nobody reads
     assert snap["sinks"][0]["sent"] >= snap["counters"]["blocks"] - 1
-    assert late is not None and late.missed_before > 100
+    assert late is not None  # still sending
+    # the first block after the buffer's carries the gap: read while draining when it came
+    # before the buffer was empty (a slow drain on a busy machine), else the late one
+    gaps = [m.missed_before for m in [*drained, late]]
+    assert max(gaps) > 100, gaps
 
 
 def test_sigkill_then_restart(tmp_path):
