@@ -317,8 +317,6 @@ class RecordSink(Sink):
     def close(self) -> None:
         """Let the writer write what it holds and wait for its last acknowledgement
         (``close_timeout_s``); rows it never acknowledged are counted ``lost``."""
-        # no writer at the end (it died, none started since): the store may need tidying
-        gone = self.helper is not None and self.sock is None
         left = self.helper.close(self.options.close_timeout_s) if self.helper else None
         self.helper = None
         if left is not None:
@@ -344,12 +342,15 @@ class RecordSink(Sink):
             if self.proc is not None:
                 self.proc.reap(self.options.close_timeout_s)
             self.proc = None
-        if gone and not self.finished:
+        # the last writer never said it was done (it died, none started since; or it failed
+        # writing what it held at the end, a full disk): the store may need tidying
+        if not self.finished:
             self._tidy()
 
     def _tidy(self) -> None:
-        """The last writer died without finishing (killed mid-append, a full disk) and none
-        was started since: its store may hold arrays longer than its commit, which
+        """The last writer stopped without finishing (killed mid-append, a full disk, at the
+        end or before it with none started since): its store may hold arrays longer than
+        its commit, which
         quatd's readers cut back but other Zarr readers (``xarray.open_zarr``) refuse.  A
         writer opened on the store cuts them back to the commit as it opens (and
         consolidates as it closes); it is given no rows."""

@@ -7,15 +7,15 @@ committed (int64) once it is open (or with the reason it cannot be); then messag
 store each time the chunk is full.
 
 Every chunk committed (its rows in every array and the store's ``rows`` attribute set) is
-acknowledged on the socket: ``R`` and the rows this writer has committed so far (int64),
-so the sink always knows which of the rows it handed over are on disk, and counts the
-rest as lost if this process dies.  At end of file (the daemon closed its end, or died:
-then the kernel reports ``ECONNRESET`` once, before the messages still queued, when our
-acknowledgements lay unread in its socket) the rows held are appended, the metadata consolidated, and ``D`` with the final count is
-answered.  A write that fails (a full disk, a store gone read-only) is answered ``E`` and
-the reason in one line, and the writer exits 3 without a traceback: the sink says it, and
-counts the rows not committed.  SIGTERM and SIGINT are ignored: the daemon says when to
-stop, by closing.
+acknowledged on the socket: ``R`` and the rows this writer has committed so far (int64), so
+the sink always knows which of the rows it handed over are on disk, and counts the rest as
+lost if this process dies.  At end of file (the daemon closed its end, or died: then the
+kernel reports ``ECONNRESET`` once, before the messages still queued, when our
+acknowledgements lay unread in its socket) the rows held are appended, the metadata
+consolidated, and ``D`` with the final count is answered.  A write that fails (a full disk,
+a store gone read-only) is answered ``E`` and the reason in one line, and the writer exits
+3 without a traceback: the sink says it, and counts the rows not committed.  SIGTERM and
+SIGINT are ignored: the daemon says when to stop, by closing.
 """
 
 from __future__ import annotations
