@@ -317,6 +317,7 @@ class RecordSink(Sink):
     def close(self) -> None:
         """Let the writer write what it holds and wait for its last acknowledgement
         (``close_timeout_s``); rows it never acknowledged are counted ``lost``."""
+        gone = self.helper is not None and self.sock is None  # it died, none started since
         left = self.helper.close(self.options.close_timeout_s) if self.helper else None
         self.helper = None
         if left is not None:
@@ -342,9 +343,10 @@ class RecordSink(Sink):
             if self.proc is not None:
                 self.proc.reap(self.options.close_timeout_s)
             self.proc = None
-        # the last writer never said it was done (it died, none started since; or it failed
-        # writing what it held at the end, a full disk): the store may need tidying
-        if not self.finished:
+        # the last writer never said it was done and may have stopped mid-append: it died,
+        # none started since, or it failed writing what it held at the end (a full disk).
+        # A writer killed at the close timeout is not tidied after: close stays bounded
+        if not self.finished and (gone or self.failure):
             self._tidy()
 
     def _tidy(self) -> None:
