@@ -352,10 +352,9 @@ class RecordSink(Sink):
     def _tidy(self) -> None:
         """The last writer stopped without finishing (killed mid-append, a full disk, at the
         end or before it with none started since): its store may hold arrays longer than
-        its commit, which
-        quatd's readers cut back but other Zarr readers (``xarray.open_zarr``) refuse.  A
-        writer opened on the store cuts them back to the commit as it opens (and
-        consolidates as it closes); it is given no rows."""
+        its commit, which quatd's readers cut back but other Zarr readers
+        (``xarray.open_zarr``) refuse.  A writer opened on the store cuts them back to the
+        commit as it opens (and consolidates as it closes); it is given no rows."""
         try:
             proc, sock, rows = self._start()
         except (RuntimeError, OSError) as exc:
