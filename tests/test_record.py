@@ -96,6 +96,35 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path: Path) -> None:
 
 
 @pytest.mark.process
+def test_a_source_not_in_real_time_waits_for_the_writer_when_told(tmp_path: Path) -> None:
+    """``when_full = "wait"`` (what ``quatd replay --speed 0 --record`` sets): the same
+    stopped writer and tiny queue as above, resumed after 1 s; the block path waits for it
+    and every sample is recorded, none dropped (a replay on a busy machine dropped 1 472 of
+    8 192 with the real-time default)."""
+    import threading
+
+    p = _pipeline(tmp_path, queue_s=0.05, when_full="wait")
+    rec = p.sinks[1]
+    os.kill(rec.proc.pid, signal.SIGSTOP)
+    resume = threading.Timer(1.0, os.kill, (rec.proc.pid, signal.SIGCONT))
+    resume.start()
+    try:
+        t0 = time.perf_counter()
+        p.run(max_seconds=60)
+        ran = time.perf_counter() - t0
+    finally:
+        resume.cancel()
+        os.kill(rec.proc.pid, signal.SIGCONT)
+    p.close()
+    total = len(p.sinks[0].arrays()["seq"])
+    assert ran >= 0.9, ran  # it waited for the stopped writer
+    assert rec.counters["dropped"] == 0 and rec.counters["lost"] == 0, rec.counters
+    assert rec.counters["samples"] == rec.counters["recorded"] == total > 3000
+    ds = xr.open_zarr(tmp_path / "rec.zarr")
+    assert np.array_equal(ds["seq"].values, p.sinks[0].arrays()["seq"])
+
+
+@pytest.mark.process
 def test_a_writer_that_dies_is_restarted_and_appends(tmp_path: Path) -> None:
     p = _pipeline(tmp_path, sim_keys={"realtime": True, "duration_s": 1.5}, restart_s=0.01)
     rec = p.sinks[1]

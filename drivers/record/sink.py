@@ -30,8 +30,10 @@ import contextlib
 import json
 import logging
 import os
+import select
 import socket
 import struct
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
@@ -77,6 +79,10 @@ class RecordSink(Sink):
         if_exists: Literal["append", "fail", "replace"] = "append"
         #: the bounded queue to the writer, seconds of samples at the table's rate
         queue_s: float = Field(2.0, gt=0, le=60)
+        #: a full queue: the block is dropped (counted; a real-time source never waits),
+        #: or the block path waits for the writer, up to ``close_timeout_s`` (for a source
+        #: that is not real time: ``quatd replay --speed 0 --record`` sets it)
+        when_full: Literal["drop", "wait"] = "drop"
         #: seconds before a writer that died is started again (doubling, up to
         #: ``restart_max_s``, while the writers die before they commit a chunk)
         restart_s: float = Field(1.0, gt=0, le=3600)
@@ -302,8 +308,13 @@ class RecordSink(Sink):
         """Send the message of ``m`` rows; False when the writer is gone (the ``left``
         rows of the block not sent are dropped and counted)."""
         try:
-            self.sock.send(self.message)
-        except BlockingIOError:  # the writer is behind: drop, never wait
+            try:
+                self.sock.send(self.message)
+            except BlockingIOError:  # the writer is behind
+                if self.options.when_full != "wait":
+                    raise
+                self._wait_send()
+        except BlockingIOError:  # drop, never wait (or waited in vain)
             self.count("dropped", m)
             return True
         except OSError as exc:
@@ -313,6 +324,19 @@ class RecordSink(Sink):
         self.counters["samples"] += m
         self.sent += m
         return True
+
+    def _wait_send(self) -> None:
+        """``when_full = "wait"``: send the message once the writer has made room (a
+        writable socket), for at most ``close_timeout_s``; BlockingIOError after that."""
+        end = time.monotonic() + self.options.close_timeout_s
+        while (left := end - time.monotonic()) > 0:
+            if select.select([], [self.sock], [], left)[1]:
+                try:
+                    self.sock.send(self.message)
+                    return
+                except BlockingIOError:  # room for less than this message: wait again
+                    continue
+        raise BlockingIOError("the writer made no room")
 
     def close(self) -> None:
         """Let the writer write what it holds and wait for its last acknowledgement

@@ -60,10 +60,13 @@ DRAIN_MAX_S = 30.0
 
 
 def record_sink(out: str, chunk: int | None = None, if_exists: str | None = None,
-                queue_s: float | None = None) -> dict[str, Any]:
+                queue_s: float | None = None, when_full: str | None = None
+                ) -> dict[str, Any]:
     section: dict[str, Any] = {"driver": "record", "path": str(Path(out).resolve())}
     if queue_s:
         section["queue_s"] = queue_s
+    if when_full:
+        section["when_full"] = when_full
     if chunk:
         section["chunk"] = chunk
     if if_exists:
@@ -207,7 +210,9 @@ def replay(file: str, config: str, speed: float = 1.0, record_out: str | None = 
     if not path.exists():
         log.error("replay: %s: no such file", file)
         return 2
-    section = record_sink(record_out, queue_s=queue_s) if record_out else None
+    # at full speed nothing is real time: the replay waits for the writer, never drops
+    section = record_sink(record_out, queue_s=queue_s,
+                          when_full="wait" if speed == 0 else None) if record_out else None
     if not is_can_log(path):
         def swap(data: dict) -> dict:
             src = {"driver": "replay", "path": str(path), "speed": speed}
