@@ -172,7 +172,9 @@ def test_a_wrong_convention_with_1_percent_invalid_is_raised_and_a_worker_kill_k
     assert c["worker_exits"] == 1 and c["suspect"] == 1 and c["raised"] == 1, c
     assert c["checks"] >= checks + 2 and c["fails"] >= 2, c
     after = seq >= first
-    assert after.sum() > 1024 * 12, "a new worker's window was received meanwhile"
+    # the new worker's window (window_s, 10 s at 1024 Hz) came in meanwhile: a run whose
+    # restart and two checks were quick receives just over 12 s
+    assert after.sum() > 1024 * 10, "a new worker's window was received meanwhile"
     unflagged = seq[after & ((status & SUSPECT) == 0)]
     assert unflagged.size == 0, (f"{unflagged.size} samples published without "
                                  f"CONVENTION_SUSPECT after it was raised, from seq "
