@@ -119,6 +119,16 @@ def helpers(pid: int, module: str) -> dict[int, int]:
     return found
 
 
+def ended(pid: int) -> bool:
+    """The process ``pid`` has exited: gone, or a zombie its new parent has not reaped yet
+    (an orphan's reaper may be slow, or absent in a container)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] == "Z"
+
+
 def sim_config(sink_address: str, rate: float = 1024, block: int = 16,
                assembler: str = "", **sim: object) -> str:
     """A table fed by the in-daemon simulator (real time), publishing over UDP."""

@@ -20,7 +20,7 @@ from quatd.cli import main
 from quatd.stream.config import validate
 from quatd.stream.pipeline import Pipeline
 from quatd.stream.status import Status
-from tests.faults import ROOT, QuatdProcess, helpers, sim_config
+from tests.faults import ROOT, QuatdProcess, ended, helpers, sim_config
 from tests.helpers import run_config
 
 
@@ -244,9 +244,9 @@ def test_quatd_record_stopped_by_a_signal_keeps_every_sample(tmp_path: Path, sig
     # the writer, after a SIGKILL of the daemon, writes what its socket still holds and
     # exits alone (at niceness 10 on a machine busy beyond its cores: tens of seconds)
     end = time.monotonic() + 120
-    while any(Path(f"/proc/{w}").exists() for w in writers) and time.monotonic() < end:
+    while not all(ended(w) for w in writers) and time.monotonic() < end:
         time.sleep(0.1)
-    assert not any(Path(f"/proc/{w}").exists() for w in writers), "the writer never ended"
+    assert all(ended(w) for w in writers), "the writer never ended"
     ds = xr.open_zarr(out, consolidated=False)
     seq = ds["seq"].values
     assert ds.sizes["time"] >= sent > 4000
