@@ -359,7 +359,7 @@ FAST = """
 [table]
 id = "{name}"
 sensors = 4
-sample_rate_hz = 4096
+sample_rate_hz = 1024
 block_size = 8
 gravity = 1.0
 
@@ -383,14 +383,16 @@ address = "127.0.0.1:9"
 
 
 def test_helpers_are_restarted_off_the_block_path(tmp_path: Path) -> None:
-    """Two ``quatd record`` at 4096 Hz, block 8, the convention check on, side by side (the
+    """Two ``quatd record`` at 1024 Hz, block 8, the convention check on, side by side (the
     same load on both); in one a helper (the worker, the writer, in turn) is killed every
-    second for 20 s (at least 12 kills).  Every helper started again is a child of the
+    second for 12 s (at least 12 kills).  Every helper started again is a child of the
     restart thread (a task of the daemon other than its main thread: the block path never
     forks or spawns), and
     the block path's time (stages and sinks per block, the daemon's own measure) is, at
     its 99.9th percentile, what the run without kills has (a fork from the block path cost
-    8-11 ms each time)."""
+    8-11 ms each time: over ~1 700 blocks a run, a dozen such blocks would be its p99.9
+    ten times over).  ``benchmarks/helper_restarts.py`` measures the same at 4096 Hz; the
+    rate here only sets the CPU the test costs (two 4096 Hz daemons took 110 s of it)."""
     runs = {}
     procs = []
     try:
@@ -401,7 +403,7 @@ def test_helpers_are_restarted_off_the_block_path(tmp_path: Path) -> None:
             procs.append(_record(q, tmp_path / name / "rec.zarr", "--chunk", "1024"))
         pid = procs[0].pid
         for q in runs.values():
-            assert _wait(q, lambda c: c.get("recorded", c["samples"]) > 4096, 120)
+            assert _wait(q, lambda c: c.get("recorded", c["samples"]) > 1024, 120)
         first = {WORKER: helpers(pid, WORKER), WRITER: helpers(pid, WRITER)}
         assert all(len(v) == 1 and set(v.values()) == {pid} for v in first.values()), first
         seen: dict[str, set[int]] = {m: set(v) for m, v in first.items()}
@@ -411,9 +413,9 @@ def test_helpers_are_restarted_off_the_block_path(tmp_path: Path) -> None:
         kills = 0
         start = time.monotonic()
         turn = 0
-        # a kill a second (when a helper is up: a restart waits its backoff) for 20 s and
+        # a kill a second (when a helper is up: a restart waits its backoff) for 12 s and
         # until 12 kills, a minute at most
-        while (time.monotonic() - start < 20.0 or kills < 12) and (
+        while (time.monotonic() - start < 12.0 or kills < 12) and (
                 time.monotonic() - start < 60.0):
             tick = time.monotonic() + 1.0
             for module in (WORKER, WRITER)[turn % 2:] + (WORKER, WRITER)[:turn % 2]:

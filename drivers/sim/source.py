@@ -47,6 +47,9 @@ from quatd.drivers.sim.motion import Motion, elementary, quaternion_matrix, tabl
 from quatd.stream.config import Mount, Strict, TableConfig, as_tuple
 from quatd.stream.plugins import Readings, Source
 
+#: samples whose readings are computed in one go, ahead of their delivery (``_ahead``)
+AHEAD = 128
+
 
 class SimSource(Source):
     """Simulated controller streaming body-frame readings and attitude (see module doc)."""
@@ -174,6 +177,8 @@ class SimSource(Source):
         self.counter = 0
         self.next_att = 0  # attitude-rate stream index
         self.nan_left = 0
+        #: (first, end, readings) of the samples computed ahead (``_ahead``)
+        self._cache: tuple[int, int, tuple[np.ndarray, ...]] | None = None
         self.injected: dict[str, list[int]] = {k: [] for k in
                                                ("drop", "attitude_drop", "dup", "reorder",
                                                 "nan")}
@@ -300,9 +305,23 @@ class SimSource(Source):
             body = _quantize(body, o.quantize_range, o.quantize_bits)
         return seq, seq / self.rate, body, self.sent(tr["angles"])
 
+    def _ahead(self, s0: int, s1: int) -> tuple[np.ndarray, ...]:
+        """``readings(s0, s1)``, computed ``AHEAD`` samples at a time: the motion is a pure
+        function of time, and a real-time read takes one or two samples, whose truth costs
+        as many NumPy calls as a hundred's (one sample per read kept 76 % of a core busy
+        at 4096 Hz, 89 % with ``rigid`` at 1024 Hz)."""
+        c = self._cache
+        if c is None or s0 < c[0] or s1 > c[1]:
+            end = max(s1, s0 + AHEAD)
+            if self.total is not None:
+                end = max(s1, min(end, self.total))
+            c = self._cache = (s0, end, self.readings(s0, end))
+        i, j = s0 - c[0], s1 - c[0]
+        return tuple(x[i:j] for x in c[2])
+
     def _emit(self, into: Readings, s0: int, s1: int) -> int:
         o = self.options
-        seq, t, body, angles = self.readings(s0, s1)
+        seq, t, body, angles = self._ahead(s0, s1)
         self.next = s1
         if not self.faulty:
             into.samples(seq, t, body, angles)
