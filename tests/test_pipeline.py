@@ -218,3 +218,22 @@ def test_coalesce_schedule_rules(monkeypatch):
     complete(7 * period, slept=True)  # the last reading was already there after a sleep
     assert w.sleep_s(b) == 0.0
     assert WakeUps(1000.0, coalesce=False).sleep_s(b) == 0.0
+
+
+@pytest.mark.parametrize("sim", [{"realtime": True, "duration_s": 0.6},
+                                 {"realtime": False, "chunk": 7, "duration_s": 0.6},
+                                 {"realtime": False, "chunk": 300, "duration_s": 0.6}],
+                         ids=["real-time", "chunk-7", "chunk-300"])
+def test_the_simulator_delivers_its_truth_however_it_is_read(sim):
+    """The simulator computes its readings ``AHEAD`` samples at a time and delivers them
+    in whatever pieces the reads ask for: what arrives is its truth (computed here for the
+    whole run at once), every sample once and in order, across the pieces' edges."""
+    from quatd.drivers.sim.source import AHEAD
+
+    _, out, truth = run_sim(table={"sample_rate_hz": 1024.0},
+                            sim={"profile": "random", "rotation_deg": 10.0, **sim})
+    n = round(0.6 * 1024)
+    assert n > 4 * AHEAD // 2 and len(out["seq"]) == n
+    np.testing.assert_array_equal(out["seq"], np.arange(n))
+    np.testing.assert_allclose(out["accel"], truth["body"], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["angles"], truth["angles"], rtol=0, atol=1e-12)
