@@ -117,6 +117,17 @@ class _Sock:
         return getattr(self._sock, name)
 
 
+class _Epoll:
+    """The pipeline's epoll with ``poll`` timed (a ``select.epoll`` takes no attributes)."""
+
+    def __init__(self, ep: Any, tr: Tracer) -> None:
+        self._ep = ep
+        self.poll = tr.wrap(ep.poll, "wait: select")
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ep, name)
+
+
 def instrument(tr: Tracer) -> None:
     """Wrap every part of the path that exists in this checkout (before or after the
     compiled path: what is absent is skipped)."""
@@ -261,7 +272,7 @@ def child(config: Path, out: Path) -> int:
     pl.Pipeline.publish = publish
     cfg, opts = validate(data, base_dir=config.parent)
     p = pl.Pipeline.from_config(cfg, opts)
-    tr.patch(p._selector, "select", "wait: select")
+    p._epoll = _Epoll(p._epoll, tr)
     p.open()
     stop = []
     r, w = socket.socketpair()

@@ -121,8 +121,9 @@ class UdpSink(Sink):
             if self.addr.family == socket.AF_UNIX:
                 self.connected = False
         else:
-            self.count("sent")
-            self.count("bytes", len(data))
+            c = self.counters
+            c["sent"] = c.get("sent", 0) + 1
+            c["bytes"] = c.get("bytes", 0) + len(data)
 
     def close(self) -> None:
         if self.sock is not None:

@@ -95,44 +95,42 @@ class UdpSource(Source):
         return self.sock.fileno() if self.sock is not None else None
 
     def read(self, into: Readings, timeout: float) -> int:
-        frames = 0
-        sock, rx, read = self.sock, self._rx, self.reader.read
-        for _ in range(self.options.burst):
-            try:
-                size = sock.recv_into(rx)
-            except (BlockingIOError, InterruptedError):
-                break
-            frames += 1
-            self.count("datagrams")
-            direct = into.in_order() if self._direct else None
-            if direct is not None:  # the usual case: the next samples, in one compiled call
-                n = self.reader.read_into(self._rx_u8, size, direct[1], direct[0],
-                                          self.to_table_units, self.scale,
-                                          time.monotonic_ns())
-                if n > 0:
-                    into.commit_rows_in_order(n, float(self.reader.t[n - 1]),
-                                              self.reader.held)
-                    c = self.counters
-                    c["fast_datagrams"] = c.get("fast_datagrams", 0) + 1
-                elif n == 0:  # read, not the next in sequence: the assembler sorts it out
-                    self.count("fallback_reads")
-                    seq, t, data, angles = self.reader.staged()
+        frames = fast = 0
+        sock, rx, buf, reader = self.sock, self._rx, self._rx_u8, self.reader
+        try:
+            for _ in range(self.options.burst):
+                try:
+                    size = sock.recv_into(rx)
+                except (BlockingIOError, InterruptedError):
+                    break
+                frames += 1
+                direct = into.in_order() if self._direct else None
+                if direct is not None:  # the usual case: the next samples, in one call
+                    n = reader.read_into(buf, size, direct[1], direct[0], self.to_table_units,
+                                         self.scale, time.monotonic_ns())
+                    if n > 0:
+                        into.commit_rows_in_order(n, float(reader.t[n - 1]), reader.held)
+                        fast += 1
+                    elif n == 0:  # read, not the next in sequence: the assembler sorts it
+                        self.count("fallback_reads")
+                        seq, t, data, angles = reader.staged()
+                        into.samples(seq, t, data, angles)
+                    else:
+                        self._decode(into, size)
+                elif (staged := reader.read(buf, size)) is not None:  # one compiled pass
+                    seq, t, data, angles = staged
+                    if self.to_table_units != 1.0:
+                        np.multiply(angles, self.to_table_units, out=angles)
                     into.samples(seq, t, data, angles)
                 else:
                     self._decode(into, size)
-                if into.ready():
+                if into.ready():  # a block is full: let the loop publish it first
                     break
-                continue
-            staged = read(self._rx_u8, size)  # the usual case, in one compiled pass
-            if staged is not None:
-                seq, t, data, angles = staged
-                if self.to_table_units != 1.0:
-                    np.multiply(angles, self.to_table_units, out=angles)
-                into.samples(seq, t, data, angles)
-            else:
-                self._decode(into, size)
-            if into.ready():  # a block is full: let the loop publish it first
-                break
+        finally:  # counted once per read, after the block's samples are in
+            c = self.counters
+            c["datagrams"] = c.get("datagrams", 0) + frames
+            if fast:
+                c["fast_datagrams"] = c.get("fast_datagrams", 0) + fast
         return frames
 
     def _decode(self, into: Readings, size: int) -> None:

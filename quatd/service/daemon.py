@@ -203,6 +203,7 @@ class Daemon:
         next_wd = now if wd else float("inf")
         next_status = now + STATUS_INTERVAL_S
         deadline = now + self.max_seconds if self.max_seconds is not None else float("inf")
+        frames = 0
         while not self.stop_requested:
             if self.reload_requested:
                 self.reload_requested = False
@@ -217,13 +218,16 @@ class Daemon:
                 if self.metrics is not None:
                     self.metrics.tick()
                 next_status = now + STATUS_INTERVAL_S
-            if p.finished:
+            # a finished source reads nothing: asked only after a step that read nothing
+            # (``finished`` asks every source, on the path of every block otherwise)
+            if not frames and p.finished:
                 log.info("every source is finished")
                 break
             if now >= deadline:
                 log.info("%g s have passed (--seconds)", self.max_seconds)
                 break
-            p.step(max(0.0, min(POLL_S, next_wd - now, next_status - now, deadline - now)))
+            frames = p.step(max(0.0, min(POLL_S, next_wd - now, next_status - now,
+                                         deadline - now)))
 
     def _reload(self) -> None:
         try:

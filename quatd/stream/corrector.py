@@ -45,17 +45,25 @@ class Corrector(Stage):
         self._kernels: list[Callable[..., int] | None] = []
 
     def process(self, block: Block) -> None:
-        self.totals.invalid += self(block)
-
-    def __call__(self, block: Block) -> int:
-        """Correct ``block.accel[:n]`` into ``block.world``; returns the invalid-sample count."""
+        """Correct ``block.accel[:n]`` into ``block.world``; the invalid samples are added
+        to the totals (the pipeline's ``invalid``)."""
         kernels, slot = self._kernels, block.slot
         kern = kernels[slot] if slot < len(kernels) else None
-        if self.angle_map is not None and not block.use_quat:
-            kernel.map_angles(block.angles, block.n, *self.angle_map)
-        return (kern or _dispatcher(block))(block.quat if block.use_quat else block.angles,
-                                            block.accel, block.world, block.status, block.n,
-                                            self.plan, self.scratch)
+        if block.use_quat:
+            att = block.quat
+        else:
+            att = block.angles
+            if self.angle_map is not None:
+                kernel.map_angles(att, block.n, *self.angle_map)
+        self.totals.invalid += (kern or _dispatcher(block))(
+            att, block.accel, block.world, block.status, block.n, self.plan, self.scratch)
+
+    def __call__(self, block: Block) -> int:
+        """Correct ``block.accel[:n]`` into ``block.world`` (``process``, counted in the
+        totals too); returns the invalid-sample count."""
+        before = self.totals.invalid
+        self.process(block)
+        return self.totals.invalid - before
 
     def warm(self, block: Block) -> None:
         """Load the kernel for this block's types and bind it to them: later calls with this

@@ -1,6 +1,6 @@
 """The in-process data path, one thread: sources → assembler → blocks → stages → sinks.
 
-The loop (``step``) waits in one ``select`` on every source (and the service's own
+The loop (``step``) waits in one ``epoll`` on every source (and the service's own
 descriptors), lets each readable source push its readings into the assembler, which
 writes whole samples into the pool's current block (``quatd.stream.pool``).  After each
 read the loop publishes every block that became full (``publish``): the stages run on it
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import selectors
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -70,9 +70,16 @@ class Pipeline:
         self.published = 0
         self._errors: dict[str, int] = {}  # failures per stage / sink, for throttled logs
         self._last_input = time.monotonic()
-        self._selector = selectors.DefaultSelector()
+        # epoll itself, not ``selectors``: its select() costs a few µs of Python per wake
+        # (a key per event, built from a dict) on the path of every block
+        self._epoll = select.epoll()
+        #: per waited-on descriptor: (a source's read, the assembler) or (a reader's
+        #: callback, None)
+        self._handlers: dict[int, tuple[Callable[..., object], object]] = {}
         self._source_fd: dict[int, tuple[int | None, int]] = {}
         self._unselectable: list[Source] = []
+        #: the only source, when it reads in batches (``Source.read_batch`` overridden)
+        self._batcher: Source | None = None
 
     @classmethod
     def from_config(cls, cfg: Config, options: dict[tuple[str, int], BaseModel]) -> Pipeline:
@@ -147,7 +154,7 @@ class Pipeline:
         self.flush()
         for d in [*self.sources, *self.stages, *self.sinks]:
             _quietly(d.close)
-        self._selector.close()
+        self._epoll.close()
 
     def flush(self) -> None:
         """Resolve every pending sample and deliver every block, the partial one too."""
@@ -174,7 +181,7 @@ class Pipeline:
                 self._failed("sink", sink, b, exc)
         self.counters.blocks += 1
         self.block_hist.add(time.perf_counter_ns() - t0)
-        last_in = int(b.recv_ns[b.n - 1])
+        last_in = b.rows[2][b.n - 1]  # recv_ns through its memoryview: a Python int
         if last_in:
             self.latency_hist.add(time.monotonic_ns() - last_in)
         self.wake.published(b)
@@ -195,11 +202,15 @@ class Pipeline:
     def add_reader(self, fd: int, callback: Callable[[], None]) -> None:
         """Also wait on ``fd`` in ``step`` and call ``callback`` when it is readable (the
         callback must not raise: the service's own descriptors handle their errors)."""
-        self._selector.register(fd, selectors.EVENT_READ, (callback, None))
+        if fd in self._handlers:
+            raise KeyError(f"descriptor {fd} is already waited on")
+        self._epoll.register(fd, select.EPOLLIN)
+        self._handlers[fd] = (callback, None)
 
     def remove_reader(self, fd: int) -> None:
         """Stop waiting on ``fd`` (before it is closed)."""
-        self._selector.unregister(fd)
+        del self._handlers[fd]
+        self._epoll.unregister(fd)
 
     def step(self, timeout: float) -> int:
         """Wait at most ``timeout`` s for input, handle it; returns the source frames read.
@@ -221,22 +232,23 @@ class Pipeline:
         if hold:
             time.sleep(min(hold, timeout))
         wait = 0.0 if self._unselectable else timeout
-        if self._selector.get_map():
-            # each key's data: (a source's read, the assembler) or (a reader's callback,
-            # None); no isinstance on an ABC here (it cost ~2 µs on a block's last frame)
-            for key, _ in self._selector.select(wait):
-                fn, into = key.data
+        handlers = self._handlers
+        if handlers:
+            # no isinstance on an ABC here (it cost ~2 µs on a block's last frame)
+            for fd, _ in self._epoll.poll(wait):
+                fn, into = handlers.get(fd, _GONE)
                 if into is not None:
                     frames += fn(into, 0.0)
                     if pool.ready:
                         pool.drain()
                 else:
                     fn()
-        live = [s for s in self._unselectable if not s.finished]
-        for s in live:
-            frames += s.read(self.assembler, timeout / len(live))
-            if pool.ready:
-                pool.drain()
+        if self._unselectable:
+            live = [s for s in self._unselectable if not s.finished]
+            for s in live:
+                frames += s.read(self.assembler, timeout / len(live))
+                if pool.ready:
+                    pool.drain()
         now = time.monotonic()
         if frames:
             self._last_input = now
@@ -249,32 +261,42 @@ class Pipeline:
         """Coalescing by batch read: while a block fills from the only source, let all but
         its last frame arrive in one blocking kernel call (``Source.read_batch``); the last
         one is then met in ``select``.  None when not used now (``quatd.stream.wakeup``)."""
-        if len(self.sources) != 1 or self._unselectable:
+        src = self._batcher
+        if src is None:
             return None
         want = self.wake.batch_frames(self.assembler.wanted())
         if not want:
             return None
-        return self.sources[0].read_batch(self.assembler, want, self.wake.batch_gap_s)
+        return src.read_batch(self.assembler, want, self.wake.batch_gap_s)
 
     def _sync_sources(self) -> None:
         """(Re-)register source descriptors: a source may close and reopen its transport
         (a CAN bus after bus-off), getting a new descriptor or none for a while."""
-        unselectable = []
+        changed = False
+        known = self._source_fd
         for s in self.sources:
             fd = s.fileno()
             key = (fd, s.generation)
-            old = self._source_fd.get(id(s), (None, 0))
-            if key != old:
-                if old[0] is not None:
-                    with contextlib.suppress(KeyError, ValueError, OSError):
-                        self._selector.unregister(old[0])
-                if fd is not None:
-                    self._selector.register(fd, selectors.EVENT_READ,
-                                            (s.read, self.assembler))
-                self._source_fd[id(s)] = key
-            if fd is None:
-                unselectable.append(s)
-        self._unselectable = unselectable
+            old = known.get(id(s))
+            if key == old:
+                continue
+            changed = True
+            if old is not None and old[0] is not None:
+                # the kernel forgets a closed descriptor by itself (its number may already
+                # be a new socket's): the error is expected
+                self._handlers.pop(old[0], None)
+                with contextlib.suppress(ValueError, OSError):
+                    self._epoll.unregister(old[0])
+            if fd is not None:
+                self._epoll.register(fd, select.EPOLLIN)
+                self._handlers[fd] = (s.read, self.assembler)
+            known[id(s)] = key
+        if changed:
+            self._unselectable = [s for s in self.sources if known[id(s)][0] is None]
+            only = self.sources[0] if len(self.sources) == 1 and not self._unselectable else (
+                None)
+            self._batcher = only if only is not None and (
+                type(only).read_batch is not Source.read_batch) else None
 
     @property
     def finished(self) -> bool:
@@ -304,6 +326,10 @@ class Pipeline:
             #: the latency histogram's non-empty bins, [upper edge µs, count] (the view)
             "latency_bins_us": self.latency_hist.bins_us(),
         }
+
+
+#: a descriptor epoll reported after its handler was removed (a callback closed it)
+_GONE: tuple[Callable[..., object], object] = (lambda: None, None)
 
 
 def _invalidate(b: Block, specs: list[ChannelSpec]) -> None:

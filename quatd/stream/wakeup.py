@@ -86,11 +86,11 @@ class WakeUps:
         """``block`` was handed on: was its input paced?  It was when its last reading was
         met in ``select`` and its readings came spread over the block (when none was slept
         on, so their read times are their arrival times)."""
-        last_in = int(block.recv_ns[block.n - 1])
+        recv = block.rows[2]  # recv_ns as a memoryview: Python ints, no NumPy scalars
+        last_in = recv[block.n - 1]
         if self.slept:
             self.paced = False
         elif not self.block_slept:
-            self.paced = last_in - int(block.recv_ns[0]) >= (
-                0.5 * (block.n - 1) * self.period_ns) > 0
+            self.paced = last_in - recv[0] >= (0.5 * (block.n - 1) * self.period_ns) > 0
         self.block_slept = False
         self.last_end_ns = last_in
