@@ -83,13 +83,21 @@ PLAYED_WHOLE = 0.05
 def closed_loop_transient_generator():
     """Rattlesnake generator control law (type 1), the one the headless run uses: prime
     with ``next``, then ``send`` the 15-tuple Rattlesnake 3.0.2 sends (the function's
-    arguments, in order); yields each next drive.  ``closed_loop_transient``, with one
-    guard: it corrects only from a repetition in which one of the drives it gave was
-    played whole (``PLAYED_WHOLE``); from any other it gives its last drive again.
-    Without it, a repetition found in the ramp down after a stop (a few seconds of the
-    drive, then zeros) was taken as the response to the whole drive, and the next start
-    played a drive 90-120 % RMS off the reference."""
+    arguments, in order); yields each next drive.  ``closed_loop_transient``, with two
+    guards; from a repetition either refuses it gives its last drive again:
+
+    * it corrects only from a repetition in which one of the drives it gave was played
+      whole (``PLAYED_WHOLE``).  Without it, a repetition found in the ramp down after a
+      stop (a few seconds of the drive, then zeros) was taken as the response to the whole
+      drive, and the next start played a drive 90-120 % RMS off the reference;
+    * not from the first repetition of a drive: a start's first repetition holds the
+      level ramp and the table's start-up from rest (its response measured 130-137 % RMS
+      off the reference while the second was within 2-17 %).  Its correction used to be
+      computed and then replaced by the second's; whenever the second's came too late
+      (a busy machine: six runs on two cores), the next start played the first's and
+      the world missed the reference by 113 % there, 10 % four starts on."""
     given: list[np.ndarray] = []
+    seen: list[int] = []  # repetitions found of each drive given
     drive = None
     while True:
         args = yield drive
@@ -98,11 +106,19 @@ def closed_loop_transient_generator():
         if last_excitation is not None and given:
             x = np.asarray(last_excitation, dtype=float)
             step = max(int(oversample), 1)
-            off = min(np.sqrt(np.mean((x - d[:, ::step]) ** 2) / np.mean(d[:, ::step] ** 2))
-                      if d[:, ::step].shape == x.shape else np.inf for d in given)
-            if not off < PLAYED_WHOLE:
-                print(f"quatd-rattlesnake transient law: a repetition played {100 * off:.0f} "
-                      "% off every drive given (not whole): not used", flush=True)
+            offs = [np.sqrt(np.mean((x - d[:, ::step]) ** 2) / np.mean(d[:, ::step] ** 2))
+                    if d[:, ::step].shape == x.shape else np.inf for d in given]
+            k = int(np.argmin(offs))
+            if not offs[k] < PLAYED_WHOLE:
+                print(f"quatd-rattlesnake transient law: a repetition played "
+                      f"{100 * offs[k]:.0f} % off every drive given (not whole): not used",
+                      flush=True)
+                continue
+            seen[k] += 1
+            if seen[k] == 1:
+                print("quatd-rattlesnake transient law: the first repetition of a drive "
+                      "(the start-up): not used", flush=True)
                 continue
         drive = closed_loop_transient(*args)
         given = [*given[-3:], np.asarray(drive, dtype=float)]
+        seen = [*seen[-3:], 0]

@@ -54,7 +54,8 @@ def test_transient_law_reproduces_the_reference_and_corrects_itself():
 
 def test_transient_generator_corrects_only_from_repetitions_played_whole():
     """The law Rattlesnake runs: a repetition found in a stop's ramp down (part of the
-    drive, then zeros; or the drive ramped down over its last second) is not used; one
+    drive, then zeros; or the drive ramped down over its last second) is not used, nor
+    the first repetition of a drive (a start's level ramp and start-up); a later one
     played whole is."""
     from quatd_rattlesnake.transient_law import (
         closed_loop_transient,
@@ -76,7 +77,10 @@ def test_transient_generator_corrects_only_from_repetitions_played_whole():
     fade = d1 * np.clip((d1.shape[1] - np.arange(d1.shape[1])) / s.sample_rate, 0, 1)
     for partial in (cut, fade):               # the stop's ramp down, from 1 s before the end
         assert g.send((*args, partial, respond(partial))) is d1
-    d2 = g.send((*args, d1, y1))              # played whole: corrected
+    start_up = respond(d1, periods=1)         # the table from rest: its first repetition
+    assert np.sqrt(((start_up - y1) ** 2).mean()) > 0.1 * np.sqrt((y1 ** 2).mean())
+    assert g.send((*args, d1, start_up)) is d1   # d1's first repetition: not used
+    d2 = g.send((*args, d1, y1))              # its second, played whole: corrected
     np.testing.assert_allclose(d2, closed_loop_transient(*args, d1, y1))
     # a later repetition of the same start (d1 still playing after d2 was given): used
     assert g.send((*args, d1, y1)) is not d2
