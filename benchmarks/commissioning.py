@@ -131,11 +131,11 @@ def mountings(rigid: bool, seconds: float, rate: float) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="20 s at 512 Hz, two orders")
+    ap.add_argument("--quick", action="store_true", help="10 s at 256 Hz, one order (CI smoke)")
     ap.add_argument("--json", type=Path, default=_results.DIR / "commissioning.json")
     args = ap.parse_args()
-    seconds, rate = (20.0, 512.0) if args.quick else (60.0, 4096.0)
-    orders = ORDERS[:2] if args.quick else ORDERS
+    seconds, rate = (10.0, 256.0) if args.quick else (60.0, 4096.0)
+    orders = ORDERS[:1] if args.quick else ORDERS
     conv = [conventions(rigid, seconds, rate, orders) for rigid in (False, True)]
     mounts = [mountings(rigid, min(seconds, 20.0), rate) for rigid in (False, True)]
     print(f"conventions, {seconds:g} s at {rate:g} Hz:")
