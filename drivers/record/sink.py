@@ -334,8 +334,10 @@ class RecordSink(Sink):
                 try:
                     self.sock.send(self.message)
                     return
-                except BlockingIOError:  # room for less than this message: wait again
-                    continue
+                except BlockingIOError:
+                    # writable is a quarter of the buffer free: room for less than this
+                    # message (a tiny queue_s); wait for the writer rather than spin
+                    time.sleep(min(left, 1e-3))
         raise BlockingIOError("the writer made no room")
 
     def close(self) -> None:

@@ -121,9 +121,8 @@ class UdpSink(Sink):
             if self.addr.family == socket.AF_UNIX:
                 self.connected = False
         else:
-            c = self.counters
-            c["sent"] = c.get("sent", 0) + 1
-            c["bytes"] = c.get("bytes", 0) + len(data)
+            self.count("sent")
+            self.count("bytes", len(data))
 
     def close(self) -> None:
         if self.sock is not None:

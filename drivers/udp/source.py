@@ -127,10 +127,9 @@ class UdpSource(Source):
                 if into.ready():  # a block is full: let the loop publish it first
                     break
         finally:  # counted once per read, after the block's samples are in
-            c = self.counters
-            c["datagrams"] = c.get("datagrams", 0) + frames
+            self.count("datagrams", frames)
             if fast:
-                c["fast_datagrams"] = c.get("fast_datagrams", 0) + fast
+                self.count("fast_datagrams", fast)
         return frames
 
     def _decode(self, into: Readings, size: int) -> None:

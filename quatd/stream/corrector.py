@@ -58,13 +58,6 @@ class Corrector(Stage):
         self.totals.invalid += (kern or _dispatcher(block))(
             att, block.accel, block.world, block.status, block.n, self.plan, self.scratch)
 
-    def __call__(self, block: Block) -> int:
-        """Correct ``block.accel[:n]`` into ``block.world`` (``process``, counted in the
-        totals too); returns the invalid-sample count."""
-        before = self.totals.invalid
-        self.process(block)
-        return self.totals.invalid - before
-
     def warm(self, block: Block) -> None:
         """Load the kernel for this block's types and bind it to them: later calls with this
         block skip Numba's per-call type dispatch."""
