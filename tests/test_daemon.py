@@ -209,6 +209,29 @@ def test_realtime_options_are_applied_or_refused_in_the_log(tmp_path, proc_guard
         assert what in err
 
 
+def test_the_stop_says_which_sink_did_not_deliver_everything(tmp_path):
+    """The run's last lines name each sink that was handed samples and did not deliver them
+    (its loss counters), not only "N samples out": a record sink's dropped blocks were said
+    nowhere at the end of ``quatd run``.  Here one UDP sink has a reader, one has none."""
+    reader = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    reader.bind(("127.0.0.1", 0))
+    reader.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    try:
+        cfg = write_config(tmp_path, f"127.0.0.1:{reader.getsockname()[1]}", source=(
+            '[[source]]\ndriver = "sim"\nduration_s = 0.5\nrealtime = true\n'))
+        cfg.write_text(cfg.read_text() + '\n[[sink]]\ndriver = "udp"\naddress = "127.0.0.1:9"\n')
+        r = subprocess.run([*QUATD, "run", "--config", str(cfg)], cwd=ROOT,
+                           capture_output=True, text=True, timeout=60)
+    finally:
+        reader.close()
+    assert r.returncode == 0, r.stderr
+    said = [ln for ln in r.stderr.splitlines() if "did not deliver everything" in ln]
+    assert len(said) == 1, r.stderr
+    m = re.search(r"sink 1 \(UdpSink\) did not deliver everything published: refused (\d+)$",
+                  said[0])
+    assert m and int(m.group(1)) > 0, said
+
+
 def test_bad_config_exits_2_with_every_problem(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[table]\nsensors = 0\norder = "up"\n[[source]]\ndriver = "sim"\n')

@@ -96,6 +96,42 @@ def test_a_full_queue_drops_and_counts_and_never_blocks(tmp_path: Path) -> None:
 
 
 @pytest.mark.process
+def test_the_queue_holds_what_queue_s_says_or_the_start_says_it_cannot(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """``queue_s = 60`` asks for more socket buffer than ``net.core.wmem_max`` gives: as root
+    the buffer is forced to it (a ``hasattr(socket, "SO_SNDBUFFORCE")`` test never forced
+    it: the 60 s queue stayed at the system's cap, and a 30 s run at 2048 Hz dropped up to 1 856
+    samples on a busy machine, said nowhere at the run's end); without the right, the start
+    says how many seconds the queue holds.  Then a writer that reads nothing for a whole
+    run (stopped) loses nothing the queue holds."""
+    from quatd.stream.support import queue_granted
+
+    wmem_max = int(Path("/proc/sys/net/core/wmem_max").read_text())
+    with caplog.at_level("WARNING", logger="quatd.record"):
+        p = _pipeline(tmp_path, sim_keys={"duration_s": 3.0}, queue_s=60.0)
+    rec = p.sinks[1]
+    assert rec.queue_bytes > 2 * wmem_max, "the test must ask past the system's cap"
+    granted = queue_granted(rec.sock)
+    said = [r.getMessage() for r in caplog.records if "queue to the writer" in r.getMessage()]
+    if os.geteuid() != 0:  # no CAP_NET_ADMIN: capped, and said
+        assert granted < rec.queue_bytes
+        assert len(said) == 1 and "not queue_s = 60 s" in said[0], said
+        assert "net.core.wmem_max" in said[0], said
+        p.close()
+        return
+    assert granted >= rec.queue_bytes and not said, (granted, rec.queue_bytes, said)
+    os.kill(rec.proc.pid, signal.SIGSTOP)  # 3 s of rows, none read until the run ended
+    try:
+        p.run(max_seconds=60)
+    finally:
+        os.kill(rec.proc.pid, signal.SIGCONT)
+    p.close()
+    total = len(p.sinks[0].arrays()["seq"])
+    assert rec.counters["dropped"] == 0 and rec.counters["lost"] == 0, rec.counters
+    assert rec.counters["recorded"] == total == xr.open_zarr(tmp_path / "rec.zarr").sizes["time"]
+
+
+@pytest.mark.process
 def test_a_source_not_in_real_time_waits_for_the_writer_when_told(tmp_path: Path) -> None:
     """``when_full = "wait"`` (what ``quatd replay --speed 0 --record`` sets): the same
     stopped writer and tiny queue as above, resumed after 1 s; the block path waits for it

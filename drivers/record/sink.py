@@ -49,6 +49,7 @@ from quatd.stream.support import (
     Backoff,
     HelperProcess,
     Relauncher,
+    queue_granted,
     spawn_helper,
     throttled,
 )
@@ -176,6 +177,14 @@ class RecordSink(Sink):
         self.if_exists = "append"
         log.info("recording to %s (%d rows per chunk)", self.options.path,
                  self.options.chunk)
+        granted = queue_granted(self.sock)
+        if granted < self.queue_bytes:
+            per_s = row_bytes(self.specs) * self.table.sample_rate_hz
+            log.warning("record %s: the queue to the writer holds %.2f s of samples, not "
+                        "queue_s = %g s: the system caps socket buffers at %d bytes "
+                        "(net.core.wmem_max; raise it, or run quatd as root); blocks the "
+                        "writer falls behind by more are dropped, counted", self.options.path,
+                        granted / per_s, self.options.queue_s, granted)
 
     def _head(self, if_exists: str) -> bytes:
         return json.dumps({

@@ -46,6 +46,9 @@ log = logging.getLogger("quatd.service.daemon")
 
 STATUS_INTERVAL_S = 1.0
 POLL_S = 0.05
+#: the sinks' counters of what they were handed and did not deliver (samples, frames or
+#: datagrams, each sink's own unit): said at the stop when any is not 0
+SINK_LOSSES = ("dropped", "dropped_blocks", "dropped_full", "lost", "refused")
 
 
 class Daemon:
@@ -162,7 +165,19 @@ class Daemon:
         c = self.pipeline.counters
         log.info("stopped: %d samples in, %d out in %d blocks", c.samples_in, c.samples_out,
                  c.blocks)
+        self._say_what_sinks_missed()
         return 0
+
+    def _say_what_sinks_missed(self) -> None:
+        """One line per sink that did not deliver everything published (its loss counters,
+        in its own units), so the run's last lines never read as complete when a sink was
+        not: each was counted, and ``quatd status`` showed it, but only while it ran."""
+        for i, sink in enumerate(self.pipeline.sinks):
+            missed = {k: v for k, v in sink.counters.items() if k in SINK_LOSSES and v}
+            if missed:
+                log.warning("sink %d (%s) did not deliver everything published: %s", i,
+                            type(sink).__name__,
+                            ", ".join(f"{k} {v}" for k, v in missed.items()))
 
     def _install_signals(self) -> None:
         self._wake_r, self._wake_w = socket.socketpair()

@@ -199,13 +199,27 @@ class HelperProcess:
         return self.wait()
 
 
+#: Linux's ``SO_SNDBUFFORCE`` / ``SO_RCVBUFFORCE``, which Python's ``socket`` does not name
+#: (a ``hasattr`` test for them was always false: the queue silently stayed at
+#: ``net.core.wmem_max``, at its default of 208 KiB under half a second of a record sink's
+#: rows for 4 sensors at 2048 Hz with the rigid-body channels, whatever ``queue_s`` said)
+SO_SNDBUFFORCE, SO_RCVBUFFORCE = 32, 33
+
+
+def queue_granted(sock: socket.socket) -> int:
+    """The bytes of send buffer ``sock`` was given (Linux reports twice what was asked, the
+    other half its accounting of each message's overhead): compare with the bytes asked
+    of ``spawn_helper`` to learn whether the system capped the queue."""
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF) // 2
+
+
 def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = None,
                  nice: int = HELPER_NICE) -> tuple[HelperProcess, socket.socket]:
     """``python -m module 3`` with descriptor 3 one end of a ``SOCK_SEQPACKET`` socket pair;
     ``head`` (a dict as JSON, or bytes as they are) is its first message.  Returns the
     process and our end, non-blocking.  ``buffer_bytes``: both ends' buffers (forced past
-    the system's maximum where allowed), the bounded queue between the block path and the
-    helper.
+    the system's maximum where allowed, else capped at it: ``queue_granted``), the bounded
+    queue between the block path and the helper.
 
     Made by ``os.posix_spawn`` (a vfork-style clone: the daemon's memory is never copied,
     the calling thread waits only until the helper has exec'd, ~0.4 ms, with the GIL
@@ -220,12 +234,12 @@ def spawn_helper(module: str, head: dict | bytes, buffer_bytes: int | None = Non
     proc: HelperProcess | None = None
     try:
         if buffer_bytes:
-            for s, opt, force in ((ours, socket.SO_SNDBUF, "SO_SNDBUFFORCE"),
-                                  (theirs, socket.SO_RCVBUF, "SO_RCVBUFFORCE")):
-                s.setsockopt(socket.SOL_SOCKET, opt, buffer_bytes)
-                if hasattr(socket, force):  # past rmem_max / wmem_max when allowed (root)
-                    with contextlib.suppress(OSError):
-                        s.setsockopt(socket.SOL_SOCKET, getattr(socket, force), buffer_bytes)
+            for s, opt, force in ((ours, socket.SO_SNDBUF, SO_SNDBUFFORCE),
+                                  (theirs, socket.SO_RCVBUF, SO_RCVBUFFORCE)):
+                try:  # past wmem_max / rmem_max when allowed (root, CAP_NET_ADMIN)
+                    s.setsockopt(socket.SOL_SOCKET, force, buffer_bytes)
+                except OSError:  # capped at the system's maximum: queue_granted says
+                    s.setsockopt(socket.SOL_SOCKET, opt, buffer_bytes)
         # dup2 onto itself would leave close-on-exec set: from another number then
         src = theirs.fileno() if theirs.fileno() != HELPER_FD else os.dup(HELPER_FD)
         actions = [(os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
