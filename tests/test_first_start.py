@@ -107,9 +107,51 @@ class Started:
         self.ns.close()
 
 
-def test_a_cold_start_says_it_compiles_and_extends_the_start_timeout(tmp_path):
+def _warm_start(tmp: Path, cache: Path, cfg: Path) -> None:
+    """A start of ``cfg`` that loads everything from ``cache``: ready, nothing said of
+    compiling, no extension asked of systemd."""
+    run = Started(tmp, cache, "run", "--config", str(cfg))
+    try:
+        run.wait_message("READY=1", 120)
+        assert not any("EXTEND_TIMEOUT_USEC" in m for _, m in run.messages), run.messages
+    finally:
+        run.close()
+    assert run.line(COMPILING) is None, run.output()
+
+
+def _encoder_cache(cache: Path) -> list[Path]:
+    """The cached kernels of ``quatd/wire/writer.py``, the UDP sink's encoder (Numba names
+    their folder after the module's, ``wire_<hash>``; ~5 s to compile where the corrector's
+    take 25 s)."""
+    return [f for f in cache.rglob("writer.*") if f.parent.name.startswith("wire_")]
+
+
+def test_quatd_compile_makes_the_first_start_warm_and_a_start_that_compiles_says_so(
+        tmp_path):
+    """One cold cache, compiled once (the compile is what costs: 20-30 s of CPU each time):
+    ``quatd compile`` fills it from empty and says where; again, it has nothing to compile;
+    the service's first start is then a warm one.  Then the UDP encoder's kernels are taken
+    out of the cache: the start that has to compile them says so, asks systemd for more
+    time before it is ready, and the start after it is warm again."""
     cfg = _config(tmp_path)
     cache = tmp_path / "cache"
+    first = Started(tmp_path, cache, "compile", "--config", str(cfg))
+    assert first.finish() == 0, first.output()
+    assert first.line(COMPILING) is not None, first.output()
+    done = first.line("compiled ")
+    assert done is not None and str(cache) in done[1], first.output()
+    assert any(cache.rglob("*.nbi")), "nothing was cached"
+    # compile again: nothing left to compile
+    second = Started(tmp_path, cache, "compile", "--config", str(cfg))
+    assert second.finish() == 0, second.output()
+    assert second.line("nothing to compile") is not None, second.output()
+    # the service's first start is a warm one
+    _warm_start(tmp_path, cache, cfg)
+    # the encoder's kernels gone from the cache (quatd updated, say): a start that compiles
+    gone = _encoder_cache(cache)
+    assert any(f.suffix == ".nbi" for f in gone), sorted(cache.rglob("*.nbi"))
+    for f in gone:
+        f.unlink()
     run = Started(tmp_path, cache, "run", "--config", str(cfg))
     try:
         extended = run.wait_message("EXTEND_TIMEOUT_USEC=", 120)
@@ -124,36 +166,8 @@ def test_a_cold_start_says_it_compiles_and_extends_the_start_timeout(tmp_path):
         assert run.line("compiled ") is not None, run.output()
     finally:
         run.close()
-    assert any(cache.rglob("*.nbi")), "nothing was cached"
-    # the same configuration again: everything loads from the cache, nothing is said
-    again = Started(tmp_path, cache, "run", "--config", str(cfg))
-    try:
-        again.wait_message("READY=1", 120)
-        assert not any("EXTEND_TIMEOUT_USEC" in m for _, m in again.messages)
-    finally:
-        again.close()
-    assert again.line(COMPILING) is None, again.output()
-
-
-def test_quatd_compile_makes_the_first_start_warm(tmp_path):
-    cfg = _config(tmp_path)
-    cache = tmp_path / "cache"
-    first = Started(tmp_path, cache, "compile", "--config", str(cfg))
-    assert first.finish() == 0, first.output()
-    assert first.line(COMPILING) is not None, first.output()
-    done = first.line("compiled ")
-    assert done is not None and str(cache) in done[1], first.output()
-    # compile again: nothing left to compile
-    second = Started(tmp_path, cache, "compile", "--config", str(cfg))
-    assert second.finish() == 0, second.output()
-    assert second.line("nothing to compile") is not None, second.output()
-    # the service's first start is a warm one
-    run = Started(tmp_path, cache, "run", "--config", str(cfg))
-    try:
-        run.wait_message("READY=1", 120)
-    finally:
-        run.close()
-    assert run.line(COMPILING) is None, run.output()
+    assert any(f.suffix == ".nbi" for f in _encoder_cache(cache)), "nothing was cached"
+    _warm_start(tmp_path, cache, cfg)
 
 
 def test_quatd_compile_refuses_a_broken_configuration(tmp_path):
