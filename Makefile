@@ -17,14 +17,12 @@ demo: $(STAMP)
 
 # every test, in parallel (pytest-xdist): most of the suite waits on daemons, servers and
 # browsers rather than computing, so more workers than cores keep both cores busy
-# First `quatd compile` for every shipped configuration and the variants the suite adds
-# (tests/warm.py: float32 blocks, the convention check, the time join), two at a time: in a
-# fresh clone the Numba cache is empty and the suite's workers and daemons would each
-# compile the same kernels at once (about a minute here cold, 7 s warm)
+# First `quatd compile` for every shipped configuration, two at a time: in a fresh clone the
+# Numba cache is empty and the suite's workers and daemons would each compile the same
+# kernels at once (47 s here cold, 5 s warm)
 JOBS ?= 4
 test: $(STAMP)
-	{ ls config/*.toml; $(PY) -m tests.warm build/warm; } | \
-	  xargs -P 2 -n 1 $(VENV)/bin/quatd compile --config
+	ls config/*.toml | xargs -P 2 -n 1 $(VENV)/bin/quatd compile --config
 	$(PY) -m pytest -n $(JOBS) --durations=25
 
 # the inner loop: the in-process unit tests (no daemon, server or fresh interpreter, no
