@@ -110,7 +110,9 @@ def test_the_queue_holds_what_queue_s_says_or_the_start_says_it_cannot(
     with caplog.at_level("WARNING", logger="quatd.record"):
         p = _pipeline(tmp_path, sim_keys={"duration_s": 3.0}, queue_s=60.0)
     rec = p.sinks[1]
-    assert rec.queue_bytes > 2 * wmem_max, "the test must ask past the system's cap"
+    if rec.queue_bytes <= wmem_max:
+        p.close()
+        pytest.skip(f"net.core.wmem_max ({wmem_max}) holds the queue asked: nothing to force")
     granted = queue_granted(rec.sock)
     said = [r.getMessage() for r in caplog.records if "queue to the writer" in r.getMessage()]
     if os.geteuid() != 0:  # no CAP_NET_ADMIN: capped, and said
