@@ -12,6 +12,8 @@ import socket
 import struct
 from dataclasses import dataclass
 
+from quatd.stream.support import SO_RCVBUFFORCE
+
 
 @dataclass(frozen=True)
 class Address:
@@ -92,7 +94,7 @@ def set_rcvbuf(sock: socket.socket, size: int) -> int:
     """Ask for a ``size``-byte receive buffer (SO_RCVBUFFORCE when permitted); returns what
     the kernel granted (Linux reports twice the usable size)."""
     try:
-        sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), size)
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, size)
     except OSError:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
     return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
